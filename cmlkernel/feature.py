@@ -1,0 +1,257 @@
+"""The feature-type contract and its registry.
+
+A feature type says how a feature of the map is parametrized (``dim`` numbers in the
+world frame), how a sensor measures it (prediction with Jacobians), how to build it back
+from one or several measurements (inverse model), and what non-stochastic attributes it
+keeps outside the filter (its *extent*: segment endpoints, region shape). The kernel --
+state, EKF, association, delayed mapping, smoothing -- works only through this contract,
+so a user's own type plugs in by subclassing :class:`FeatureType` and decorating it with
+:func:`register_feature`.
+
+Feature types implement the sensor-frame model (:meth:`FeatureType.measure`,
+:meth:`FeatureType.invert`); the robot-frame versions with the chain rule through the
+sensor mounting (:meth:`FeatureType.predict`, :meth:`FeatureType.initialize`) are shared.
+
+Types living outside this package are found through the ``cmlkernel.features`` entry-point
+group, so the kernel never imports a concrete type by name.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from importlib import metadata
+from typing import Any, ClassVar, Hashable, Sequence, TypeVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cmlkernel import geometry as geo
+from cmlkernel.errors import UnknownFeatureTypeError
+from cmlkernel.types import Measurement
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """A predicted measurement with Jacobians.
+
+    ``z`` is ``(..., m)``; ``H_pose`` ``(..., m, 3)`` w.r.t. the robot (or trajectory) pose
+    in the world frame; ``H_feature`` ``(..., m, dim)`` w.r.t. the feature state.
+    """
+
+    z: Array
+    H_pose: Array
+    H_feature: Array
+
+
+@dataclass(frozen=True)
+class Initialization:
+    """A feature state from measurements, with the Jacobians of the inverse model.
+
+    ``x`` is ``(dim,)``. ``G_poses`` holds one ``(dim, 3)`` Jacobian per pose used (the
+    paper's G_x blocks), ``G_measurements`` one ``(dim, m_i)`` per measurement (G_z).
+    """
+
+    x: Array
+    G_poses: tuple[Array, ...]
+    G_measurements: tuple[Array, ...]
+
+    def noise_covariance(self, measurements: Sequence[Measurement]) -> Array:
+        """``sum_i G_z,i R_i G_z,i^T`` (``dim x dim``): measurement noise of the new feature."""
+        d = self.x.size
+        out = np.zeros((d, d))
+        for G, m in zip(self.G_measurements, measurements):
+            out += G @ m.R @ G.T
+        return out
+
+
+class FeatureType(ABC):
+    """Base of every feature type. Subclasses set the class constants and implement
+    :meth:`measure` (and :meth:`invert` when one measurement determines the feature).
+
+    Class constants:
+        name: registry name (``"point"``, ``"line"``, ...).
+        dim: size of the feature's state block.
+        measurement_kinds: the measurement kinds this type explains.
+        state_angles: indices of angle components of the state (wrapped after updates).
+    """
+
+    name: ClassVar[str]
+    dim: ClassVar[int]
+    measurement_kinds: ClassVar[frozenset[Hashable]]
+    state_angles: ClassVar[tuple[int, ...]] = ()
+
+    # ---- sensor-frame model (implemented by each type) ---------------------------------
+    @abstractmethod
+    def measure(self, sensor_pose: Array, x: Array, kind: Hashable) -> Prediction:
+        """Predict a measurement of kind ``kind`` from a sensor at world pose ``sensor_pose``.
+
+        Args:
+            sensor_pose: ``(..., 3)`` world pose of the sensor.
+            x: ``(..., dim)`` feature states; leading axes broadcast with ``sensor_pose``.
+            kind: one of :attr:`measurement_kinds`.
+
+        Returns:
+            :class:`Prediction` with ``H_pose`` w.r.t. the *sensor* pose.
+        """
+
+    def measurement_angles(self, kind: Hashable) -> tuple[int, ...]:
+        """Indices of angle components in a measurement of ``kind`` (wrapped in innovations)."""
+        return ()
+
+    def innovation(self, z: Array, z_hat: Array, kind: Hashable) -> Array:
+        """``z - z_hat`` (``(..., m)``) with angle components wrapped."""
+        nu = np.asarray(z, dtype=float) - z_hat
+        idx = self.measurement_angles(kind)
+        if idx:
+            nu = nu.copy()
+            nu[..., idx] = geo.wrap_angle(nu[..., idx])
+        return nu
+
+    def invert(self, sensor_pose: Array, measurement: Measurement) -> Initialization | None:
+        """Feature state from one measurement taken at world sensor pose ``sensor_pose``
+        (``G_poses`` w.r.t. the sensor pose), or ``None`` when one measurement cannot
+        determine it (range-only, bearing-only)."""
+        return None
+
+    def invert_multi(
+        self, sensor_poses: Array, measurements: Sequence[Measurement]
+    ) -> Initialization | None:
+        """Feature state from several measurements at world sensor poses ``(k, 3)``, in closed
+        form where the type has one (``G_poses`` w.r.t. the sensor poses). ``None`` defers
+        to the generic least-squares initializer of :mod:`cmlkernel.delayed`."""
+        return None
+
+    # ---- non-stochastic attributes -----------------------------------------------------
+    def new_extent(self, x: Array, measurement: Measurement, sensor_pose: Array) -> Any:
+        """Extent of a feature created from ``measurement`` (segment endpoints, shape)."""
+        return None
+
+    def update_extent(
+        self, extent: Any, x: Array, measurement: Measurement, sensor_pose: Array
+    ) -> Any:
+        """Extent after ``measurement`` was paired with the feature (SPMap-style)."""
+        return extent
+
+    def pregate(self, x: Array, extent: Any, measurement: Measurement, sensor_pose: Array) -> bool:
+        """Cheap geometric test before Mahalanobis gating (segment overlap, region tests)."""
+        return True
+
+    def in_view(
+        self, sensor_pose: Array, x: Array, max_range: float, fov: float, margin: float = 0.0
+    ) -> NDArray[np.bool_]:
+        """Which features ``(f, dim)`` may be seen by a sensor at ``sensor_pose`` with range
+        ``max_range`` (m) and field of view ``fov`` (rad, centred on the sensor axis).
+        The default keeps every feature."""
+        return np.ones(np.asarray(x).shape[0], dtype=bool)
+
+    def geometry(self, x: Array, extent: Any = None) -> Any:
+        """A shapely geometry of the feature in the world frame, for plots and view tests."""
+        from shapely.geometry import Point
+
+        return Point(float(x[0]), float(x[1]))
+
+    def position(self, x: Array, extent: Any = None) -> Array:
+        """A representative world point ``(2,)`` of the feature (for plots and metrics)."""
+        return np.asarray(x[:2], dtype=float)
+
+    # ---- robot-frame versions (shared) -------------------------------------------------
+    def predict(
+        self, pose: Array, x: Array, kind: Hashable, sensor: Array | None = None
+    ) -> Prediction:
+        """Predict a measurement from robot pose ``pose`` ``(..., 3)`` with the sensor mounted
+        at ``sensor`` ``(3,)`` on the robot; ``H_pose`` is w.r.t. the robot pose."""
+        if sensor is None or not np.any(sensor):
+            return self.measure(np.asarray(pose, dtype=float), x, kind)
+        sp, J_pose, _ = geo.compose(pose, sensor, jacobians=True)
+        pred = self.measure(sp, x, kind)
+        return Prediction(pred.z, pred.H_pose @ J_pose, pred.H_feature)
+
+    def initialize(self, pose: Array, measurement: Measurement) -> Initialization | None:
+        """:meth:`invert` from the robot pose ``pose`` (``G_poses`` w.r.t. the robot pose)."""
+        sp, J_pose, _ = geo.compose(pose, measurement.sensor, jacobians=True)
+        init = self.invert(sp, measurement)
+        if init is None:
+            return None
+        return Initialization(init.x, (init.G_poses[0] @ J_pose,), init.G_measurements)
+
+    def initialize_multi(
+        self, poses: Array, measurements: Sequence[Measurement]
+    ) -> Initialization | None:
+        """:meth:`invert_multi` from robot poses ``(k, 3)`` (Jacobians w.r.t. robot poses)."""
+        poses = np.asarray(poses, dtype=float)
+        sensors = np.stack([m.sensor for m in measurements])
+        sp, J_pose, _ = geo.compose(poses, sensors, jacobians=True)
+        init = self.invert_multi(sp, measurements)
+        if init is None:
+            return None
+        G = tuple(g @ J for g, J in zip(init.G_poses, J_pose))
+        return Initialization(init.x, G, init.G_measurements)
+
+    def wrap_state(self, x: Array) -> Array:
+        """Wrap the angle components of a state ``(..., dim)`` in place and return it."""
+        if self.state_angles:
+            x[..., self.state_angles] = geo.wrap_angle(x[..., self.state_angles])
+        return x
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+
+_REGISTRY: dict[str, type[FeatureType]] = {}
+_INSTANCES: dict[str, FeatureType] = {}
+ENTRY_POINT_GROUP = "cmlkernel.features"
+
+F = TypeVar("F", bound=type[FeatureType])
+
+
+def register_feature(cls: F) -> F:
+    """Class decorator: register a feature type under its ``name``."""
+    for const in ("name", "dim", "measurement_kinds"):
+        if not hasattr(cls, const):
+            raise TypeError(f"feature type {cls.__name__} must define the class constant {const!r}")
+    existing = _REGISTRY.get(cls.name)
+    if existing is not None and existing.__qualname__ != cls.__qualname__:
+        raise TypeError(f"feature type name {cls.name!r} is already registered by {existing}")
+    _REGISTRY[cls.name] = cls
+    _INSTANCES.pop(cls.name, None)
+    return cls
+
+
+def _load_entry_points() -> None:
+    for ep in metadata.entry_points(group=ENTRY_POINT_GROUP):
+        if ep.name not in _REGISTRY:
+            ep.load()  # importing the module registers the type
+
+
+def feature_types() -> dict[str, type[FeatureType]]:
+    """All registered feature types by name (entry-point plug-ins included)."""
+    _load_entry_points()
+    return dict(_REGISTRY)
+
+
+def get_feature_type(name: str) -> FeatureType:
+    """The shared instance of the registered feature type ``name``."""
+    if name not in _REGISTRY:
+        _load_entry_points()
+    if name not in _REGISTRY:
+        known = ", ".join(sorted(_REGISTRY)) or "none"
+        raise UnknownFeatureTypeError(f"unknown feature type {name!r} (registered: {known})")
+    inst = _INSTANCES.get(name)
+    if inst is None:
+        inst = _INSTANCES[name] = _REGISTRY[name]()
+    return inst
+
+
+def feature_type_for(kind: Hashable, initializable: bool = True) -> FeatureType:
+    """The registered feature type that explains measurements of ``kind``.
+
+    Types are tried in registration order; with ``initializable`` the point type (or the
+    first type) that lists ``kind`` is returned.
+    """
+    for name, cls in feature_types().items():
+        if kind in cls.measurement_kinds:
+            return get_feature_type(name)
+    raise UnknownFeatureTypeError(f"no registered feature type explains measurements of kind {kind!r}")

@@ -1,0 +1,187 @@
+"""Measurement and event types shared by front ends, readers and the filter.
+
+Measurements and events are small frozen dataclasses, validated on construction so that a
+malformed value is refused where it enters, not deep inside the filter.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import Enum, unique
+from typing import Any, Hashable, Mapping
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cmlkernel.errors import CovarianceError, NonFiniteError, ShapeError
+
+Array = NDArray[np.float64]
+
+
+@unique
+class MeasurementKind(str, Enum):
+    """Built-in measurement kinds. Feature types may also use kinds of their own (any
+    hashable); the kernel only uses the kind as a key."""
+
+    RANGE_BEARING = "range_bearing"  #: (range m, bearing rad) in the sensor frame
+    RANGE = "range"  #: (range m,)
+    BEARING = "bearing"  #: (bearing rad,)
+    LINE = "line"  #: (rho m, theta rad) of an infinite line in the sensor frame
+    REGION = "region"  #: (x m, y m) mean of an obstacle region in the sensor frame
+
+
+def check_covariance(R: Array, name: str = "covariance") -> None:
+    """Raise :class:`CovarianceError` unless ``R`` is finite, symmetric and positive definite."""
+    if not np.all(np.isfinite(R)):
+        raise NonFiniteError(f"{name} holds non-finite values")
+    if R.ndim != 2 or R.shape[0] != R.shape[1]:
+        raise ShapeError(f"{name} must be square, got shape {R.shape}")
+    scale = max(1.0, float(np.max(np.abs(R)))) if R.size else 1.0
+    if not np.allclose(R, R.T, rtol=1e-9, atol=1e-12 * scale):
+        raise CovarianceError(f"{name} is not symmetric")
+    try:
+        np.linalg.cholesky(R)
+    except np.linalg.LinAlgError:
+        raise CovarianceError(f"{name} is not positive definite") from None
+
+
+@dataclass(frozen=True, eq=False)
+class Measurement:
+    """One measurement of one feature by one sensor.
+
+    Attributes:
+        kind: what is measured (:class:`MeasurementKind` or a user kind).
+        z: the value ``(m,)`` in the sensor frame (units per kind).
+        R: its covariance ``(m, m)``.
+        time: time stamp in seconds.
+        sensor: pose of the sensor on the robot ``(3,)`` (x m, y m, theta rad).
+        attrs: non-stochastic attributes (segment endpoints, region shape, diameter).
+        label: an association label when one is known (simulation truth id, a barcode);
+            used by ``association: known`` and to score association, never by JCBB.
+        sensor_id: name of the sensor that produced it.
+    """
+
+    kind: Hashable
+    z: Array
+    R: Array
+    time: float = 0.0
+    sensor: Array = field(default_factory=lambda: np.zeros(3))
+    attrs: Mapping[str, Any] = field(default_factory=dict)
+    label: int | None = None
+    sensor_id: str = ""
+
+    def __post_init__(self) -> None:
+        z = np.atleast_1d(np.asarray(self.z, dtype=float))
+        R = np.atleast_2d(np.asarray(self.R, dtype=float))
+        s = np.asarray(self.sensor, dtype=float)
+        what = f"measurement ({self.kind}, t={self.time})"
+        if z.ndim != 1:
+            raise ShapeError(f"{what}: z must be a vector, got shape {z.shape}")
+        if R.shape != (z.size, z.size):
+            raise ShapeError(f"{what}: R must be {z.size}x{z.size}, got {R.shape}")
+        if s.shape != (3,):
+            raise ShapeError(f"{what}: sensor pose must have shape (3,), got {s.shape}")
+        if not np.all(np.isfinite(z)):
+            raise NonFiniteError(f"{what}: z holds non-finite values {z}")
+        check_covariance(R, f"{what}: R")
+        z.setflags(write=False)
+        R.setflags(write=False)
+        object.__setattr__(self, "z", z)
+        object.__setattr__(self, "R", R)
+        object.__setattr__(self, "sensor", s)
+
+    @property
+    def dim(self) -> int:
+        return int(self.z.size)
+
+
+@dataclass(frozen=True, eq=False)
+class Odometry:
+    """A pose increment in the robot frame over one step, with its covariance.
+
+    ``delta`` is ``(dx m, dy m, dtheta rad)`` from the previous robot pose, ``cov`` its
+    ``3 x 3`` covariance, ``time`` the time at the end of the increment.
+    """
+
+    delta: Array
+    cov: Array
+    time: float = 0.0
+
+    def __post_init__(self) -> None:
+        d = np.asarray(self.delta, dtype=float)
+        c = np.asarray(self.cov, dtype=float)
+        if d.shape != (3,):
+            raise ShapeError(f"odometry at t={self.time}: delta must have shape (3,), got {d.shape}")
+        if c.shape != (3, 3):
+            raise ShapeError(f"odometry at t={self.time}: cov must be 3x3, got {c.shape}")
+        if not (np.all(np.isfinite(d)) and np.all(np.isfinite(c))):
+            raise NonFiniteError(f"odometry at t={self.time}: non-finite values")
+        if not np.allclose(c, c.T) or np.min(np.linalg.eigvalsh(c)) < -1e-12:
+            raise CovarianceError(
+                f"odometry at t={self.time}: cov is not symmetric positive semi-definite"
+            )
+        object.__setattr__(self, "delta", d)
+        object.__setattr__(self, "cov", c)
+
+
+@dataclass(frozen=True, eq=False)
+class Velocity:
+    """Measured unicycle speeds ``v`` (m/s) and ``omega`` (rad/s) held over ``dt`` (s).
+
+    ``cov`` is the ``2 x 2`` covariance of ``(v, omega)``; ``time`` the end of the interval.
+    """
+
+    v: float
+    omega: float
+    dt: float
+    cov: Array
+    time: float = 0.0
+
+    def __post_init__(self) -> None:
+        c = np.asarray(self.cov, dtype=float)
+        if c.shape != (2, 2):
+            raise ShapeError(f"velocity at t={self.time}: cov must be 2x2, got {c.shape}")
+        vals = np.array([self.v, self.omega, self.dt])
+        if not (np.all(np.isfinite(vals)) and np.all(np.isfinite(c))):
+            raise NonFiniteError(f"velocity at t={self.time}: non-finite values")
+        if self.dt < 0:
+            raise ShapeError(f"velocity at t={self.time}: dt must be >= 0, got {self.dt}")
+        if not np.allclose(c, c.T) or np.min(np.linalg.eigvalsh(c)) < -1e-12:
+            raise CovarianceError(
+                f"velocity at t={self.time}: cov is not symmetric positive semi-definite"
+            )
+        object.__setattr__(self, "cov", c)
+
+
+Motion = Odometry | Velocity
+
+
+@dataclass(frozen=True, eq=False)
+class Detections:
+    """The measurements one sensor produced at one time (a scan's features, a ring's
+    returns, a camera's landmarks)."""
+
+    time: float
+    measurements: tuple[Measurement, ...]
+    sensor_id: str = ""
+
+
+@dataclass(frozen=True, eq=False)
+class GroundTruth:
+    """A true (or reference) robot pose at ``time``: ``pose`` is ``(x, y, theta)``."""
+
+    time: float
+    pose: Array
+
+
+@dataclass(frozen=True, eq=False)
+class Pairing:
+    """A measurement explained by a feature, seen from a pose entity.
+
+    ``pose_id`` is the robot (default) or a trajectory state the measurement was taken
+    from (delayed mapping).
+    """
+
+    measurement: Measurement
+    feature_id: int
+    pose_id: int | None = None

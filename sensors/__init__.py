@@ -1,0 +1,1 @@
+"""Sensor front ends, extractors, simulators, log readers and scan matching for cmlkernel."""

@@ -1,0 +1,1 @@
+"""Feature extraction from laser scans and sonar returns."""
