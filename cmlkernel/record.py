@@ -1,0 +1,158 @@
+"""Run record: what the filter did at each step, for later cross-checks and replays.
+
+For every step the pipeline records the motion increment with its covariance, every
+accepted pairing (measurement, feature id, pose id) and every feature initialization, plus
+the robot estimate. A record saves to and loads from JSON lines (one object per step), so a
+smoothing cross-check can run long after the filter did.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cmlkernel.errors import DataFormatError
+from cmlkernel.types import Measurement, MeasurementKind
+
+Array = NDArray[np.float64]
+
+
+@dataclass
+class RecordedMeasurement:
+    """A measurement as recorded: kind, value, covariance, sensor pose on the robot, label."""
+
+    kind: str
+    z: list[float]
+    R: list[list[float]]
+    sensor: list[float]
+    label: int | None = None
+
+    @classmethod
+    def of(cls, m: Measurement) -> "RecordedMeasurement":
+        kind = m.kind.value if isinstance(m.kind, MeasurementKind) else str(m.kind)
+        return cls(kind, m.z.tolist(), m.R.tolist(), m.sensor.tolist(), m.label)
+
+    def to_measurement(self) -> Measurement:
+        try:
+            kind: Any = MeasurementKind(self.kind)
+        except ValueError:
+            kind = self.kind
+        return Measurement(kind, np.array(self.z), np.array(self.R), sensor=np.array(self.sensor),
+                           label=self.label)
+
+
+@dataclass
+class RecordedPairing:
+    measurement: RecordedMeasurement
+    feature_id: int
+    pose_id: int | None = None  #: None: the robot pose of this step
+
+
+@dataclass
+class RecordedInit:
+    """A feature initialization: the feature, its type, the measurements it came from with
+    the step (or trajectory-state) each was taken at, and its initial mean."""
+
+    feature_id: int
+    ftype: str
+    x: list[float]
+    measurements: list[RecordedMeasurement]
+    steps: list[int]
+
+
+@dataclass
+class StepRecord:
+    step: int
+    time: float
+    delta: list[float] | None  #: robot-frame increment of this step's motion (None: no motion)
+    delta_cov: list[list[float]] | None
+    pairings: list[RecordedPairing] = field(default_factory=list)
+    inits: list[RecordedInit] = field(default_factory=list)
+    #: pose id -> step of the trajectory states referred to by pairings of this step
+    pose_steps: dict[int, int] = field(default_factory=dict)
+    robot: list[float] | None = None  #: robot estimate after the step
+    robot_cov: list[list[float]] | None = None
+    truth: list[float] | None = None
+
+
+@dataclass
+class RunRecord:
+    """Everything needed to rebuild the estimation problem the filter solved."""
+
+    initial_pose: list[float]
+    initial_cov: list[list[float]]
+    steps: list[StepRecord] = field(default_factory=list)
+    #: true landmark positions by label (simulation), for evaluation
+    landmarks_true: dict[int, list[float]] = field(default_factory=dict)
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def save(self, path: str | Path) -> None:
+        """Write JSON lines: a header object, then one object per step."""
+        path = Path(path)
+        tmp = path.with_suffix(path.suffix + ".part")
+        with tmp.open("w") as f:
+            head = {"initial_pose": self.initial_pose, "initial_cov": self.initial_cov,
+                    "landmarks_true": {str(k): v for k, v in self.landmarks_true.items()},
+                    "meta": self.meta}
+            f.write(json.dumps(head) + "\n")
+            for s in self.steps:
+                f.write(json.dumps(_step_to_json(s)) + "\n")
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "RunRecord":
+        path = Path(path)
+        with path.open() as f:
+            lines = iter(enumerate(f, 1))
+            try:
+                _, first = next(lines)
+            except StopIteration:
+                raise DataFormatError("empty run record", str(path), 1) from None
+            try:
+                head = json.loads(first)
+                rec = cls(head["initial_pose"], head["initial_cov"],
+                          landmarks_true={int(k): v for k, v in head.get("landmarks_true", {}).items()},
+                          meta=head.get("meta", {}))
+            except (KeyError, ValueError, TypeError) as e:
+                raise DataFormatError(f"bad record header: {e}", str(path), 1) from None
+            for no, line in lines:
+                if not line.strip():
+                    continue
+                try:
+                    rec.steps.append(_step_from_json(json.loads(line)))
+                except (KeyError, ValueError, TypeError) as e:
+                    raise DataFormatError(f"bad step record: {e}", str(path), no) from None
+        return rec
+
+    def __iter__(self) -> Iterator[StepRecord]:
+        return iter(self.steps)
+
+
+def _meas_from(d: dict[str, Any]) -> RecordedMeasurement:
+    return RecordedMeasurement(d["kind"], d["z"], d["R"], d["sensor"], d.get("label"))
+
+
+def _step_to_json(s: StepRecord) -> dict[str, Any]:
+    from dataclasses import asdict
+
+    d = asdict(s)
+    d["pose_steps"] = {str(k): v for k, v in s.pose_steps.items()}
+    return d
+
+
+def _step_from_json(d: dict[str, Any]) -> StepRecord:
+    return StepRecord(
+        step=int(d["step"]), time=float(d["time"]), delta=d["delta"], delta_cov=d["delta_cov"],
+        pairings=[RecordedPairing(_meas_from(p["measurement"]), int(p["feature_id"]), p.get("pose_id"))
+                  for p in d.get("pairings", [])],
+        inits=[RecordedInit(int(i["feature_id"]), i["ftype"], i["x"],
+                            [_meas_from(m) for m in i["measurements"]], list(i["steps"]))
+               for i in d.get("inits", [])],
+        pose_steps={int(k): int(v) for k, v in d.get("pose_steps", {}).items()},
+        robot=d.get("robot"), robot_cov=d.get("robot_cov"), truth=d.get("truth"),
+    )
