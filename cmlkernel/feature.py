@@ -220,7 +220,15 @@ def register_feature(cls: F) -> F:
     return cls
 
 
-def _load_entry_points() -> None:
+_ENTRY_POINTS_LOADED = False
+
+
+def _load_entry_points(force: bool = False) -> None:
+    """Import the modules of ``cmlkernel.features`` entry points (once per process)."""
+    global _ENTRY_POINTS_LOADED
+    if _ENTRY_POINTS_LOADED and not force:
+        return
+    _ENTRY_POINTS_LOADED = True
     for ep in metadata.entry_points(group=ENTRY_POINT_GROUP):
         if ep.name not in _REGISTRY:
             ep.load()  # importing the module registers the type
@@ -235,7 +243,7 @@ def feature_types() -> dict[str, type[FeatureType]]:
 def get_feature_type(name: str) -> FeatureType:
     """The shared instance of the registered feature type ``name``."""
     if name not in _REGISTRY:
-        _load_entry_points()
+        _load_entry_points(force=True)
     if name not in _REGISTRY:
         known = ", ".join(sorted(_REGISTRY)) or "none"
         raise UnknownFeatureTypeError(f"unknown feature type {name!r} (registered: {known})")

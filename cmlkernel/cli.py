@@ -1,0 +1,72 @@
+"""The ``cml`` command line.
+
+Each subcommand lives in its own module, imported only when that subcommand runs, with
+``add_arguments(parser)`` and ``run(args) -> int``. This module is the one place that
+composes the kernel with the feature and sensor packages. Errors caused by the user's
+input (:class:`~cmlkernel.errors.CmlError`) print one line on stderr and exit with code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from typing import Sequence
+
+from cmlkernel.errors import CmlError
+
+#: subcommand -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("sensors.sim.command", "run the built-in demo loop and write its outputs"),
+    "simulate": ("sensors.sim.command", "run a scenario file (YAML/TOML) and write outputs"),
+}
+
+
+def _load(name: str):  # noqa: ANN202 - a module
+    module = importlib.import_module(COMMANDS[name][0])
+    import features  # noqa: F401  - registers the built-in feature types
+
+    return module
+
+
+def build_parser(load: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="cml", description="Concurrent mapping and "
+                                     "localization (2-D EKF SLAM) with cmlkernel.")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (_, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if load is None or name in load:
+            mod = _load(name)
+            adder = getattr(mod, f"add_{name.replace('-', '_')}_arguments", None) or \
+                getattr(mod, "add_arguments")
+            adder(p)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # only the chosen subcommand's module is imported
+    chosen = next((a for a in argv if a in COMMANDS), None)
+    parser = build_parser(load=[chosen] if chosen else [])
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    mod = _load(args.command)
+    runner = getattr(mod, f"run_{args.command.replace('-', '_')}", None) or getattr(mod, "run")
+    try:
+        return int(runner(args) or 0)
+    except CmlError as e:
+        print(f"cml {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"cml {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,68 @@
+"""Consistency statistics: NEES, NIS, averaged NEES over Monte Carlo runs, chi-square bounds.
+
+A consistent filter's NEES ``e^T P^-1 e`` of a ``d``-dof error is chi-square with ``d``
+degrees of freedom; averaged over ``N`` runs, ``N * ANEES`` is chi-square with ``N d``
+degrees of freedom, giving the two-sided bounds of Bar-Shalom et al. (2001, section 5.4).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.linalg import cho_factor, cho_solve
+from scipy.stats import chi2
+
+from cmlkernel import geometry as geo
+from cmlkernel.errors import CovarianceError
+
+Array = NDArray[np.float64]
+
+
+def mahalanobis2(error: ArrayLike, cov: ArrayLike) -> float:
+    """``e^T C^-1 e`` by a Cholesky solve; raises :class:`CovarianceError` if ``C`` is not PD."""
+    e = np.asarray(error, dtype=float)
+    C = np.asarray(cov, dtype=float)
+    try:
+        f = cho_factor(C, lower=True, check_finite=True)
+    except (np.linalg.LinAlgError, ValueError):
+        raise CovarianceError("covariance is not positive definite") from None
+    return float(e @ cho_solve(f, e))
+
+
+def pose_nees(estimate: ArrayLike, cov: ArrayLike, truth: ArrayLike) -> float:
+    """NEES of a pose estimate ``(3,)`` with covariance ``(3, 3)``; heading error wrapped."""
+    return mahalanobis2(geo.pose_difference(estimate, truth), cov)
+
+
+def nees(error: ArrayLike, cov: ArrayLike) -> float:
+    """NEES of an already-formed error vector (angles wrapped by the caller)."""
+    return mahalanobis2(error, cov)
+
+
+def nis(innovation: ArrayLike, S: ArrayLike) -> float:
+    """Normalized innovation squared ``nu^T S^-1 nu``."""
+    return mahalanobis2(innovation, S)
+
+
+def chi2_bound(dof: int, probability: float = 0.95) -> float:
+    """One-sided bound: ``P(chi2_dof <= bound) = probability``."""
+    return float(chi2.ppf(probability, dof))
+
+
+def anees_bounds(runs: int, dof: int, probability: float = 0.95) -> tuple[float, float]:
+    """Two-sided bounds of the NEES averaged over ``runs`` runs of a ``dof``-dof error."""
+    lo = chi2.ppf((1 - probability) / 2, runs * dof) / runs
+    hi = chi2.ppf((1 + probability) / 2, runs * dof) / runs
+    return float(lo), float(hi)
+
+
+def anees(nees_values: ArrayLike, axis: int = 0) -> Array:
+    """Average NEES over runs (``axis``), ignoring NaN entries (steps a run did not reach)."""
+    return np.nanmean(np.asarray(nees_values, dtype=float), axis=axis)
+
+
+def fraction_inside(values: ArrayLike, lo: float, hi: float) -> float:
+    """Share of finite ``values`` inside ``[lo, hi]``."""
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    return float(np.mean((v >= lo) & (v <= hi))) if v.size else float("nan")

@@ -1,0 +1,342 @@
+"""The CML loop: ``Cml.step`` predicts, associates, updates, initializes and prunes.
+
+The pipeline owns the state, the EKF, the associator and the initializer, and records what
+it did (:mod:`cmlkernel.record`). It knows no concrete feature type or sensor: measurements
+arrive already extracted by a front end, and the feature type that explains a measurement
+kind comes from the registry.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from enum import Enum, unique
+from typing import Any, Callable, Hashable, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cmlkernel import geometry as geo
+from cmlkernel.config import require
+from cmlkernel.ekf import Ekf, Linearization, UpdateResult, motion_increment
+from cmlkernel.feature import FeatureType, feature_type_for, get_feature_type
+from cmlkernel.record import (
+    RecordedInit,
+    RecordedMeasurement,
+    RecordedPairing,
+    RunRecord,
+    StepRecord,
+)
+from cmlkernel.state import ROBOT_ID, Entity, EntityKind, State
+from cmlkernel.types import Measurement, MeasurementKind, Motion, Pairing
+
+Array = NDArray[np.float64]
+
+
+@unique
+class InitializationMode(str, Enum):
+    IMMEDIATE = "immediate"  #: a new feature from one unpaired measurement
+    DELAYED = "delayed"  #: buffered measurements, multi-view initialization (paper 001 s.4)
+
+
+@dataclass
+class FilterConfig:
+    """Filter options (the scenario's ``filter`` key).
+
+    Attributes:
+        linearization: ``standard``, ``ideal`` (simulation only) or ``fej``.
+        association: ``known`` (by label), ``nn``, ``scnn`` or ``jcbb``.
+        association_options: options of the associator (gate probability, budgets...).
+        initialization: ``immediate`` or ``delayed``.
+        joseph: Joseph-form covariance update.
+        feature_types: measurement kind -> feature type name for new features (default:
+            the first registered type that explains the kind).
+        initial_sigma_xy: std of the initial robot position (m).
+        initial_sigma_theta_deg: std of the initial heading (deg).
+    """
+
+    linearization: Linearization = Linearization.STANDARD
+    association: str = "known"
+    association_options: dict[str, Any] = field(default_factory=dict)
+    initialization: InitializationMode = InitializationMode.IMMEDIATE
+    joseph: bool = False
+    feature_types: dict[str, str] = field(default_factory=dict)
+    initial_sigma_xy: float = 0.0
+    initial_sigma_theta_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        require(self.association in ("known", "nn", "scnn", "jcbb"), "association",
+                f"must be one of known, nn, scnn, jcbb; got {self.association!r}")
+        require(self.initial_sigma_xy >= 0, "initial_sigma_xy", "must be >= 0")
+        require(self.initial_sigma_theta_deg >= 0, "initial_sigma_theta_deg", "must be >= 0")
+
+    def initial_cov(self) -> Array:
+        s = self.initial_sigma_xy
+        t = np.deg2rad(self.initial_sigma_theta_deg)
+        return np.diag([s * s, s * s, t * t])
+
+
+@dataclass
+class StepTruth:
+    """What a simulation knows at a step: the true robot pose before and after the motion,
+    and the true state of a mapped feature (by its label) or None."""
+
+    pose_before: Array
+    pose: Array
+    feature: Callable[[Entity], "Array | None"]
+
+
+@dataclass
+class StepReport:
+    """Diagnostics of one step."""
+
+    step: int
+    time: float
+    n_measurements: int
+    pairings: tuple[Pairing, ...]
+    new_features: tuple[int, ...]
+    update: UpdateResult | None
+    hypothesis: Any
+    timings_ms: dict[str, float]
+
+
+class Cml:
+    """Concurrent mapping and localization with an EKF on an SPMap state.
+
+    Args:
+        config: filter options.
+        initial_pose: the robot's starting pose ``(3,)``; the map frame.
+        initial_cov: its covariance ``(3, 3)`` (default from the config).
+        associator: an object with ``associate(ekf, measurements) -> hypothesis`` (default
+            from ``config.association``).
+        initializer: an object with ``initialize(cml, measurements, indices)`` returning
+            the new feature ids, and ``prune(cml)`` (default from ``config.initialization``).
+        record: keep a :class:`RunRecord` of the run.
+    """
+
+    def __init__(
+        self,
+        config: FilterConfig | None = None,
+        initial_pose: Array | None = None,
+        initial_cov: Array | None = None,
+        *,
+        associator: Any = None,
+        initializer: Any = None,
+        record: bool = True,
+    ):
+        self.config = config or FilterConfig()
+        pose = np.zeros(3) if initial_pose is None else np.asarray(initial_pose, dtype=float)
+        cov = self.config.initial_cov() if initial_cov is None else np.asarray(initial_cov, float)
+        self.state = State(pose, cov)
+        self._truth: StepTruth | None = None
+        self.ekf = Ekf(self.state, self.config.linearization, self.config.joseph,
+                       truth=self._true_block)
+        self.associator = associator if associator is not None else make_associator(self.config)
+        self.initializer = (initializer if initializer is not None
+                            else make_initializer(self.config))
+        self.step_index = 0
+        self.time = 0.0
+        self.record = RunRecord(pose.tolist(), cov.tolist()) if record else None
+        self._step_record: StepRecord | None = None
+
+    # ---- the algorithm ---------------------------------------------------------------
+    def step(
+        self,
+        motion: Motion | None,
+        measurements: Sequence[Measurement] = (),
+        truth: StepTruth | None = None,
+        time_s: float | None = None,
+    ) -> StepReport:
+        """One filter cycle for a motion increment and the measurements taken after it."""
+        self.step_index += 1
+        self.time = time_s if time_s is not None else self.time
+        self._truth = truth
+        self._begin_record(motion, truth)
+        t = _Timer()
+        # 1. predict: compound the motion onto the robot (robot rows/columns only)
+        if motion is not None:
+            self.ekf.predict(motion, None if truth is None else truth.pose_before)
+        else:
+            self.ekf.mark_prior()
+        t.lap("predict")
+        # 2. associate: pair measurements with map features
+        hyp = self.associator.associate(self.ekf, measurements)
+        t.lap("associate")
+        # 3. update: one joint EKF update with every pairing, then the features' extents
+        result = self.update(hyp.pairings) if hyp.pairings else None
+        t.lap("update")
+        # 4. initialize: new features from measurements that paired with nothing
+        unpaired = [i for i in hyp.unpaired if i not in hyp.gated]
+        new = self.initializer.initialize(self, measurements, unpaired)
+        t.lap("initialize")
+        # 5. prune: release what nobody needs any more (trajectory states, ...)
+        self.initializer.prune(self)
+        t.lap("prune")
+        self._end_record()
+        return StepReport(self.step_index, self.time, len(measurements), tuple(hyp.pairings),
+                          tuple(new), result, hyp, t.laps)
+
+    # ---- stages ----------------------------------------------------------------------
+    def update(self, pairings: Sequence[Pairing]) -> UpdateResult:
+        """Joint EKF update with ``pairings``, then each paired feature's extent."""
+        result = self.ekf.update(pairings)
+        s = self.state
+        for p in pairings:
+            ent = s.entity(p.feature_id)
+            ft = get_feature_type(ent.ftype)  # type: ignore[arg-type]
+            pose = s.x(ROBOT_ID if p.pose_id is None else p.pose_id)
+            sensor_pose = geo.compose(pose, p.measurement.sensor)
+            ent.extent = ft.update_extent(ent.extent, s.x(ent.id), p.measurement, sensor_pose)
+            ent.info["observations"] = ent.info.get("observations", 0) + 1
+        if self._step_record is not None:
+            rec = self._step_record
+            for p in pairings:
+                rec.pairings.append(RecordedPairing(RecordedMeasurement.of(p.measurement),
+                                                    p.feature_id, p.pose_id))
+                if p.pose_id is not None:
+                    rec.pose_steps[p.pose_id] = s.entity(p.pose_id).created
+        return result
+
+    def feature_type_for(self, kind: Hashable) -> FeatureType:
+        """The feature type new features of measurement ``kind`` get."""
+        key = kind.value if isinstance(kind, MeasurementKind) else str(kind)
+        name = self.config.feature_types.get(key)
+        return get_feature_type(name) if name else feature_type_for(kind)
+
+    def add_feature(
+        self,
+        ftype: FeatureType,
+        init: Any,
+        measurements: Sequence[Measurement],
+        pose_ids: Sequence[int],
+        info: dict[str, Any] | None = None,
+    ) -> int:
+        """Augment the state with a feature from an :class:`~cmlkernel.feature.Initialization`
+        whose ``G_poses`` refer to the pose entities ``pose_ids`` (robot or trajectory)."""
+        s = self.state
+        jac: dict[int, Array] = {}
+        for pid, G in zip(pose_ids, init.G_poses):
+            jac[pid] = jac[pid] + G if pid in jac else G
+        first = measurements[0]
+        pose0 = s.x(pose_ids[0])
+        sensor_pose = geo.compose(pose0, first.sensor)
+        x = ftype.wrap_state(np.array(init.x, dtype=float))
+        extent = ftype.new_extent(x, first, sensor_pose)
+        for m, pid in zip(measurements[1:], pose_ids[1:]):
+            extent = ftype.update_extent(extent, x, m, geo.compose(s.x(pid), m.sensor))
+        label = next((m.label for m in measurements if m.label is not None), None)
+        fid = s.add(EntityKind.FEATURE, x, jac, init.noise_covariance(measurements),
+                    ftype=ftype.name, extent=extent, label=label, step=self.step_index,
+                    state_angles=ftype.state_angles, info=info)
+        if self._step_record is not None:
+            steps = [self.step_index if pid == ROBOT_ID else s.entity(pid).created
+                     for pid in pose_ids]
+            self._step_record.inits.append(RecordedInit(
+                fid, ftype.name, x.tolist(), [RecordedMeasurement.of(m) for m in measurements],
+                steps))
+        return fid
+
+    # ---- truth and records -----------------------------------------------------------
+    def _true_block(self, ent: Entity) -> Array | None:
+        truth = self._truth
+        if truth is None:
+            return None
+        if ent.kind is EntityKind.ROBOT:
+            return truth.pose
+        if ent.kind is EntityKind.POSE:
+            return ent.info.get("truth")
+        return truth.feature(ent)
+
+    def _begin_record(self, motion: Motion | None, truth: StepTruth | None) -> None:
+        if self.record is None:
+            return
+        if motion is not None:
+            u, Q = motion_increment(motion)
+            delta, cov = u.tolist(), Q.tolist()
+        else:
+            delta = cov = None
+        self._step_record = StepRecord(self.step_index, self.time, delta, cov,
+                                       truth=None if truth is None else truth.pose.tolist())
+
+    def _end_record(self) -> None:
+        rec = self._step_record
+        if rec is None or self.record is None:
+            return
+        rec.robot = self.state.robot.tolist()
+        rec.robot_cov = self.state.cov[:3, :3].tolist()
+        self.record.steps.append(rec)
+        self._step_record = None
+
+    # ---- results ---------------------------------------------------------------------
+    def map(self) -> list[MappedFeature]:
+        """The features of the map with their marginal covariances."""
+        s = self.state
+        out = []
+        for e in s.features():
+            sl = e.slice
+            out.append(MappedFeature(e.id, e.ftype or "", s.mean[sl].copy(),
+                                     s.cov[sl, sl].copy(), e.extent, e.label, e.created))
+        return out
+
+
+@dataclass
+class MappedFeature:
+    id: int
+    ftype: str
+    x: Array
+    cov: Array
+    extent: Any
+    label: int | None
+    created: int
+
+    @property
+    def position(self) -> Array:
+        return get_feature_type(self.ftype).position(self.x, self.extent)
+
+
+class ImmediateInitializer:
+    """New features from single unpaired measurements whose type can invert one measurement;
+    the others wait for a delayed initializer (paper 001 eq. 4-6)."""
+
+    def initialize(self, cml: Cml, measurements: Sequence[Measurement],
+                   indices: Sequence[int]) -> list[int]:
+        new = []
+        for i in indices:
+            m = measurements[i]
+            ft = cml.feature_type_for(m.kind)
+            init = ft.initialize(cml.state.robot, m)
+            if init is None:
+                continue
+            new.append(cml.add_feature(ft, init, [m], [ROBOT_ID],
+                                       info={"initialization": "immediate", "n_measurements": 1}))
+        return new
+
+    def prune(self, cml: Cml) -> None:
+        return None
+
+
+def make_initializer(config: FilterConfig) -> Any:
+    """The initializer for ``config.initialization``."""
+    if config.initialization is InitializationMode.DELAYED:
+        from cmlkernel.delayed import DelayedInitializer  # type: ignore[import-not-found]
+
+        return DelayedInitializer(config)
+    return ImmediateInitializer()
+
+
+def make_associator(config: FilterConfig) -> Any:
+    """The associator for ``config.association`` (see :mod:`cmlkernel.association`)."""
+    from cmlkernel.association import make_associator as _make
+
+    return _make(config.association, config.association_options)
+
+
+class _Timer:
+    def __init__(self) -> None:
+        self.t = time.perf_counter()
+        self.laps: dict[str, float] = {}
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.laps[name] = (now - self.t) * 1e3
+        self.t = now

@@ -1,0 +1,1 @@
+"""Simulators: worlds, true trajectories, sensors and the scenario runner."""

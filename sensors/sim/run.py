@@ -1,0 +1,223 @@
+"""Run a scenario: simulate truth and sensors, filter with :class:`cmlkernel.pipeline.Cml`,
+and collect what the evaluation needs (trajectories, covariances, NEES, timing, map).
+
+Random draws come from independent streams spawned from the scenario seed (world,
+motion noise, one per sensor), so every filter variant run on the same seed sees exactly
+the same noise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cmlkernel import geometry as geo
+from cmlkernel.consistency import chi2_bound, mahalanobis2, pose_nees
+from cmlkernel.errors import CovarianceError
+from cmlkernel.metrics import ate_rmse, heading_rmse
+from cmlkernel.pipeline import Cml, MappedFeature, StepReport, StepTruth
+from cmlkernel.state import Entity
+from cmlkernel.types import Measurement, Velocity
+from sensors.sim.scenario import Scenario
+from sensors.sim.trajectory import Trajectory, generate
+from sensors.sim.world import World
+
+Array = NDArray[np.float64]
+
+#: ``true_feature(world, ftype, label) -> true state or None``, one per feature type
+TRUE_FEATURES: dict[str, Callable[[World, int], "Array | None"]] = {}
+
+
+def true_feature_state(world: World, ftype: str, label: int | None) -> Array | None:
+    """The true state of a feature of type ``ftype`` with association label ``label``."""
+    if label is None:
+        return None
+    fn = TRUE_FEATURES.get(ftype)
+    return None if fn is None else fn(world, label)
+
+
+def _true_point(world: World, label: int) -> Array | None:
+    if 0 <= label < world.landmarks.shape[0]:
+        return world.landmarks[label]
+    return None
+
+
+TRUE_FEATURES["point"] = _true_point
+
+
+@dataclass
+class AssociationCounts:
+    """Association outcomes scored against simulation labels."""
+
+    true_pairings: int = 0
+    false_pairings: int = 0
+    missed_pairings: int = 0
+    spurious_as_features: int = 0
+    budget_hits: int = 0
+
+    def add(self, cml: Cml, report: StepReport, measurements: list[Measurement],
+            labels_before: set[int]) -> None:
+        paired = set()
+        for p in report.pairings:
+            lab = cml.state.entity(p.feature_id).label
+            ok = p.measurement.label is not None and p.measurement.label == lab
+            self.true_pairings += ok
+            self.false_pairings += not ok
+            paired.add(id(p.measurement))
+        for m in measurements:
+            if m.label is not None and m.label in labels_before and id(m) not in paired:
+                self.missed_pairings += 1
+        for fid in report.new_features:
+            if cml.state.entity(fid).label is None:
+                self.spurious_as_features += 1
+        self.budget_hits += bool(getattr(report.hypothesis, "budget_hit", False))
+
+
+@dataclass
+class SimulationResult:
+    """Everything a run produced. Arrays are per step ``k = 0..K`` (0: the start)."""
+
+    scenario: Scenario
+    world: World
+    trajectory: Trajectory
+    times: Array
+    estimate: Array  #: (K+1, 3)
+    covariance: Array  #: (K+1, 3, 3)
+    robot_nees: Array  #: (K+1,), NaN at k = 0
+    step_ms: Array  #: (K,)
+    features: list[MappedFeature]
+    association: AssociationCounts
+    nis: list[tuple[int, float, int]] = field(default_factory=list)  #: (step, nis, dof)
+    cml: Cml | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def landmark_nees(self) -> Array:
+        """NEES (2 dof) of each mapped feature that has a true position (points)."""
+        out = []
+        for f in self.features:
+            tru = true_feature_state(self.world, f.ftype, f.label)
+            if tru is None or f.ftype != "point":
+                continue
+            try:
+                out.append(mahalanobis2(f.x - tru, f.cov))
+            except CovarianceError:
+                out.append(np.inf)
+        return np.asarray(out, dtype=float)
+
+    def summary(self) -> dict[str, Any]:
+        """The figures of ``summary.json``."""
+        truth = self.trajectory.poses[: self.estimate.shape[0]]
+        nees = self.robot_nees[1:]
+        bound = chi2_bound(3, 0.95)
+        lm_nees = self.landmark_nees()
+        labels_true = {int(l) for l in self.world.landmark_labels()}
+        mapped_true = {f.label for f in self.features if f.label is not None}
+        out: dict[str, Any] = {
+            "scenario": self.scenario.name,
+            "seed": self.scenario.seed,
+            "steps": int(self.step_ms.size),
+            "n_features_true": len(labels_true) + int(self.world.walls.shape[0]),
+            "n_features_mapped": len(self.features),
+            "n_features_mapped_true": len(mapped_true),
+            "ate_rmse_m": ate_rmse(self.estimate, truth),
+            "final_position_error_m": float(np.hypot(*(self.estimate[-1, :2] - truth[-1, :2]))),
+            "heading_rmse_rad": heading_rmse(self.estimate, truth),
+            "robot_nees_mean": float(np.nanmean(nees)) if nees.size else float("nan"),
+            "robot_nees_fraction_in_95": float(np.mean(nees[np.isfinite(nees)] <= bound))
+            if nees.size else float("nan"),
+            "landmark_nees_mean": float(np.mean(lm_nees)) if lm_nees.size else float("nan"),
+            "step_ms_median": float(np.median(self.step_ms)) if self.step_ms.size else 0.0,
+            "step_ms_p95": float(np.percentile(self.step_ms, 95)) if self.step_ms.size else 0.0,
+            "association": dataclasses.asdict(self.association),
+            "linearization": self.scenario.filter.linearization.value,
+            "association_method": self.scenario.filter.association,
+        }
+        out.update(self.extra)
+        return out
+
+
+def simulate(
+    scenario: Scenario,
+    *,
+    progress: bool = False,
+    keep_cml: bool = True,
+    record: bool = True,
+    max_steps: int | None = None,
+) -> SimulationResult:
+    """Run ``scenario`` end to end and return its :class:`SimulationResult`."""
+    seq = np.random.SeedSequence(scenario.seed)
+    world_ss, motion_ss, *sensor_ss = seq.spawn(2 + len(scenario.sensors))
+    world = World.build(scenario.world, np.random.default_rng(world_ss))
+    traj = generate(scenario.trajectory)
+    dt = traj.dt
+    sensors = [c.make(world) for c in scenario.sensors]
+    sensor_rngs = [np.random.default_rng(s) for s in sensor_ss]
+    periods = [max(1, int(round(1.0 / (c.rate_hz * dt)))) for c in scenario.sensors]
+    motion_rng = np.random.default_rng(motion_ss)
+    rc = scenario.robot
+    sig = np.array([rc.sigma_v, np.deg2rad(rc.sigma_omega_deg)])
+    Q = np.diag((sig * rc.filter_noise_scale) ** 2)
+    r_scale2 = scenario.measurement_noise_scale**2
+
+    cml = Cml(scenario.filter, traj.poses[0], record=record)
+
+    def true_feature(ent: Entity) -> Array | None:
+        return true_feature_state(world, ent.ftype or "", ent.label)
+
+    K = traj.steps if max_steps is None else min(traj.steps, max_steps)
+    est = np.zeros((K + 1, 3))
+    cov = np.zeros((K + 1, 3, 3))
+    nees = np.full(K + 1, np.nan)
+    step_ms = np.zeros(K)
+    est[0] = cml.state.robot
+    cov[0] = cml.state.cov[:3, :3]
+    counts = AssociationCounts()
+    nis_log: list[tuple[int, float, int]] = []
+    bar = _progress(K, progress, scenario.name or "simulate")
+    for k in range(K):
+        t = (k + 1) * dt
+        v, w = traj.controls[k]
+        n = motion_rng.standard_normal(2) * sig
+        motion = Velocity(v + n[0], w + n[1], dt, Q, time=t)
+        meas: list[Measurement] = []
+        for s, per, rng in zip(sensors, periods, sensor_rngs):
+            if (k + 1) % per == 0:
+                meas.extend(s.observe(traj.poses[k + 1], t, rng, step=k + 1))
+        if r_scale2 != 1.0:
+            meas = [dataclasses.replace(m, R=m.R * r_scale2) for m in meas]
+        labels_before = {e.label for e in cml.state.features() if e.label is not None}
+        truth = StepTruth(traj.poses[k], traj.poses[k + 1], true_feature)
+        t0 = time.perf_counter()
+        rep = cml.step(motion, meas, truth, time_s=t)
+        step_ms[k] = (time.perf_counter() - t0) * 1e3
+        counts.add(cml, rep, meas, labels_before)
+        if rep.update is not None:
+            nis_log.append((k + 1, rep.update.nis, rep.update.dof))
+        est[k + 1] = cml.state.robot
+        cov[k + 1] = cml.state.cov[:3, :3]
+        try:
+            nees[k + 1] = pose_nees(est[k + 1], cov[k + 1], traj.poses[k + 1])
+        except CovarianceError:
+            nees[k + 1] = np.inf
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    if cml.record is not None:
+        cml.record.landmarks_true = {int(i): p.tolist() for i, p in enumerate(world.landmarks)}
+        cml.record.meta = {"scenario": scenario.name, "seed": scenario.seed}
+    return SimulationResult(scenario, world, traj, np.arange(K + 1) * dt, est, cov, nees,
+                            step_ms, cml.map(), counts, nis_log, cml if keep_cml else None)
+
+
+def _progress(total: int, enabled: bool, desc: str) -> Any:
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="step", leave=False)

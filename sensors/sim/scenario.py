@@ -1,0 +1,79 @@
+"""Scenario files: world, trajectory, robot noise, sensors, filter options and seed.
+
+One schema, validated on load (:func:`cmlkernel.config.from_mapping`): an unknown key, a
+wrong type or an impossible value fails with one error naming the file and key, before
+anything runs. Sensor types register themselves in ``SensorConfig.registry``
+(:mod:`sensors.sim.sensors`); later front ends add theirs the same way.
+
+Example::
+
+    seed: 1
+    world: {landmarks: [[x, y], ...], walls: [[[x1, y1], [x2, y2]], ...]}
+    trajectory: {waypoints: [[x, y], ...], speed: 1.0, loops: 2, dt: 0.1}
+    robot: {sigma_v: 0.05, sigma_omega_deg: 1.0}
+    sensors: [{type: range_bearing, max_range: 30.0, fov_deg: 180, rate_hz: 5,
+               sigma_range: 0.1, sigma_bearing_deg: 1.0, clutter: 0.0}]
+    filter: {linearization: standard, association: known}
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from cmlkernel.config import from_mapping, load, require
+from cmlkernel.errors import ConfigError
+from cmlkernel.pipeline import FilterConfig
+from sensors.sim.sensors import SensorConfig
+from sensors.sim.trajectory import TrajectoryConfig
+from sensors.sim.world import WorldConfig
+
+
+@dataclass
+class RobotConfig:
+    """Odometry noise: std of the measured speed ``sigma_v`` (m/s) and turn rate
+    ``sigma_omega_deg`` (deg/s); the filter is told the same values unless
+    ``filter_noise_scale`` (> 0) scales the stds it assumes."""
+
+    sigma_v: float = 0.05
+    sigma_omega_deg: float = 1.0
+    filter_noise_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        require(self.sigma_v >= 0, "sigma_v", f"must be >= 0, got {self.sigma_v}")
+        require(self.sigma_omega_deg >= 0, "sigma_omega_deg",
+                f"must be >= 0, got {self.sigma_omega_deg}")
+        require(self.filter_noise_scale > 0, "filter_noise_scale", "must be > 0")
+
+
+@dataclass
+class Scenario:
+    """A simulated experiment (the whole scenario file)."""
+
+    trajectory: TrajectoryConfig
+    seed: int = 1
+    name: str = ""
+    world: WorldConfig = field(default_factory=WorldConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    sensors: list[SensorConfig] = field(default_factory=list)
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    #: sensors' measurement noise as the filter assumes it, as a factor of the true std
+    measurement_noise_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        require(len(self.sensors) > 0, "sensors", "at least one sensor is needed")
+        require(self.measurement_noise_scale > 0, "measurement_noise_scale", "must be > 0")
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Load and validate a scenario file (YAML or TOML)."""
+    return load(Scenario, path)
+
+
+def scenario_from_mapping(data: Mapping[str, Any], source: str | None = None) -> Scenario:
+    """Validate a scenario given as plain data."""
+    try:
+        return from_mapping(Scenario, data)
+    except ConfigError as e:
+        raise ConfigError(e.message, e.key, source) from None
