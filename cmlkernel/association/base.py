@@ -1,0 +1,220 @@
+"""Data-association types: the hypothesis, the associator protocol and its configuration.
+
+An associator decides, for the measurements of one sensor reading, which existing map
+feature explains each of them (paper 001, sections 1 and 4: nearest-neighbour gating and
+its failure modes; joint compatibility after Neira & Tardos 2001). It returns a
+:class:`Hypothesis`; the pipeline updates the filter with its pairings and decides what
+to do with the unpaired measurements.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from enum import Enum, unique
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+
+import numpy as np
+from scipy.special import chdtri
+
+from cmlkernel.errors import AssociationError, ConfigError
+from cmlkernel.types import Measurement, Pairing
+
+if TYPE_CHECKING:
+    from cmlkernel.ekf import Ekf
+
+
+@unique
+class AssociationMethod(str, Enum):
+    """Association algorithms selectable by ``filter.association``."""
+
+    KNOWN = "known"  #: pair by measurement label (simulation truth, barcodes)
+    NN = "nn"  #: nearest neighbour with the individual gate
+    SCNN = "scnn"  #: sequential compatibility nearest neighbour
+    JCBB = "jcbb"  #: joint compatibility branch and bound
+
+
+@unique
+class FallbackPolicy(str, Enum):
+    """What JCBB returns when its node or time budget runs out.
+
+    ``best``: the best hypothesis found so far (never worse than the sequential nearest
+    neighbour, since the search dives first along the individually nearest candidates).
+    ``scnn``: the sequential compatibility nearest-neighbour hypothesis.
+    """
+
+    BEST = "best"
+    SCNN = "scnn"
+
+
+@dataclass(frozen=True)
+class AssociationConfig:
+    """Parameters of every associator.
+
+    Attributes:
+        gate_probability: probability of the chi-square gates in (0, 1), used for the
+            individual gate of each pairing (dof = measurement size) and for JCBB's joint
+            test (dof = stacked size). Default 0.99.
+        node_budget: JCBB stops after visiting this many interpretation-tree nodes.
+            Default 3000.
+        time_budget: JCBB stops after this wall time in seconds. Default 0.05 s.
+        fallback: what JCBB returns when a budget is hit. Default ``best``.
+        view_margin: metres added to the sensor range (and as an angular margin at the
+            feature's distance) by the field-of-view pre-filter. Default 1 m.
+        max_range: sensor range in metres when a measurement's ``attrs`` carry no
+            ``max_range``. Default infinite (no range pre-filter).
+        fov: sensor field of view in radians when a measurement's ``attrs`` carry no
+            ``fov``. Default 2 pi (no angular pre-filter).
+        unique_features: a feature explains at most one measurement of a batch.
+            Default True.
+    """
+
+    gate_probability: float = 0.99
+    node_budget: int = 3000
+    time_budget: float = 0.05
+    fallback: FallbackPolicy = FallbackPolicy.BEST
+    view_margin: float = 1.0
+    max_range: float = math.inf
+    fov: float = 2.0 * math.pi
+    unique_features: bool = True
+
+    def __post_init__(self) -> None:
+        p = self.gate_probability
+        if not isinstance(p, (int, float)) or isinstance(p, bool) or not 0.0 < float(p) < 1.0:
+            raise ConfigError(f"must be a probability in (0, 1), got {p!r}", key="gate_probability")
+        if not isinstance(self.node_budget, int) or self.node_budget < 1:
+            raise ConfigError(f"must be a positive integer, got {self.node_budget!r}",
+                              key="node_budget")
+        if not _positive(self.time_budget):
+            raise ConfigError(f"must be a positive number of seconds, got {self.time_budget!r}",
+                              key="time_budget")
+        try:
+            object.__setattr__(self, "fallback", FallbackPolicy(self.fallback))
+        except ValueError:
+            choices = ", ".join(f.value for f in FallbackPolicy)
+            raise ConfigError(f"unknown fallback {self.fallback!r} (choose {choices})",
+                              key="fallback") from None
+        if not isinstance(self.view_margin, (int, float)) or not self.view_margin >= 0.0:
+            raise ConfigError(f"must be >= 0 metres, got {self.view_margin!r}", key="view_margin")
+        if not _positive(self.max_range):
+            raise ConfigError(f"must be > 0 metres, got {self.max_range!r}", key="max_range")
+        if not _positive(self.fov):
+            raise ConfigError(f"must be > 0 radians, got {self.fov!r}", key="fov")
+
+    @classmethod
+    def from_mapping(
+        cls, values: Mapping[str, Any], prefix: str = "", source: str | None = None
+    ) -> AssociationConfig:
+        """Build from a mapping (a YAML section); unknown keys and bad values raise
+        :class:`ConfigError` with the dotted key ``prefix.key`` and ``source``."""
+        known = set(cls.__dataclass_fields__)
+        for k in values:
+            if k not in known:
+                raise ConfigError(f"unknown key (known: {', '.join(sorted(known))})",
+                                  key=_join(prefix, str(k)), source=source)
+        try:
+            return cls(**dict(values))
+        except ConfigError as e:
+            raise ConfigError(e.message, key=_join(prefix, e.key or ""), source=source) from None
+
+
+def _positive(v: object) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and float(v) > 0.0
+
+
+def _join(prefix: str, key: str) -> str:
+    return f"{prefix}.{key}" if prefix and key else prefix or key
+
+
+@dataclass(frozen=True)
+class Hypothesis:
+    """The result of associating one batch of measurements.
+
+    Attributes:
+        pairings: measurement-feature pairings, in measurement order.
+        unpaired: indices (into the measurement batch) of measurements paired with nothing.
+        gated: the unpaired measurements that must not initialize a feature in this step:
+            those individually compatible with some existing feature (ambiguous), and for
+            known association those without a label (no true feature: clutter).
+        joint_nis: joint normalized innovation squared of the pairings
+            (``nu^T S^-1 nu`` of the stacked innovation); 0 when there are none.
+        dof: stacked measurement size of the pairings (degrees of freedom of joint_nis).
+        nodes: interpretation-tree nodes visited (JCBB; pairs tested for the others).
+        budget_hit: True when JCBB ran out of its node or time budget.
+        fallback: the fallback policy used when the budget was hit, else None.
+    """
+
+    pairings: tuple[Pairing, ...] = ()
+    unpaired: tuple[int, ...] = ()
+    gated: frozenset[int] = field(default_factory=frozenset)
+    joint_nis: float = 0.0
+    dof: int = 0
+    nodes: int = 0
+    budget_hit: bool = False
+    fallback: str | None = None
+
+    @property
+    def n_pairings(self) -> int:
+        return len(self.pairings)
+
+
+@runtime_checkable
+class Associator(Protocol):
+    """Anything that pairs measurements with the features of an EKF's state."""
+
+    config: AssociationConfig
+
+    def associate(
+        self,
+        ekf: Ekf,
+        measurements: Sequence[Measurement],
+        candidates: Sequence[int] | None = None,
+    ) -> Hypothesis:
+        """Pair ``measurements`` (taken from the current robot pose ``ekf.state.robot``)
+        with features of ``ekf.state``; ``candidates`` restricts the feature ids considered
+        (default: every feature, pre-filtered by field of view)."""
+        ...
+
+
+class ChiSquareTable:
+    """Chi-square quantiles ``chi2.ppf(probability, dof)`` cached by dof.
+
+    Args:
+        probability: the gate probability in (0, 1).
+    """
+
+    def __init__(self, probability: float):
+        self.probability = float(probability)
+        self._values = np.zeros(1)
+
+    def upto(self, dof: int) -> np.ndarray:
+        """Quantiles for dof ``0..dof`` (entry 0 is 0); grows the cache when needed."""
+        if dof >= self._values.size:
+            n = max(dof + 1, 2 * self._values.size)
+            vals = np.zeros(n)
+            vals[1:] = chdtri(np.arange(1, n), 1.0 - self.probability)  # upper-tail inverse
+            self._values = vals
+        return self._values
+
+    def __call__(self, dof: int) -> float:
+        return float(self.upto(dof)[dof])
+
+
+def validate_measurements(measurements: Sequence[Measurement]) -> None:
+    """Raise :class:`AssociationError` naming the measurement (index, kind, time) when its
+    ``z``, ``R`` or sensor pose is not a finite array of consistent shape."""
+    for i, m in enumerate(measurements):
+        what = f"measurement {i} ({getattr(m, 'kind', '?')}, t={getattr(m, 'time', '?')})"
+        try:
+            z = np.asarray(m.z, dtype=float)
+            R = np.asarray(m.R, dtype=float)
+            s = np.asarray(m.sensor, dtype=float)
+        except (AttributeError, TypeError, ValueError) as e:
+            raise AssociationError(f"{what}: not a measurement ({e})") from None
+        if z.ndim != 1 or R.shape != (z.size, z.size) or s.shape != (3,):
+            raise AssociationError(
+                f"{what}: inconsistent shapes z {z.shape}, R {R.shape}, sensor {s.shape}"
+            )
+        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R)) and np.all(np.isfinite(s))):
+            raise AssociationError(f"{what}: holds NaN or infinite values (z = {z})")

@@ -1,0 +1,525 @@
+"""Individual and joint compatibility of measurement-feature pairings.
+
+Individual compatibility (paper 001, section 4; Neira & Tardos 2001, section 2): a
+measurement ``z_i`` and a feature ``F_j`` are compatible when the Mahalanobis distance of
+the innovation ``nu_ij = z_i - h_j(x)`` (angles wrapped),
+
+    D2_ij = nu_ij^T S_ij^-1 nu_ij,
+    S_ij  = H_r P_rr H_r^T + H_r P_rj H_j^T + H_j P_jr H_r^T + H_j P_jj H_j^T + R_i,
+
+is inside the chi-square gate of ``dim z_i`` degrees of freedom. :func:`individual_compatibility`
+evaluates every pair at once: features are grouped by type and measurements by (kind,
+sensor mounting), each feature type's ``predict`` runs once over the stacked feature states
+``(f, dim)`` of a group, and the ``m x f`` distances come from one batched solve. Candidates
+are first pre-filtered with the feature types' ``in_view`` test so that the cost does not
+grow with the whole map.
+
+Joint compatibility (Neira & Tardos 2001, section 3): a hypothesis ``H`` pairing several
+measurements is compatible when the joint NIS of the stacked innovation,
+``D2_H = nu_H^T S_H^-1 nu_H`` with ``S_H = H_H P H_H^T + R_H``, is inside the chi-square gate
+of ``dim nu_H`` degrees of freedom. The cross terms between pairings come from the state
+covariance (every pairing depends on the robot pose). :class:`JointCompatibility` extends
+``D2_H`` incrementally when a pairing is appended, through a block update of the Cholesky
+factor of ``S_H``; :func:`joint_nis` is the direct computation through the EKF.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Hashable, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.linalg import cholesky, solve_triangular
+
+from cmlkernel import geometry as geo
+from cmlkernel.association.base import AssociationConfig, ChiSquareTable, Hypothesis
+from cmlkernel.errors import AssociationError, CovarianceError
+from cmlkernel.feature import FeatureType, get_feature_type
+from cmlkernel.state import ROBOT_ID, Entity, EntityKind
+from cmlkernel.types import Measurement, Pairing
+
+if TYPE_CHECKING:
+    from cmlkernel.ekf import Ekf
+
+Array = NDArray[np.float64]
+
+
+# ---------------------------------------------------------------------------------------
+# individual compatibility
+# ---------------------------------------------------------------------------------------
+@dataclass
+class _Block:
+    """Innovations and Jacobians of one group: measurements ``rows`` of one kind and
+    sensor mounting against features ``cols`` of one type.
+
+    ``nu`` ``(m_g, f_g, k)``, ``H_pose`` ``(f_g, k, 3)`` (robot pose, world frame),
+    ``H_feature`` ``(f_g, k, d)``, ``S`` ``(m_g, f_g, k, k)``.
+    """
+
+    rows: NDArray[np.intp]
+    cols: NDArray[np.intp]
+    nu: Array
+    H_pose: Array
+    H_feature: Array
+    S: Array
+
+
+@dataclass
+class Compatibility:
+    """Individual compatibility of ``m`` measurements with ``f`` candidate features.
+
+    Attributes:
+        measurements: the batch ``(m)``.
+        features: the candidate feature entities ``(f)``, after the view pre-filter.
+        d2: ``(m, f)`` squared Mahalanobis distances; ``inf`` where the feature's type cannot
+            explain the measurement's kind or its pre-gate refused the pair.
+        gate: ``(m, f)`` individual compatibility (``d2`` inside the chi-square gate).
+        threshold: ``(m,)`` the chi-square gate of each measurement (dof = its size).
+    """
+
+    measurements: tuple[Measurement, ...]
+    features: tuple[Entity, ...]
+    d2: Array
+    gate: NDArray[np.bool_]
+    threshold: Array
+    _where: dict[tuple[int, int], tuple[int, int, int]]
+    _blocks: list[_Block]
+
+    @property
+    def feature_ids(self) -> NDArray[np.intp]:
+        return np.array([e.id for e in self.features], dtype=np.intp)
+
+    def pair(self, i: int, j: int) -> tuple[Array, Array, Array, Array]:
+        """Innovation ``(k,)``, ``H_pose`` ``(k, 3)``, ``H_feature`` ``(k, d)`` and
+        ``S_ij`` ``(k, k)`` of measurement ``i`` with candidate ``j`` (column of ``d2``)."""
+        try:
+            b, r, c = self._where[(i, j)]
+        except KeyError:
+            raise AssociationError(
+                f"measurement {i} cannot be paired with feature {self.features[j].id}"
+            ) from None
+        blk = self._blocks[b]
+        return blk.nu[r, c], blk.H_pose[c], blk.H_feature[c], blk.S[r, c]
+
+    def candidates(self, i: int) -> list[int]:
+        """Candidate columns individually compatible with measurement ``i``, nearest first."""
+        cols = np.flatnonzero(self.gate[i])
+        return [int(c) for c in cols[np.argsort(self.d2[i, cols], kind="stable")]]
+
+
+def jacobian_points(ekf: Ekf, ents: Sequence[Entity]) -> tuple[Array, Array] | None:
+    """Robot pose ``(3,)`` and feature states ``(f, d)`` where ``ekf`` evaluates measurement
+    Jacobians, or ``None`` when that is the current estimate (standard linearization)."""
+    from cmlkernel.ekf import Linearization
+
+    if ekf.linearization is Linearization.STANDARD:
+        return None
+    robot = ekf.state.entity(ROBOT_ID)
+    pose = np.asarray(ekf._lin_point(robot), dtype=float)  # same package: the EKF's rule
+    X = np.stack([np.asarray(ekf._lin_point(e), dtype=float) for e in ents])
+    return pose, X
+
+
+def _view_limits(m: Measurement, config: AssociationConfig) -> tuple[float, float]:
+    attrs = m.attrs or {}
+    return float(attrs.get("max_range", config.max_range)), float(attrs.get("fov", config.fov))
+
+
+def _overrides_pregate(ft: FeatureType) -> bool:
+    return type(ft).pregate is not FeatureType.pregate
+
+
+def candidate_features(
+    ekf: Ekf,
+    measurements: Sequence[Measurement],
+    candidates: Sequence[int] | None,
+    config: AssociationConfig,
+) -> list[Entity]:
+    """Feature entities that may explain some measurement of the batch: ``candidates`` (or
+    every feature of the state), kept when their type explains one of the batch's kinds
+    and ``in_view`` accepts them for one of the batch's sensors (range and field of view
+    from the measurement's ``attrs`` or the config, plus ``config.view_margin``)."""
+    state = ekf.state
+    if candidates is None:
+        ents = state.features()
+    else:
+        ents = [state.entity(int(c)) for c in candidates]
+        for e in ents:
+            if e.kind is not EntityKind.FEATURE:
+                raise AssociationError(
+                    f"candidate entity {e.id} is a {e.kind.value}, not a feature"
+                )
+    if not ents or not measurements:
+        return []
+    robot = state.robot.copy()
+    views: dict[tuple[Hashable, bytes, float, float], Measurement] = {}
+    for m in measurements:
+        views.setdefault((m.kind, m.sensor.tobytes(), *_view_limits(m, config)), m)
+    by_type: dict[str, list[Entity]] = {}
+    for e in ents:
+        by_type.setdefault(str(e.ftype), []).append(e)
+    keep: set[int] = set()
+    for name, group in by_type.items():
+        ft = get_feature_type(name)
+        X = np.stack([state.x(e.id) for e in group])
+        mask = np.zeros(len(group), dtype=bool)
+        for (kind, _, max_range, fov), m in views.items():
+            if kind not in ft.measurement_kinds:
+                continue
+            if math.isinf(max_range) and fov >= 2.0 * math.pi:
+                mask[:] = True
+                break
+            sp = geo.compose(robot, m.sensor)
+            mask |= np.asarray(ft.in_view(sp, X, max_range, fov, config.view_margin), dtype=bool)
+        keep.update(e.id for e, k in zip(group, mask, strict=True) if k)
+    return [e for e in ents if e.id in keep]
+
+
+def individual_compatibility(
+    ekf: Ekf,
+    measurements: Sequence[Measurement],
+    features: Sequence[Entity],
+    chi2: ChiSquareTable,
+) -> Compatibility:
+    """Mahalanobis distance of every measurement-feature pair, vectorized per group.
+
+    Args:
+        ekf: the filter; measurements are taken from its current robot pose.
+        measurements: the batch ``(m)``; kinds and sizes may differ.
+        features: candidate feature entities ``(f)`` (see :func:`candidate_features`).
+        chi2: the gate quantiles (probability of the individual gate).
+
+    Returns:
+        the :class:`Compatibility` of the ``m x f`` pairs.
+    """
+    state = ekf.state
+    m, f = len(measurements), len(features)
+    d2 = np.full((m, f), np.inf)
+    threshold = np.array([chi2(mm.dim) for mm in measurements])
+    where: dict[tuple[int, int], tuple[int, int, int]] = {}
+    blocks: list[_Block] = []
+    if m == 0 or f == 0:
+        return Compatibility(tuple(measurements), tuple(features), d2, d2 < 0, threshold,
+                             where, blocks)
+    P = state.cov
+    robot = state.robot.copy()
+    lin = jacobian_points(ekf, features)
+    Prr = P[:3, :3]
+    # measurements grouped by (kind, size, sensor mounting)
+    mgroups: dict[tuple[Hashable, int, bytes], list[int]] = {}
+    for i, mm in enumerate(measurements):
+        mgroups.setdefault((mm.kind, mm.dim, mm.sensor.tobytes()), []).append(i)
+    # features grouped by type
+    fgroups: dict[str, list[int]] = {}
+    for j, e in enumerate(features):
+        fgroups.setdefault(str(e.ftype), []).append(j)
+    for name, cols_l in fgroups.items():
+        ft = get_feature_type(name)
+        cols = np.array(cols_l, dtype=np.intp)
+        ents = [features[j] for j in cols_l]
+        dim = ents[0].dim
+        X = np.stack([state.x(e.id) for e in ents])  # (f_g, d)
+        idx = np.array([np.arange(e.offset, e.offset + dim) for e in ents])  # (f_g, d)
+        Pff = P[idx[:, :, None], idx[:, None, :]]  # (f_g, d, d)
+        Prf = np.moveaxis(P[:3][:, idx], 0, 1)  # (f_g, 3, d)
+        for (kind, k, _), rows_l in mgroups.items():
+            if kind not in ft.measurement_kinds:
+                continue
+            rows = np.array(rows_l, dtype=np.intp)
+            sensor = measurements[rows_l[0]].sensor
+            est = ft.predict(robot, X, kind, sensor)
+            jac = est if lin is None else ft.predict(lin[0], lin[1][cols], kind, sensor)
+            Hr = np.broadcast_to(jac.H_pose, (len(cols), k, 3))
+            Hf = np.broadcast_to(jac.H_feature, (len(cols), k, dim))
+            HrP = Hr @ Prr + Hf @ np.swapaxes(Prf, 1, 2)  # (f_g, k, 3): H P_{:, r}
+            HfP = Hr @ Prf + Hf @ Pff  # (f_g, k, d): H P_{:, f}
+            S0 = HrP @ np.swapaxes(Hr, 1, 2) + HfP @ np.swapaxes(Hf, 1, 2)  # (f_g, k, k)
+            Z = np.stack([measurements[i].z for i in rows_l])  # (m_g, k)
+            Rm = np.stack([measurements[i].R for i in rows_l])  # (m_g, k, k)
+            nu = ft.innovation(Z[:, None, :], np.asarray(est.z)[None, :, :], kind)
+            S = S0[None] + Rm[:, None]
+            S = 0.5 * (S + np.swapaxes(S, -1, -2))
+            sol = np.linalg.solve(S, nu[..., None])[..., 0]
+            dist = np.einsum("abk,abk->ab", nu, sol)
+            if _overrides_pregate(ft):
+                sp = geo.compose(robot, sensor)
+                for a, i in enumerate(rows_l):
+                    for b, j in enumerate(cols_l):
+                        e = features[j]
+                        if not ft.pregate(state.x(e.id), e.extent, measurements[i], sp):
+                            dist[a, b] = np.inf
+            # each (measurement, feature) pair belongs to exactly one group
+            d2[np.ix_(rows, cols)] = dist
+            bi = len(blocks)
+            blocks.append(_Block(rows, cols, nu, np.ascontiguousarray(Hr),
+                                 np.ascontiguousarray(Hf), S))
+            for a, b in np.argwhere(np.isfinite(dist)):
+                where[(rows_l[a], cols_l[b])] = (bi, int(a), int(b))
+    gate = d2 <= threshold[:, None]
+    return Compatibility(tuple(measurements), tuple(features), d2, gate, threshold, where, blocks)
+
+
+# ---------------------------------------------------------------------------------------
+# joint compatibility
+# ---------------------------------------------------------------------------------------
+class JointCompatibility:
+    """Joint NIS of hypotheses built by appending pairings, one Cholesky block at a time.
+
+    All the candidate pairings ``q = 0..N-1`` (measurement ``i_q``, candidate column
+    ``j_q``) are stacked once: their innovations ``nu`` ``(K,)`` and Jacobians over the
+    reduced columns (robot pose and the features involved), hence ``S_all = H P H^T +
+    diag(R)`` ``(K, K)``, whose blocks are the individual covariances ``S_qq`` and the
+    cross-covariances ``S_qq' = H_q P H_q'^T`` between pairings.
+
+    A hypothesis is a stack of pairings with stacked size ``M``. With ``S_H = L L^T`` the
+    state keeps ``y = L^-1 nu_H`` ``(M,)`` (so ``D2_H = |y|^2``) and
+    ``G = L^-1 S_all[H, :]`` ``(M, K)``. Appending pairing ``q`` with rows ``s:s+k``:
+
+        W = G[:, s:s+k]                 (= L^-1 S_H,q, the new off-diagonal block L_21^T)
+        L_22 L_22^T = S_qq - W^T W      (Schur complement)
+        y_q = L_22^-1 (nu_q - W^T y)
+        D2_{H+q} = D2_H + |y_q|^2
+        G_q = L_22^-1 (S_all[q, :] - W^T G)
+
+    so a test costs O(M k) and an accepted append O(M k K): the joint NIS is never
+    recomputed from scratch (Neira & Tardos 2001, section 3, equations of the joint
+    compatibility test; the incremental form of their implementation).
+
+    Args:
+        ekf: the filter (state covariance and linearization point).
+        compat: individual compatibility of the batch.
+        pairs: the candidate pairings as ``(measurement index, candidate column)``.
+        chi2: quantiles of the joint test.
+    """
+
+    def __init__(
+        self,
+        ekf: Ekf,
+        compat: Compatibility,
+        pairs: Sequence[tuple[int, int]],
+        chi2: ChiSquareTable,
+    ):
+        self.compat = compat
+        self.pairs = [(int(i), int(j)) for i, j in pairs]
+        self.index = {p: q for q, p in enumerate(self.pairs)}
+        N = len(self.pairs)
+        P = ekf.state.cov
+        # reduced columns: the robot then every feature used by some pairing
+        col_of: dict[int, int] = {}
+        cols = [np.arange(3)]
+        width = 3
+        for _, j in self.pairs:
+            e = compat.features[j]
+            if e.id not in col_of:
+                col_of[e.id] = width
+                cols.append(np.arange(e.offset, e.offset + e.dim))
+                width += e.dim
+        ccols = np.concatenate(cols)
+        sizes = np.array([compat.measurements[i].dim for i, _ in self.pairs], dtype=np.intp)
+        starts = np.concatenate([[0], np.cumsum(sizes)]).astype(np.intp)
+        K = int(starts[-1])
+        H = np.zeros((K, width))
+        nu = np.zeros(K)
+        Rb = np.zeros((K, K))
+        for q, (i, j) in enumerate(self.pairs):
+            v, Hr, Hf, _ = compat.pair(i, j)
+            s, k = int(starts[q]), int(sizes[q])
+            c = col_of[compat.features[j].id]
+            H[s : s + k, :3] = Hr
+            H[s : s + k, c : c + Hf.shape[1]] = Hf
+            nu[s : s + k] = v
+            Rb[s : s + k, s : s + k] = compat.measurements[i].R
+        S_all = H @ P[np.ix_(ccols, ccols)] @ H.T + Rb
+        self.S_all = 0.5 * (S_all + S_all.T)
+        self.nu = nu
+        self.starts = starts
+        self.sizes = sizes
+        self.n_pairs = N
+        # the largest hypothesis pairs each measurement once
+        mdims = {i: compat.measurements[i].dim for i, _ in self.pairs}
+        Mmax = int(sum(mdims.values()))
+        self._L = np.zeros((Mmax, Mmax))
+        self._G = np.zeros((Mmax, K))
+        self._y = np.zeros(Mmax)
+        self._stack: list[tuple[int, int, float]] = []  # (pairing, M before, nis before)
+        self.M = 0
+        self.nis = 0.0
+        self._chi2 = chi2.upto(Mmax)
+        self._chi2_table = chi2
+
+    # ---- hypothesis stack ------------------------------------------------------------
+    @property
+    def hypothesis(self) -> list[int]:
+        """Pairing indices of the current hypothesis, in the order appended."""
+        return [q for q, _, _ in self._stack]
+
+    @property
+    def depth(self) -> int:
+        return len(self._stack)
+
+    @property
+    def L(self) -> Array:
+        """Cholesky factor ``(M, M)`` of the current joint innovation covariance (a copy)."""
+        return self._L[: self.M, : self.M].copy()
+
+    def S(self, hypothesis: Sequence[int] | None = None) -> Array:
+        """Joint innovation covariance ``(M, M)`` of a hypothesis (default: the current)."""
+        rows = self._rows(self.hypothesis if hypothesis is None else hypothesis)
+        return self.S_all[np.ix_(rows, rows)]
+
+    def innovation(self, hypothesis: Sequence[int] | None = None) -> Array:
+        """Stacked innovation ``(M,)`` of a hypothesis (default: the current)."""
+        return self.nu[self._rows(self.hypothesis if hypothesis is None else hypothesis)]
+
+    def _rows(self, hyp: Sequence[int]) -> NDArray[np.intp]:
+        parts = [np.arange(self.starts[q], self.starts[q] + self.sizes[q]) for q in hyp]
+        return np.concatenate(parts) if parts else np.zeros(0, dtype=np.intp)
+
+    def threshold(self, dof: int) -> float:
+        """Chi-square gate of the joint test for ``dof`` stacked rows."""
+        if dof < self._chi2.size:
+            return float(self._chi2[dof])
+        return self._chi2_table(dof)
+
+    def extend(self, q: int) -> tuple[float, Array, Array, Array] | None:
+        """The joint NIS of the current hypothesis with pairing ``q`` appended, without
+        appending it; also the blocks needed to append. ``None`` when the Schur complement
+        is not positive definite (numerically dependent pairings)."""
+        s = int(self.starts[q])
+        k = int(self.sizes[q])
+        M = self.M
+        W = self._G[:M, s : s + k]
+        T = self.S_all[s : s + k, s : s + k] - W.T @ W
+        r = self.nu[s : s + k] - W.T @ self._y[:M]
+        L22 = _small_cholesky(T)
+        if L22 is None:
+            return None
+        z = _forward(L22, r)
+        return self.nis + float(z @ z), W, L22, z
+
+    def push(self, q: int, test: bool = True) -> bool:
+        """Append pairing ``q`` when the extended hypothesis passes the joint chi-square test
+        (always with ``test=False``); returns whether it was appended."""
+        ext = self.extend(q)
+        if ext is None:
+            return False
+        nis, W, L22, z = ext
+        M, k = self.M, int(self.sizes[q])
+        if test and nis > self._chi2[M + k]:
+            return False
+        s = int(self.starts[q])
+        self._L[M : M + k, :M] = W.T
+        self._L[M : M + k, M : M + k] = L22
+        self._y[M : M + k] = z
+        B = self.S_all[s : s + k] - W.T @ self._G[:M]
+        self._G[M : M + k] = _forward(L22, B)
+        self._stack.append((q, M, self.nis))
+        self.M = M + k
+        self.nis = nis
+        return True
+
+    def pop(self) -> int:
+        """Remove the last appended pairing; returns its index."""
+        q, M, nis = self._stack.pop()
+        self.M = M
+        self.nis = nis
+        return q
+
+    def reset(self) -> None:
+        self._stack.clear()
+        self.M = 0
+        self.nis = 0.0
+
+    def pairings(self, hypothesis: Sequence[int] | None = None) -> tuple[Pairing, ...]:
+        """The :class:`Pairing` objects of a hypothesis, in measurement order."""
+        hyp = self.hypothesis if hypothesis is None else hypothesis
+        out = sorted((self.pairs[q] for q in hyp), key=lambda p: p[0])
+        return tuple(
+            Pairing(self.compat.measurements[i], self.compat.features[j].id) for i, j in out
+        )
+
+
+def _small_cholesky(T: Array) -> Array | None:
+    """Lower Cholesky factor of a small SPD matrix ``(k, k)``, or ``None`` if not PD."""
+    k = T.shape[0]
+    if k == 1:
+        a = float(T[0, 0])
+        return np.array([[math.sqrt(a)]]) if a > 0.0 else None
+    if k == 2:
+        a, b, c = float(T[0, 0]), float(T[1, 0]), float(T[1, 1])
+        if a <= 0.0:
+            return None
+        l00 = math.sqrt(a)
+        l10 = b / l00
+        e = c - l10 * l10
+        if e <= 0.0:
+            return None
+        return np.array([[l00, 0.0], [l10, math.sqrt(e)]])
+    try:
+        return cholesky(0.5 * (T + T.T), lower=True, check_finite=False)
+    except np.linalg.LinAlgError:
+        return None
+
+
+def _forward(L: Array, r: Array) -> Array:
+    """``L^-1 r`` for a small lower-triangular ``L`` ``(k, k)`` and ``r`` ``(k,)`` or
+    ``(k, n)``, by forward substitution over the ``k`` rows (vectorized over columns)."""
+    k = L.shape[0]
+    if k == 1:
+        return r / L[0, 0]
+    out = np.empty(r.shape)
+    for a in range(k):
+        acc = r[a] - L[a, :a] @ out[:a] if a else r[a]
+        out[a] = acc / L[a, a]
+    return out
+
+
+def joint_nis(ekf: Ekf, pairings: Sequence[Pairing]) -> tuple[float, int]:
+    """Joint NIS ``nu^T S^-1 nu`` and its dof for ``pairings``, computed directly through
+    :meth:`Ekf.linearize` and :meth:`Ekf.innovation_covariance` (one Cholesky of the full
+    stacked ``S``). The reference for :class:`JointCompatibility`."""
+    if not pairings:
+        return 0.0, 0
+    lin = ekf.linearize(pairings)
+    _, S = ekf.innovation_covariance(lin)
+    try:
+        L = cholesky(S, lower=True, check_finite=False)
+    except np.linalg.LinAlgError:
+        raise CovarianceError(
+            f"joint innovation covariance of {len(pairings)} pairing(s) is not positive definite"
+        ) from None
+    v = solve_triangular(L, lin.nu, lower=True, check_finite=False)
+    return float(v @ v), int(lin.nu.size)
+
+
+# ---------------------------------------------------------------------------------------
+# shared by the associators
+# ---------------------------------------------------------------------------------------
+def gated_pairs(compat: Compatibility) -> list[tuple[int, int]]:
+    """Every individually compatible ``(measurement, candidate column)`` pair, by row."""
+    return [(int(i), int(j)) for i, j in np.argwhere(compat.gate)]
+
+
+def hypothesis_from(
+    compat: Compatibility,
+    jc: JointCompatibility | None,
+    chosen: Sequence[int],
+    nis: float,
+    dof: int,
+    nodes: int,
+    budget_hit: bool = False,
+    fallback: str | None = None,
+) -> Hypothesis:
+    """Assemble a :class:`Hypothesis` from the pairing indices ``chosen`` of ``jc``: the
+    unpaired measurements, and among them those individually compatible with some
+    candidate (``gated``)."""
+    pairings = jc.pairings(chosen) if jc is not None else ()
+    paired = {jc.pairs[q][0] for q in chosen} if jc is not None else set()
+    unpaired = tuple(i for i in range(len(compat.measurements)) if i not in paired)
+    ambiguous = {int(i) for i in np.flatnonzero(compat.gate.any(axis=1))}
+    gated = frozenset(i for i in unpaired if i in ambiguous)
+    return Hypothesis(pairings, unpaired, gated, float(nis), int(dof), int(nodes),
+                      budget_hit, fallback)
