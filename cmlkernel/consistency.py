@@ -29,9 +29,18 @@ def mahalanobis2(error: ArrayLike, cov: ArrayLike) -> float:
     return float(e @ cho_solve(f, e))
 
 
-def pose_nees(estimate: ArrayLike, cov: ArrayLike, truth: ArrayLike) -> float:
-    """NEES of a pose estimate ``(3,)`` with covariance ``(3, 3)``; heading error wrapped."""
-    return mahalanobis2(geo.pose_difference(estimate, truth), cov)
+def pose_nees(estimate: ArrayLike, cov: ArrayLike, truth: ArrayLike, rcond: float = 1e-9) -> float:
+    """NEES of a pose estimate ``(3,)`` with covariance ``(3, 3)``; heading error wrapped.
+
+    NaN while the covariance is (numerically) singular -- at the start of a run anchored
+    with zero initial uncertainty, one unicycle step gives a rank-2 covariance -- since the
+    statistic is then undefined.
+    """
+    C = np.asarray(cov, dtype=float)
+    w = np.linalg.eigvalsh(0.5 * (C + C.T))
+    if w[-1] <= 0 or w[0] <= rcond * w[-1]:
+        return float("nan")
+    return mahalanobis2(geo.pose_difference(estimate, truth), C)
 
 
 def nees(error: ArrayLike, cov: ArrayLike) -> float:

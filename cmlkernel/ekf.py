@@ -25,7 +25,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import cholesky, solve_triangular
+from scipy.linalg import blas, cholesky, solve_triangular
 
 from cmlkernel import geometry as geo
 from cmlkernel.errors import CmlError, CovarianceError
@@ -173,13 +173,19 @@ class Ekf:
 
     def linearize(self, pairings: Sequence[Pairing]) -> Linearized:
         """Innovations and the block-sparse Jacobian of ``pairings`` at the configured
-        linearization point (innovations always at the current estimate)."""
+        linearization point (innovations always at the current estimate).
+
+        Pairings of one feature type, measurement kind, pose entity and sensor mounting are
+        predicted in one batched call of the feature type.
+        """
         s = self.state
         order: dict[int, int] = {}
         col_parts: list[NDArray[np.intp]] = []
         width = 0
-        entries = []
-        for p in pairings:
+        M = 0
+        starts = []
+        groups: dict[tuple, list[int]] = {}
+        for i, p in enumerate(pairings):
             pose_ent = s.entity(ROBOT_ID if p.pose_id is None else p.pose_id)
             feat_ent = s.entity(p.feature_id)
             for e in (pose_ent, feat_ent):
@@ -187,39 +193,49 @@ class Ekf:
                     order[e.id] = width
                     col_parts.append(np.arange(e.offset, e.offset + e.dim))
                     width += e.dim
-            entries.append((p, pose_ent, feat_ent))
-        M = sum(p.measurement.dim for p in pairings)
+            m = p.measurement
+            starts.append(M)
+            M += m.dim
+            key = (feat_ent.ftype, m.kind, pose_ent.id, m.sensor.tobytes())
+            groups.setdefault(key, []).append(i)
         H = np.zeros((M, width))
         nu = np.zeros(M)
         R = np.zeros((M, M))
-        rows: list[slice] = []
-        r = 0
         standard = self.linearization is Linearization.STANDARD
-        for p, pe, fe in entries:
-            m = p.measurement
-            ft = self.feature_type(fe)
-            pose_est, feat_est = s.x(pe.id), s.x(fe.id)
-            est = ft.predict(pose_est, feat_est, m.kind, m.sensor)
+        for (ftype, kind, pose_id, _), idx in groups.items():
+            pe = s.entity(pose_id)
+            ft = get_feature_type(ftype)  # type: ignore[arg-type]
+            fents = [s.entity(pairings[i].feature_id) for i in idx]
+            meas = [pairings[i].measurement for i in idx]
+            sensor = meas[0].sensor
+            X = np.stack([s.x(e.id) for e in fents])
+            est = ft.predict(s.x(pe.id), X, kind, sensor)
             if standard:
                 jac = est
             else:
-                jac = ft.predict(self._lin_point(pe), self._lin_point(fe), m.kind, m.sensor)
-            k = m.dim
-            sl = slice(r, r + k)
-            nu[sl] = ft.innovation(m.z, est.z, m.kind)
-            cp, cf = order[pe.id], order[fe.id]
-            H[sl, cp : cp + 3] = jac.H_pose
-            H[sl, cf : cf + fe.dim] = jac.H_feature
-            R[sl, sl] = m.R
-            rows.append(sl)
-            r += k
+                Xl = np.stack([self._lin_point(e) for e in fents])
+                jac = ft.predict(self._lin_point(pe), Xl, kind, sensor)
+            k = meas[0].dim
+            rows = np.array([starts[i] for i in idx])[:, None] + np.arange(k)  # (g, k)
+            Z = np.stack([m.z for m in meas])
+            nu[rows] = ft.innovation(Z, est.z, kind)
+            cp = order[pe.id] + np.arange(3)
+            H[rows[:, :, None], cp[None, None, :]] = jac.H_pose
+            d = fents[0].dim
+            cf = np.array([order[e.id] for e in fents])[:, None] + np.arange(d)  # (g, d)
+            H[rows[:, :, None], cf[:, None, :]] = jac.H_feature
+            for r, m in zip(rows, meas):
+                R[r[0] : r[0] + k, r[0] : r[0] + k] = m.R
         cols = np.concatenate(col_parts) if col_parts else np.zeros(0, dtype=np.intp)
-        return Linearized(nu, H, cols, R, rows)
+        slices = [slice(st, st + p.measurement.dim) for st, p in zip(starts, pairings)]
+        return Linearized(nu, H, cols, R, slices)
 
     def innovation_covariance(self, lin: Linearized) -> tuple[Array, Array]:
         """``P H^T`` ``(n, M)`` and ``S = H P H^T + R`` ``(M, M)`` for a linearization."""
         P = self.state.cov
-        PHt = P[:, lin.cols] @ lin.H.T
+        # P symmetric: P H^T = (H P[cols, :])^T; gathering rows is contiguous, and the
+        # transpose is the Fortran-ordered array the triangular solve works on in place
+        PHt = (lin.H @ P[lin.cols]).T
         S = lin.H @ PHt[lin.cols] + lin.R
         return PHt, 0.5 * (S + S.T)
 
@@ -241,21 +257,42 @@ class Ekf:
                 f"innovation covariance of {len(pairings)} pairing(s) is not positive definite"
             ) from None
         # W = P H^T L^-T  (n x M);  K = W L^-1;  dx = W L^-1 nu
-        W = solve_triangular(L, PHt.T, lower=True, check_finite=False).T
+        PHt_kept = PHt.copy() if self.joseph else PHt
+        W = blas.dtrsm(1.0, L, PHt, side=1, lower=1, trans_a=1, overwrite_b=not self.joseph)
         v = solve_triangular(L, lin.nu, lower=True, check_finite=False)
         nis = float(v @ v)
         s.mean[:] += W @ v
         s.wrap_angles()
         P = s.cov
         if not self.joseph:
-            P -= W @ W.T
+            subtract_outer(P, W)
         else:
             # Joseph form (I - K H) P (I - K H)^T + K R K^T with the sparse H:
             # P - K (H P) - (P H^T) K^T + K (H P H^T + R) K^T, each term a low-rank product.
             K = solve_triangular(L, W.T, lower=True, trans="T", check_finite=False).T
-            A = K @ PHt.T
+            A = K @ PHt_kept.T
             P -= A
             P -= A.T
             P += K @ S @ K.T
             P[:] = 0.5 * (P + P.T)
         return UpdateResult(lin.nu, S, nis, lin.nu.size, tuple(pairings))
+
+
+#: rows per block of the in-place covariance update: the block's temporary (block x n)
+#: stays in cache, so the update is one pass over P instead of an n x n temporary.
+UPDATE_BLOCK_ROWS = 192
+
+
+def subtract_outer(P: Array, W: Array, block: int = UPDATE_BLOCK_ROWS) -> None:
+    """``P -= W W^T`` in place, by row blocks (``P`` ``(n, n)``, ``W`` ``(n, M)``).
+
+    Each block of ``W W^T`` is computed from the same ``W`` rows and columns, so the result
+    stays exactly symmetric.
+    """
+    n = P.shape[0]
+    Wt = W.T
+    if n <= block:
+        P -= W @ Wt
+        return
+    for r in range(0, n, block):
+        P[r : r + block] -= W[r : r + block] @ Wt

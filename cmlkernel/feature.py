@@ -190,6 +190,12 @@ class FeatureType(ABC):
         G = tuple(g @ J for g, J in zip(init.G_poses, J_pose))
         return Initialization(init.x, G, init.G_measurements)
 
+    def sample(self, rng: np.random.Generator, size: int | None = None) -> Array:
+        """Random plausible feature states ``(dim,)`` or ``(size, dim)`` within a few metres
+        of the origin, for property and Jacobian tests of a type."""
+        shape = (self.dim,) if size is None else (size, self.dim)
+        return rng.uniform(-5.0, 5.0, shape)
+
     def wrap_state(self, x: Array) -> Array:
         """Wrap the angle components of a state ``(..., dim)`` in place and return it."""
         if self.state_angles:

@@ -16,7 +16,9 @@ from typing import Any, Callable, Hashable, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from cmlkernel import association
 from cmlkernel import geometry as geo
+from cmlkernel.association import AssociationConfig
 from cmlkernel.config import require
 from cmlkernel.ekf import Ekf, Linearization, UpdateResult, motion_increment
 from cmlkernel.feature import FeatureType, feature_type_for, get_feature_type
@@ -46,7 +48,8 @@ class FilterConfig:
     Attributes:
         linearization: ``standard``, ``ideal`` (simulation only) or ``fej``.
         association: ``known`` (by label), ``nn``, ``scnn`` or ``jcbb``.
-        association_options: options of the associator (gate probability, budgets...).
+        association_options: options of the associator (gate probability, budgets, ...;
+            :class:`~cmlkernel.association.AssociationConfig`).
         initialization: ``immediate`` or ``delayed``.
         joseph: Joseph-form covariance update.
         feature_types: measurement kind -> feature type name for new features (default:
@@ -57,7 +60,7 @@ class FilterConfig:
 
     linearization: Linearization = Linearization.STANDARD
     association: str = "known"
-    association_options: dict[str, Any] = field(default_factory=dict)
+    association_options: AssociationConfig = field(default_factory=AssociationConfig)
     initialization: InitializationMode = InitializationMode.IMMEDIATE
     joseph: bool = False
     feature_types: dict[str, str] = field(default_factory=dict)
@@ -326,9 +329,7 @@ def make_initializer(config: FilterConfig) -> Any:
 
 def make_associator(config: FilterConfig) -> Any:
     """The associator for ``config.association`` (see :mod:`cmlkernel.association`)."""
-    from cmlkernel.association import make_associator as _make
-
-    return _make(config.association, config.association_options)
+    return association.make_associator(config.association, config.association_options)
 
 
 class _Timer:

@@ -129,7 +129,7 @@ class SimulationResult:
             "heading_rmse_rad": heading_rmse(self.estimate, truth),
             "robot_nees_mean": float(np.nanmean(nees)) if nees.size else float("nan"),
             "robot_nees_fraction_in_95": float(np.mean(nees[np.isfinite(nees)] <= bound))
-            if nees.size else float("nan"),
+            if np.isfinite(nees).any() else float("nan"),
             "landmark_nees_mean": float(np.mean(lm_nees)) if lm_nees.size else float("nan"),
             "step_ms_median": float(np.median(self.step_ms)) if self.step_ms.size else 0.0,
             "step_ms_p95": float(np.percentile(self.step_ms, 95)) if self.step_ms.size else 0.0,
@@ -202,8 +202,8 @@ def simulate(
         cov[k + 1] = cml.state.cov[:3, :3]
         try:
             nees[k + 1] = pose_nees(est[k + 1], cov[k + 1], traj.poses[k + 1])
-        except CovarianceError:
-            nees[k + 1] = np.inf
+        except CovarianceError:  # singular (e.g. before the heading is uncertain)
+            nees[k + 1] = np.nan
         if bar is not None:
             bar.update(1)
     if bar is not None:
