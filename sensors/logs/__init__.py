@@ -1,0 +1,38 @@
+"""Readers of real robot logs, each a streaming generator of time-ordered events.
+
+* :mod:`sensors.logs.victoria_park` -- Victoria Park car odometry, tree detections, GPS;
+* :mod:`sensors.logs.utias` -- UTIAS MRCLAM, one robot at a time, with Vicon truth;
+* :mod:`sensors.logs.carmen` -- CARMEN logs (odometry, lasers, sonar, corrected poses);
+* :mod:`sensors.logs.urg` -- the URG-04LX rover logs (encoder ticks and 682-beam scans);
+* :mod:`sensors.logs.rosbag` -- ROS 1 / ROS 2 bags (optional extra ``ros``);
+* :mod:`sensors.logs.sonar_uci` -- the UCI 24-transducer sonar ring readings.
+
+The shared machinery (line reading, :class:`~sensors.logs.common.ReaderStats`, the event
+types :class:`~sensors.logs.common.SonarReturns` and
+:class:`~sensors.logs.common.PositionFix`, the data-folder resolver) is in
+:mod:`sensors.logs.common`.
+"""
+
+from sensors.logs.common import (
+    DataNotFoundError,
+    Event,
+    IncrementNoise,
+    PositionFix,
+    ReaderStats,
+    Reason,
+    SonarReturns,
+    merge_by_time,
+    resolve_data_dir,
+)
+
+__all__ = [
+    "DataNotFoundError",
+    "Event",
+    "IncrementNoise",
+    "PositionFix",
+    "ReaderStats",
+    "Reason",
+    "SonarReturns",
+    "merge_by_time",
+    "resolve_data_dir",
+]

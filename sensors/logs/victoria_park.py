@@ -1,0 +1,357 @@
+"""Victoria Park (Guivant & Nebot, ACFR) reader: car odometry, tree detections, GPS.
+
+Files (see ``../shared/data/README.md``): ``inputs.dat`` (``t speed steering`` at 40 Hz,
+speed from an encoder on the rear-left wheel), ``measurements.dat`` (``t range bearing
+diameter``, one line per tree, lines of one scan share their time stamp; bearing in the
+laser frame over ``[0, pi]``, ``pi/2`` straight ahead) and ``gps.dat`` (``t x y``).
+
+Motion model (the dataset's documented car model, Guivant & Nebot): the encoder speed is
+corrected to the rear-axle centre, ``v_c = v_e / (1 - tan(s) H / L)``, the turn rate is
+``w = v_c tan(s) / L``, and the state is the *laser's* position with the vehicle heading,
+so the robot-frame velocity of the state is ``(v_c - b w, a w, w)``. Each input is held
+until the next one (Euler step, as in the model); intervals are cut at scan times so that
+the filter predicts exactly to each scan.
+
+Choice of motion event: this reader yields :class:`~cmlkernel.types.Odometry` increments
+``delta = h (v_c - b w, a w, w)`` over each (sub-)interval of length ``h``, not
+``Velocity`` events, because the car's increment has a lateral component (``a w``) that a
+unicycle ``(v, omega)`` cannot express. The covariance comes from speed and steering
+noise through the Jacobian ``J = d(rate)/d(v_e, s)``, computed vectorized over blocks of
+inputs while the file is still streamed: for an input held over ``T`` seconds and a
+sub-interval ``h`` of it, ``cov = h T J Q J^T`` with ``Q = diag(sigma_v^2, sigma_s^2)``, so
+that cutting an interval does not change the total covariance (``sum h T = T^2``, the
+usual per-step ``T^2 J Q J^T``).
+
+Trees become RANGE_BEARING :class:`~cmlkernel.types.Measurement` s with robot-frame bearing
+``bearing - pi/2`` (configurable offset), ``attrs={"diameter": d}`` and the laser's pose
+on the state's frame as ``sensor`` (zero when the state is the laser position).
+GPS fixes become :class:`~sensors.logs.common.PositionFix` events, flagged when they
+jump faster than ``gps_jump_speed`` from the previous fix.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from enum import Enum, unique
+from pathlib import Path
+
+import numpy as np
+
+from cmlkernel.errors import ConfigError, NonFiniteError
+from cmlkernel.types import Detections, Measurement, MeasurementKind, Odometry, check_covariance
+from sensors.logs.common import (
+    Array,
+    Clock,
+    Event,
+    LineSource,
+    PositionFix,
+    ReaderStats,
+    Reason,
+    check_covariances,
+    dataset_path,
+    floats,
+    merge_by_time,
+    prevalidated,
+    split_at,
+)
+
+#: Folder of the dataset inside the data folder.
+SUBDIR = "victoria_park"
+
+
+@unique
+class VehicleOrigin(str, Enum):
+    """Which point of the car the robot pose in the state refers to."""
+
+    LASER = "laser"  #: the laser position (the dataset's model; sensor pose zero)
+    REAR_AXLE = "rear_axle"  #: centre of the rear axle (sensor pose ``(a, b, 0)``)
+
+
+@dataclass(frozen=True)
+class CarModel:
+    """Geometry of the utility car (dataset documentation).
+
+    Attributes:
+        a: laser ahead of the rear axle (m).
+        b: laser beside the rear axle centre, to the left (m).
+        H: encoder (rear-left wheel) offset from the axle centre (m).
+        L: wheel base (m).
+    """
+
+    a: float = 0.95
+    b: float = 0.5
+    H: float = 0.76
+    L: float = 2.83
+
+    def __post_init__(self) -> None:
+        if not self.L > 0:
+            raise ConfigError(f"wheel base must be > 0, got {self.L}", "L")
+
+
+@dataclass(frozen=True)
+class CarNoise:
+    """Noise of the car's inputs, held constant over one input interval.
+
+    Attributes:
+        sigma_speed: speed standard deviation (m/s).
+        speed_fraction: extra speed standard deviation per unit speed (fraction).
+        sigma_steer: steering angle standard deviation (rad).
+    """
+
+    sigma_speed: float = 0.5
+    speed_fraction: float = 0.05
+    sigma_steer: float = float(np.deg2rad(3.0))
+
+    def __post_init__(self) -> None:
+        for k in ("sigma_speed", "speed_fraction", "sigma_steer"):
+            if not getattr(self, k) >= 0:
+                raise ConfigError(f"must be >= 0, got {getattr(self, k)}", k)
+
+
+@dataclass(frozen=True)
+class VictoriaParkConfig:
+    """Options of the Victoria Park reader.
+
+    Attributes:
+        car: car geometry.
+        noise: input noise.
+        origin: which point the robot pose refers to.
+        sigma_range: tree range standard deviation (m).
+        sigma_bearing: tree bearing standard deviation (rad).
+        bearing_offset: added to the logged bearing to get the robot-frame bearing (rad).
+        range_to_centre: add half the trunk diameter to the range (the laser sees the
+            trunk's surface).
+        min_range: detections closer than this are dropped (m).
+        max_range: detections farther than this are dropped (m).
+        gps_jump_speed: a fix implying a speed above this from the previous one is
+            flagged as a jump (m/s).
+        block: inputs processed per vectorized block.
+        sensor_id: name given to the laser's detections.
+    """
+
+    car: CarModel = field(default_factory=CarModel)
+    noise: CarNoise = field(default_factory=CarNoise)
+    origin: VehicleOrigin = VehicleOrigin.LASER
+    sigma_range: float = 0.5
+    sigma_bearing: float = float(np.deg2rad(1.0))
+    bearing_offset: float = float(-np.pi / 2)
+    range_to_centre: bool = False
+    min_range: float = 0.0
+    max_range: float = float("inf")
+    gps_jump_speed: float = 10.0
+    block: int = 2048
+    sensor_id: str = "laser"
+
+    def __post_init__(self) -> None:
+        if not (self.sigma_range > 0 and self.sigma_bearing > 0):
+            raise ConfigError("measurement standard deviations must be > 0", "sigma_range")
+        if self.block < 1:
+            raise ConfigError(f"must be >= 1, got {self.block}", "block")
+        object.__setattr__(self, "origin", VehicleOrigin(self.origin))
+
+    def sensor_pose(self) -> Array:
+        """Pose ``(3,)`` of the laser in the robot frame of the state."""
+        if self.origin is VehicleOrigin.LASER:
+            return np.zeros(3)
+        return np.array([self.car.a, self.car.b, 0.0])
+
+
+def car_rates(
+    speed: Array, steer: Array, car: CarModel, origin: VehicleOrigin = VehicleOrigin.LASER
+) -> tuple[Array, Array]:
+    """Robot-frame velocity of the state point and its Jacobian (the car model).
+
+    Args:
+        speed: encoder speeds ``(k,)`` (m/s, rear-left wheel).
+        steer: steering angles ``(k,)`` (rad).
+        car: the car's geometry.
+        origin: the point of the car the state refers to.
+
+    Returns:
+        ``rate (k, 3)``: ``(dx/dt, dy/dt, dtheta/dt)`` in the robot frame (m/s, rad/s), and
+        ``J (k, 3, 2)``: its derivative with respect to ``(speed, steer)``.
+    """
+    t = np.tan(steer)
+    sec2 = 1.0 + t * t
+    D = 1.0 - t * car.H / car.L
+    vc = speed / D
+    dvc_dv = 1.0 / D
+    dvc_ds = speed * (car.H / car.L) * sec2 / (D * D)
+    w = vc * t / car.L
+    dw_dv = dvc_dv * t / car.L
+    dw_ds = (dvc_ds * t + vc * sec2) / car.L
+    rate = np.zeros(speed.shape + (3,))
+    J = np.zeros(speed.shape + (3, 2))
+    if origin is VehicleOrigin.LASER:
+        rate[..., 0] = vc - car.b * w
+        rate[..., 1] = car.a * w
+        J[..., 0, 0] = dvc_dv - car.b * dw_dv
+        J[..., 0, 1] = dvc_ds - car.b * dw_ds
+        J[..., 1, 0] = car.a * dw_dv
+        J[..., 1, 1] = car.a * dw_ds
+    else:
+        rate[..., 0] = vc
+        J[..., 0, 0] = dvc_dv
+        J[..., 0, 1] = dvc_ds
+    rate[..., 2] = w
+    J[..., 2, 0] = dw_dv
+    J[..., 2, 1] = dw_ds
+    return rate, J
+
+
+class VictoriaParkReader:
+    """Streams the Victoria Park log as time-ordered events.
+
+    Args:
+        data_dir: the data folder (``None``: resolved as in
+            :func:`sensors.logs.common.resolve_data_dir`) or the ``victoria_park`` folder
+            itself.
+        config: reader options.
+        skip_bad_lines: count malformed lines in :attr:`stats` instead of raising.
+
+    Attributes:
+        stats: counts of dropped readings (filled while iterating).
+    """
+
+    def __init__(
+        self,
+        data_dir: str | os.PathLike[str] | None = None,
+        config: VictoriaParkConfig | None = None,
+        skip_bad_lines: bool = False,
+    ):
+        self.folder = _folder(data_dir)
+        self.config = config or VictoriaParkConfig()
+        self.skip_bad_lines = skip_bad_lines
+        self.stats = ReaderStats()
+
+    def _source(self, name: str) -> LineSource:
+        return LineSource(self.folder / name, self.stats, self.skip_bad_lines)
+
+    # ------------------------------------------------------------------ streams
+
+    def inputs(self) -> Iterator[tuple[float, float, float]]:
+        """``(t s, speed m/s, steering rad)`` rows of ``inputs.dat``."""
+        src = self._source("inputs.dat")
+        clock = Clock(src)
+        for lineno, v in src.records(lambda tk: floats(tk, 0, 3, "t speed steering")):
+            if len(v) and clock.check(float(v[0]), lineno) is not None:
+                yield float(v[0]), float(v[1]), float(v[2])
+
+    def motion(self, cut_times: Iterator[float] | None = None) -> Iterator[Odometry]:
+        """Odometry increments of the car model, cut at ``cut_times`` (sorted, s)."""
+        cfg = self.config
+        cuts = iter(cut_times) if cut_times is not None else iter(())
+        pending: list[float] = []
+        rows = self.inputs()
+        prev: tuple[float, float, float] | None = next(rows, None)
+        if prev is None:
+            return
+        while True:
+            block = list(itertools.islice(rows, cfg.block))
+            if not block:
+                return
+            arr = np.array([prev] + block)
+            starts, ends = arr[:-1, 0], arr[1:, 0]
+            speed, steer = arr[:-1, 1], arr[:-1, 2]
+            rate, J = car_rates(speed, steer, cfg.car, cfg.origin)
+            sv = cfg.noise.sigma_speed + cfg.noise.speed_fraction * np.abs(speed)
+            Q = np.zeros(speed.shape + (2, 2))
+            Q[:, 0, 0] = sv**2
+            Q[:, 1, 1] = cfg.noise.sigma_steer**2
+            C = J @ Q @ np.swapaxes(J, -1, -2)
+            C = 0.5 * (C + np.swapaxes(C, -1, -2))
+            check_covariances(C, f"{self.folder / 'inputs.dat'} near t={starts[0]}")
+            if not np.all(np.isfinite(rate)):
+                raise NonFiniteError(f"car model: non-finite rate near t={starts[0]}")
+            T = ends - starts
+            for i, t0, t1 in split_at(starts, ends, cuts, pending):
+                h = t1 - t0
+                yield prevalidated(Odometry, delta=h * rate[i], cov=(h * T[i]) * C[i], time=t1)
+            prev = block[-1]
+
+    def detections(self) -> Iterator[Detections]:
+        """One :class:`Detections` per laser scan (lines sharing a time stamp)."""
+        cfg = self.config
+        src = self._source("measurements.dat")
+        clock = Clock(src)
+        R = np.diag([cfg.sigma_range**2, cfg.sigma_bearing**2])
+        check_covariance(R, "victoria park tree R")
+        sensor = cfg.sensor_pose()
+        current: list[Measurement] = []
+        t_cur: float | None = None
+        for lineno, v in src.records(lambda tk: floats(tk, 0, 4, "t range bearing diameter")):
+            t = clock.check(float(v[0]), lineno)
+            if t is None:
+                continue
+            r, b, d = float(v[1]), float(v[2]), float(v[3])
+            if r <= 0 or d < 0:
+                src.fail(f"range {r} and diameter {d} must be positive", lineno)
+                continue
+            if t_cur is not None and t != t_cur:
+                yield Detections(time=t_cur, measurements=tuple(current), sensor_id=cfg.sensor_id)
+                current = []
+            t_cur = t
+            if not (cfg.min_range <= r <= cfg.max_range):
+                self.stats.add("out_of_range")
+                continue
+            if cfg.range_to_centre:
+                r += 0.5 * d
+            bearing = float(
+                np.arctan2(np.sin(b + cfg.bearing_offset), np.cos(b + cfg.bearing_offset))
+            )
+            current.append(
+                prevalidated(
+                    Measurement,
+                    kind=MeasurementKind.RANGE_BEARING,
+                    z=np.array([r, bearing]),
+                    R=R,
+                    time=t,
+                    sensor=sensor,
+                    attrs={"diameter": d},
+                    sensor_id=cfg.sensor_id,
+                )
+            )
+        if t_cur is not None:
+            yield Detections(time=t_cur, measurements=tuple(current), sensor_id=cfg.sensor_id)
+
+    def gps(self) -> Iterator[PositionFix]:
+        """GPS fixes of ``gps.dat`` (``t x y``), jumps flagged."""
+        src = self._source("gps.dat")
+        clock = Clock(src)
+        prev: tuple[float, Array] | None = None
+        for lineno, v in src.records(lambda tk: floats(tk, 0, 3, "t x y")):
+            t = clock.check(float(v[0]), lineno)
+            if t is None:
+                continue
+            xy = v[1:3].copy()
+            jump = False
+            if prev is not None and t > prev[0]:
+                speed = float(np.hypot(*(xy - prev[1]))) / (t - prev[0])
+                jump = speed > self.config.gps_jump_speed
+            if jump:
+                self.stats.add(Reason.GPS_JUMP)
+            prev = (t, xy)
+            yield PositionFix(time=t, xy=xy, jump=jump)
+
+    def __iter__(self) -> Iterator[Event]:
+        return self.events()
+
+    def events(self, gps: bool = True) -> Iterator[Event]:
+        """The whole log as one time-ordered stream: odometry (ending at every scan time),
+        GPS fixes (when ``gps``) and tree detections."""
+        dets_for_cuts, dets = itertools.tee(self.detections())
+        motion = self.motion(d.time for d in dets_for_cuts)
+        streams: list[Iterator[Event]] = [motion]
+        if gps:
+            streams.append(self.gps())
+        streams.append(dets)
+        return merge_by_time(*streams)
+
+
+def _folder(data_dir: str | os.PathLike[str] | None) -> Path:
+    if data_dir is not None and (Path(data_dir) / "inputs.dat").exists():
+        return Path(data_dir)
+    return dataset_path(SUBDIR, data_dir)

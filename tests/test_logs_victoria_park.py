@@ -1,0 +1,199 @@
+"""Victoria Park reader: car model, event stream, malformed lines, and the real log."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cmlkernel import geometry as geo
+from cmlkernel.errors import DataFormatError
+from cmlkernel.types import Detections, MeasurementKind, Odometry
+from sensors.logs.common import PositionFix, Reason
+from sensors.logs.victoria_park import (
+    CarModel,
+    CarNoise,
+    VehicleOrigin,
+    VictoriaParkConfig,
+    VictoriaParkReader,
+    car_rates,
+)
+from tests.helpers import numeric_jacobian
+
+FIX = Path(__file__).parent / "fixtures" / "logs"
+
+
+@pytest.mark.parametrize("origin", list(VehicleOrigin))
+def test_car_rate_jacobian_matches_finite_differences(origin):
+    car = CarModel()
+    for v, s in [(3.0, 0.2), (0.5, -0.45), (6.0, 0.0)]:
+        _, J = car_rates(np.array([v]), np.array([s]), car, origin)
+        num = numeric_jacobian(
+            lambda u: car_rates(u[:1], u[1:], car, origin)[0][0], np.array([v, s])
+        )
+        np.testing.assert_allclose(J[0], num, rtol=1e-6, atol=1e-8)
+
+
+def test_car_rates_follow_the_documented_model():
+    """The robot-frame rate, rotated into the world, is the README's Euler model."""
+    car = CarModel()
+    v, s, phi, dt = 2.5, 0.3, 0.7, 0.025
+    vc = v / (1 - np.tan(s) * car.H / car.L)
+    x1 = dt * (
+        vc * np.cos(phi) - vc / car.L * np.tan(s) * (car.a * np.sin(phi) + car.b * np.cos(phi))
+    )
+    y1 = dt * (
+        vc * np.sin(phi) + vc / car.L * np.tan(s) * (car.a * np.cos(phi) - car.b * np.sin(phi))
+    )
+    p1 = phi + dt * vc / car.L * np.tan(s)
+    rate, _ = car_rates(np.array([v]), np.array([s]), car)
+    world = geo.rotation(phi) @ rate[0, :2] * dt
+    np.testing.assert_allclose(world, [x1, y1], rtol=1e-12)
+    assert phi + dt * rate[0, 2] == pytest.approx(p1)
+    # the rear axle moves straight ahead in its own frame
+    ra, _ = car_rates(np.array([v]), np.array([s]), car, VehicleOrigin.REAR_AXLE)
+    assert ra[0, 1] == 0.0 and ra[0, 0] == pytest.approx(vc)
+
+
+def test_fixture_stream_order_cuts_and_values():
+    cfg = VictoriaParkConfig(noise=CarNoise(sigma_speed=0.1, speed_fraction=0.0, sigma_steer=0.01))
+    r = VictoriaParkReader(FIX / "victoria_park", cfg)
+    ev = list(r.events())
+    times = [e.time for e in ev]
+    assert times == sorted(times)
+    odo = [e for e in ev if isinstance(e, Odometry)]
+    dets = [e for e in ev if isinstance(e, Detections)]
+    gps = [e for e in ev if isinstance(e, PositionFix)]
+    # 5 input intervals, two of them cut by the scans at 1.06 and 1.11
+    assert len(odo) == 7
+    assert [d.time for d in dets] == [0.99, 1.06, 1.11]
+    assert any(o.time == pytest.approx(1.06) for o in odo)
+    assert any(o.time == pytest.approx(1.11) for o in odo)
+    # total time integrated = 1.125 - 1.0
+    dts = np.diff([1.0] + [o.time for o in odo])
+    assert dts.sum() == pytest.approx(0.125)
+    # straight at 2 m/s for 0.05 s
+    straight = sum(o.delta for o in odo[:2])
+    np.testing.assert_allclose(straight, [0.1, 0.0, 0.0], atol=1e-12)
+    # a cut interval adds up to the uncut increment and covariance
+    rate, J = car_rates(np.array([2.0]), np.array([0.1]), cfg.car)
+    cut = [o for o in odo if 1.05 < o.time <= 1.075 + 1e-12]
+    assert len(cut) == 2
+    np.testing.assert_allclose(sum(o.delta for o in cut), 0.025 * rate[0], rtol=1e-9)
+    Q = np.diag([0.1**2, 0.01**2])
+    np.testing.assert_allclose(sum(o.cov for o in cut), 0.025**2 * J[0] @ Q @ J[0].T, rtol=1e-9)
+    # stopped: no motion
+    np.testing.assert_allclose(odo[-1].delta, 0.0)
+    # measurements: bearing - pi/2, diameter kept
+    m = dets[1].measurements
+    assert len(m) == 2 and m[0].kind is MeasurementKind.RANGE_BEARING
+    np.testing.assert_allclose(m[0].z, [20.0, 0.7854 - np.pi / 2], atol=1e-12)
+    np.testing.assert_allclose(m[1].z, [15.0, 2.35619 - np.pi / 2], atol=1e-12)
+    assert m[1].attrs == {"diameter": 0.4}
+    np.testing.assert_allclose(m[0].sensor, 0.0)
+    np.testing.assert_allclose(m[0].R, np.diag([cfg.sigma_range**2, cfg.sigma_bearing**2]))
+    # gps: the last fix jumps 50 m in 0.05 s
+    assert [g.jump for g in gps] == [False, False, True]
+    assert r.stats[Reason.GPS_JUMP] == 1
+
+
+def test_rear_axle_origin_puts_the_laser_offset_in_the_sensor_pose():
+    cfg = VictoriaParkConfig(origin=VehicleOrigin.REAR_AXLE, range_to_centre=True)
+    dets = list(VictoriaParkReader(FIX / "victoria_park", cfg).detections())
+    m = dets[0].measurements[0]
+    np.testing.assert_allclose(m.sensor, [0.95, 0.5, 0.0])
+    assert m.z[0] == pytest.approx(10.0 + 0.15)
+
+
+def test_malformed_line_names_file_and_line():
+    r = VictoriaParkReader(FIX / "victoria_park_bad")
+    with pytest.raises(DataFormatError) as ei:
+        list(r.events())
+    assert ei.value.line == 2 and ei.value.path.endswith("measurements.dat")
+
+
+def test_skip_bad_lines_counts_them():
+    r = VictoriaParkReader(FIX / "victoria_park_bad", skip_bad_lines=True)
+    dets = [e for e in r.events() if isinstance(e, Detections)]
+    assert [len(d.measurements) for d in dets] == [1, 1, 1]
+    assert r.stats[Reason.BAD_LINE] == 2
+    assert "measurements.dat:4" in r.stats.examples[1]
+
+
+# ----------------------------------------------------------------------------- real data
+
+
+@pytest.fixture
+def vp(real_data):
+    d = real_data / "victoria_park"
+    if not (d / "inputs.dat").exists():
+        pytest.skip(f"Victoria Park data not found in {d}")
+    return VictoriaParkReader(real_data)
+
+
+def _first_seconds(reader, seconds):
+    return itertools.takewhile(lambda e: e.time <= seconds, reader.events())
+
+
+def _rigid_align(a, b):
+    ma, mb = a.mean(0), b.mean(0)
+    U, _, Vt = np.linalg.svd((a - ma).T @ (b - mb))
+    D = np.diag([1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return (a - ma) @ R.T + mb
+
+
+def test_real_dead_reckoning_follows_gps_over_80_s(vp):
+    pose = np.zeros(3)
+    dr, gps = [], []
+    for e in _first_seconds(vp, 80.0):
+        if isinstance(e, Odometry):
+            pose = geo.compose(pose, e.delta)
+        elif isinstance(e, PositionFix) and not e.jump:
+            dr.append(pose[:2].copy())
+            gps.append(e.xy)
+    dr, gps = np.array(dr), np.array(gps)
+    travelled = np.linalg.norm(np.diff(dr, axis=0), axis=1).sum()
+    assert travelled > 100.0  # the car really moves in these 80 s
+    err = np.linalg.norm(_rigid_align(dr, gps) - gps, axis=1)
+    assert np.median(err) < 3.0 and np.max(err) < 6.0
+
+
+def _successive_scan_agreement(reader, seconds):
+    pose = np.zeros(3)
+    scans = []
+    for e in _first_seconds(reader, seconds):
+        if isinstance(e, Odometry):
+            pose = geo.compose(pose, e.delta)
+        elif isinstance(e, Detections) and e.measurements:
+            z = np.array([m.z for m in e.measurements])
+            pts = np.stack([z[:, 0] * np.cos(z[:, 1]), z[:, 0] * np.sin(z[:, 1])], -1)
+            scans.append(
+                geo.transform_point(pose, geo.transform_point(e.measurements[0].sensor, pts))
+            )
+    d = []
+    for a, b in zip(scans[:-1], scans[1:], strict=True):
+        nn = np.linalg.norm(a[:, None] - b[None], axis=2).min(1)
+        d.extend(nn[nn < 1.0])
+    return np.median(d), len(d)
+
+
+def test_real_successive_scans_agree_with_bearing_minus_half_pi(vp, real_data):
+    med, n = _successive_scan_agreement(vp, 60.0)
+    assert n > 1000 and med < 0.09
+    # the wrong frame convention (bearing used as is) makes them disagree
+    wrong = VictoriaParkReader(real_data, VictoriaParkConfig(bearing_offset=0.0))
+    med_wrong, _ = _successive_scan_agreement(wrong, 60.0)
+    assert med_wrong > 2 * med
+
+
+def test_real_first_lines_and_counts(vp):
+    ev = list(itertools.islice(vp.events(), 400))
+    assert isinstance(ev[0], PositionFix) or isinstance(ev[0], Detections)
+    first = next(e for e in ev if isinstance(e, Detections))
+    assert first.time == pytest.approx(0.852)
+    np.testing.assert_allclose(first.measurements[0].z, [20.46202, 0.88575 - np.pi / 2])
+    assert first.measurements[0].attrs["diameter"] == pytest.approx(0.35404)
+    assert all(a.time <= b.time for a, b in zip(ev[:-1], ev[1:], strict=True))
