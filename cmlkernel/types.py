@@ -31,14 +31,27 @@ class MeasurementKind(str, Enum):
 
 
 def check_covariance(R: Array, name: str = "covariance") -> None:
-    """Raise :class:`CovarianceError` unless ``R`` is finite, symmetric and positive definite."""
-    if not np.all(np.isfinite(R)):
-        raise NonFiniteError(f"{name} holds non-finite values")
+    """Raise unless ``R`` is finite, square, symmetric and positive definite.
+
+    Cheap for the small matrices of single measurements (closed form up to 2 x 2, a
+    Cholesky factorization beyond).
+    """
     if R.ndim != 2 or R.shape[0] != R.shape[1]:
         raise ShapeError(f"{name} must be square, got shape {R.shape}")
-    scale = max(1.0, float(np.max(np.abs(R)))) if R.size else 1.0
-    if not np.allclose(R, R.T, rtol=1e-9, atol=1e-12 * scale):
+    if not np.isfinite(R).all():
+        raise NonFiniteError(f"{name} holds non-finite values")
+    m = R.shape[0]
+    if m == 1:
+        if not R[0, 0] > 0:
+            raise CovarianceError(f"{name} is not positive definite")
+        return
+    scale = float(np.abs(R).max())
+    if float(np.abs(R - R.T).max()) > 1e-9 * scale:
         raise CovarianceError(f"{name} is not symmetric")
+    if m == 2:
+        if not (R[0, 0] > 0 and R[0, 0] * R[1, 1] - R[0, 1] * R[1, 0] > 0):
+            raise CovarianceError(f"{name} is not positive definite")
+        return
     try:
         np.linalg.cholesky(R)
     except np.linalg.LinAlgError:
