@@ -29,28 +29,36 @@ class PointFeature(FeatureType):
     def measure(self, sensor_pose: Array, x: Array, kind: Hashable) -> Prediction:
         s = np.asarray(sensor_pose, dtype=float)
         x = np.asarray(x, dtype=float)
+        shape = np.broadcast_shapes(s.shape[:-1], x.shape[:-1])
         dx = x[..., 0] - s[..., 0]
         dy = x[..., 1] - s[..., 1]
         q = np.maximum(dx * dx + dy * dy, 1e-18)
         r = np.sqrt(q)
-        b = geo.wrap_angle(np.arctan2(dy, dx) - s[..., 2])
-        shape = np.broadcast_shapes(s.shape[:-1], x.shape[:-1])
-        zero = np.zeros(shape)
-        # rows: d range, d bearing; w.r.t. sensor (x, y, theta) and point (x, y)
-        Hr_s = np.stack(np.broadcast_arrays(-dx / r, -dy / r, zero), -1)
-        Hb_s = np.stack(np.broadcast_arrays(dy / q, -dx / q, zero - 1.0), -1)
-        Hr_f = np.stack(np.broadcast_arrays(dx / r, dy / r), -1)
-        Hb_f = np.stack(np.broadcast_arrays(-dy / q, dx / q), -1)
         if kind == _RB:
-            z = np.stack(np.broadcast_arrays(r, b), -1)
-            return Prediction(z, np.stack([Hr_s, Hb_s], -2), np.stack([Hr_f, Hb_f], -2))
-        if kind == _R:
-            return Prediction(np.broadcast_to(r, shape)[..., None], Hr_s[..., None, :],
-                              Hr_f[..., None, :])
-        if kind == _B:
-            return Prediction(np.broadcast_to(b, shape)[..., None], Hb_s[..., None, :],
-                              Hb_f[..., None, :])
-        raise ValueError(f"point feature cannot explain measurements of kind {kind!r}")
+            rows, rr, rb = 2, 0, 1
+        elif kind == _R:
+            rows, rr, rb = 1, 0, -1
+        elif kind == _B:
+            rows, rr, rb = 1, -1, 0
+        else:
+            raise ValueError(f"point feature cannot explain measurements of kind {kind!r}")
+        z = np.empty(shape + (rows,))
+        Hs = np.zeros(shape + (rows, 3))
+        Hf = np.empty(shape + (rows, 2))
+        if rr >= 0:  # range row: d r / d(sensor x, y, theta), d r / d(point x, y)
+            z[..., rr] = r
+            Hs[..., rr, 0] = -dx / r
+            Hs[..., rr, 1] = -dy / r
+            Hf[..., rr, 0] = dx / r
+            Hf[..., rr, 1] = dy / r
+        if rb >= 0:  # bearing row
+            z[..., rb] = geo.wrap_angle(np.arctan2(dy, dx) - s[..., 2])
+            Hs[..., rb, 0] = dy / q
+            Hs[..., rb, 1] = -dx / q
+            Hs[..., rb, 2] = -1.0
+            Hf[..., rb, 0] = -dy / q
+            Hf[..., rb, 1] = dx / q
+        return Prediction(z, Hs, Hf)
 
     def measurement_angles(self, kind: Hashable) -> tuple[int, ...]:
         if kind == _RB:
