@@ -217,7 +217,9 @@ def test_scnn_commits_to_its_first_choice():
     ms = [measure(true_pose, p, RB, R, label=k) for k, p in enumerate(pts)]
     h = SequentialCompatibilityNN().associate(ekf, ms)
     assert [(p.measurement.label, p.feature_id) for p in h.pairings] == [(0, f1)]
-    assert h.unpaired == (1,) and h.gated == frozenset({1})
+    # given that (wrong) pairing the robot is where it thinks, so the second return is far
+    # from both landmarks: it is not held back from becoming a feature
+    assert h.unpaired == (1,) and h.gated == frozenset()
 
 
 # ---------------------------------------------------------------------------------------

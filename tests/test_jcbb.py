@@ -231,7 +231,7 @@ def test_random_problems_are_ambiguous():
 def test_incremental_joint_nis_equals_direct(seed, linearization):
     rng = np.random.default_rng(100 + seed)
     ekf, ms = random_problem(rng, 6, 6, linearization)
-    jcbb = Jcbb(AssociationConfig(gate_probability=0.999999))
+    jcbb = Jcbb(AssociationConfig(gate_probability=0.999999, new_feature_probability=0.999999))
     compat = jcbb.compatibility(ekf, ms, None)
     # every measurement against every feature, so long hypotheses can be built
     pairs = [(i, j) for i in range(len(ms)) for j in range(len(compat.features))]

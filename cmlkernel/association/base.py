@@ -56,6 +56,11 @@ class AssociationConfig:
         gate_probability: probability of the chi-square gates in (0, 1), used for the
             individual gate of each pairing (dof = measurement size) and for JCBB's joint
             test (dof = stacked size). Default 0.99.
+        new_feature_probability: probability, in [gate_probability, 1), of the wider gate
+            that keeps an unpaired measurement from becoming a new feature: an unpaired
+            measurement inside it for some feature, given the hypothesis's pairings, is
+            reported in ``Hypothesis.gated``. Default 0.99999 (a squared distance of 23
+            for 2 dof, close to the usual 25).
         node_budget: JCBB stops after visiting this many interpretation-tree nodes.
             Default 3000.
         time_budget: JCBB stops after this wall time in seconds. Default 0.05 s.
@@ -71,6 +76,7 @@ class AssociationConfig:
     """
 
     gate_probability: float = 0.99
+    new_feature_probability: float = 0.99999
     node_budget: int = 3000
     time_budget: float = 0.05
     fallback: FallbackPolicy = FallbackPolicy.BEST
@@ -83,6 +89,11 @@ class AssociationConfig:
         p = self.gate_probability
         if not isinstance(p, (int, float)) or isinstance(p, bool) or not 0.0 < float(p) < 1.0:
             raise ConfigError(f"must be a probability in (0, 1), got {p!r}", key="gate_probability")
+        q = self.new_feature_probability
+        if (not isinstance(q, (int, float)) or isinstance(q, bool)
+                or not float(p) <= float(q) < 1.0):
+            raise ConfigError(f"must be a probability in [gate_probability, 1), got {q!r}",
+                              key="new_feature_probability")
         if not isinstance(self.node_budget, int) or self.node_budget < 1:
             raise ConfigError(f"must be a positive integer, got {self.node_budget!r}",
                               key="node_budget")
@@ -135,8 +146,10 @@ class Hypothesis:
         pairings: measurement-feature pairings, in measurement order.
         unpaired: indices (into the measurement batch) of measurements paired with nothing.
         gated: the unpaired measurements that must not initialize a feature in this step:
-            those individually compatible with some existing feature (ambiguous), and for
-            known association those without a label (no true feature: clutter).
+            those that gate with some existing feature -- inside the ``new_feature_probability``
+            gate of the pairing's Mahalanobis distance conditioned on the hypothesis's
+            pairings (the increment of the joint NIS that pairing would add) -- and, for
+            known association, those without a label (no true feature: clutter).
         joint_nis: joint normalized innovation squared of the pairings
             (``nu^T S^-1 nu`` of the stacked innovation); 0 when there are none.
         dof: stacked measurement size of the pairings (degrees of freedom of joint_nis).

@@ -78,6 +78,8 @@ class Compatibility:
             explain the measurement's kind or its pre-gate refused the pair.
         gate: ``(m, f)`` individual compatibility (``d2`` inside the chi-square gate).
         threshold: ``(m,)`` the chi-square gate of each measurement (dof = its size).
+        near: ``(m, f)`` ``d2`` inside the wider new-feature gate (a superset of ``gate``).
+        near_threshold: ``(m,)`` the new-feature gate of each measurement.
     """
 
     measurements: tuple[Measurement, ...]
@@ -85,6 +87,8 @@ class Compatibility:
     d2: Array
     gate: NDArray[np.bool_]
     threshold: Array
+    near: NDArray[np.bool_]
+    near_threshold: Array
     _where: dict[tuple[int, int], tuple[int, int, int]]
     _blocks: list[_Block]
 
@@ -183,6 +187,7 @@ def individual_compatibility(
     measurements: Sequence[Measurement],
     features: Sequence[Entity],
     chi2: ChiSquareTable,
+    near_chi2: ChiSquareTable | None = None,
 ) -> Compatibility:
     """Mahalanobis distance of every measurement-feature pair, vectorized per group.
 
@@ -191,6 +196,7 @@ def individual_compatibility(
         measurements: the batch ``(m)``; kinds and sizes may differ.
         features: candidate feature entities ``(f)`` (see :func:`candidate_features`).
         chi2: the gate quantiles (probability of the individual gate).
+        near_chi2: the quantiles of the wider new-feature gate (default: ``chi2``).
 
     Returns:
         the :class:`Compatibility` of the ``m x f`` pairs.
@@ -199,11 +205,13 @@ def individual_compatibility(
     m, f = len(measurements), len(features)
     d2 = np.full((m, f), np.inf)
     threshold = np.array([chi2(mm.dim) for mm in measurements])
+    near_t = threshold if near_chi2 is None else np.array([near_chi2(mm.dim)
+                                                            for mm in measurements])
     where: dict[tuple[int, int], tuple[int, int, int]] = {}
     blocks: list[_Block] = []
     if m == 0 or f == 0:
         return Compatibility(tuple(measurements), tuple(features), d2, d2 < 0, threshold,
-                             where, blocks)
+                             d2 < 0, near_t, where, blocks)
     P = state.cov
     robot = state.robot.copy()
     lin = jacobian_points(ekf, features)
@@ -259,7 +267,9 @@ def individual_compatibility(
             for a, b in np.argwhere(np.isfinite(dist)):
                 where[(rows_l[a], cols_l[b])] = (bi, int(a), int(b))
     gate = d2 <= threshold[:, None]
-    return Compatibility(tuple(measurements), tuple(features), d2, gate, threshold, where, blocks)
+    near = gate | (d2 <= near_t[:, None])
+    return Compatibility(tuple(measurements), tuple(features), d2, gate, threshold, near, near_t,
+                         where, blocks)
 
 
 # ---------------------------------------------------------------------------------------
@@ -499,27 +509,37 @@ def joint_nis(ekf: Ekf, pairings: Sequence[Pairing]) -> tuple[float, int]:
 # shared by the associators
 # ---------------------------------------------------------------------------------------
 def gated_pairs(compat: Compatibility) -> list[tuple[int, int]]:
-    """Every individually compatible ``(measurement, candidate column)`` pair, by row."""
-    return [(int(i), int(j)) for i, j in np.argwhere(compat.gate)]
+    """Every ``(measurement, candidate column)`` pair inside the new-feature gate (which
+    contains the individually compatible pairs), by row."""
+    return [(int(i), int(j)) for i, j in np.argwhere(compat.near)]
 
 
 def hypothesis_from(
     compat: Compatibility,
-    jc: JointCompatibility | None,
+    jc: JointCompatibility,
     chosen: Sequence[int],
-    nis: float,
-    dof: int,
     nodes: int,
     budget_hit: bool = False,
     fallback: str | None = None,
 ) -> Hypothesis:
-    """Assemble a :class:`Hypothesis` from the pairing indices ``chosen`` of ``jc``: the
-    unpaired measurements, and among them those individually compatible with some
-    candidate (``gated``)."""
-    pairings = jc.pairings(chosen) if jc is not None else ()
-    paired = {jc.pairs[q][0] for q in chosen} if jc is not None else set()
+    """Assemble a :class:`Hypothesis` from the pairing indices ``chosen`` of ``jc``.
+
+    The joint NIS is that of ``chosen`` (``jc`` is left holding it). An unpaired
+    measurement is ``gated`` when some pairing of it inside the new-feature gate stays
+    there once conditioned on ``chosen``: the joint-NIS increment it would add (its squared
+    Mahalanobis distance given the other pairings) is at most ``compat.near_threshold``.
+    """
+    jc.reset()
+    for q in chosen:
+        jc.push(q, test=False)
+    paired = {jc.pairs[q][0] for q in chosen}
     unpaired = tuple(i for i in range(len(compat.measurements)) if i not in paired)
-    ambiguous = {int(i) for i in np.flatnonzero(compat.gate.any(axis=1))}
-    gated = frozenset(i for i in unpaired if i in ambiguous)
-    return Hypothesis(pairings, unpaired, gated, float(nis), int(dof), int(nodes),
-                      budget_hit, fallback)
+    gated = set()
+    for i in unpaired:
+        for j in np.flatnonzero(compat.near[i]):
+            ext = jc.extend(jc.index[(i, int(j))])
+            if ext is None or ext[0] - jc.nis <= compat.near_threshold[i]:
+                gated.add(i)
+                break
+    return Hypothesis(jc.pairings(), unpaired, frozenset(gated), float(jc.nis), int(jc.M),
+                      int(nodes), budget_hit, fallback)

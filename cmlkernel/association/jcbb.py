@@ -25,18 +25,12 @@ one failed test per candidate; from then on it stops after ``node_budget`` nodes
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from cmlkernel.association.base import FallbackPolicy, Hypothesis
 from cmlkernel.association.compatibility import JointCompatibility, hypothesis_from
 from cmlkernel.association.nn import GatedAssociator, sequential_compatibility
-from cmlkernel.types import Measurement
-
-if TYPE_CHECKING:
-    from cmlkernel.ekf import Ekf
 
 
 class _BudgetExhausted(Exception):
@@ -51,17 +45,7 @@ class Jcbb(GatedAssociator):
             pre-filter and the unique-feature rule (:class:`AssociationConfig`).
     """
 
-    def associate(
-        self,
-        ekf: Ekf,
-        measurements: Sequence[Measurement],
-        candidates: Sequence[int] | None = None,
-    ) -> Hypothesis:
-        compat = self.compatibility(ekf, measurements, candidates)
-        jc = self.joint(ekf, compat)
-        return self.search(jc)
-
-    def search(self, jc: JointCompatibility) -> Hypothesis:
+    def solve(self, jc: JointCompatibility) -> Hypothesis:
         """Branch and bound over the pairings of ``jc`` (see the module docstring)."""
         cfg = self.config
         compat = jc.compat
@@ -71,7 +55,7 @@ class Jcbb(GatedAssociator):
         feature_of = [j for _, j in jc.pairs]
         T = len(levels)
         if T == 0:  # nothing gates: no tree to search
-            return hypothesis_from(compat, jc, [], 0.0, 0, 0)
+            return hypothesis_from(compat, jc, [], 0)
         remaining = np.arange(T, -1, -1)  # levels left from level t (inclusive)
         used = np.zeros(len(compat.features), dtype=bool)
         unique = cfg.unique_features
@@ -124,7 +108,5 @@ class Jcbb(GatedAssociator):
             fallback = cfg.fallback.value
             if cfg.fallback is FallbackPolicy.SCNN:
                 hyp, tests = sequential_compatibility(jc, levels, unique)
-                return hypothesis_from(compat, jc, hyp, jc.nis, jc.M, nodes + tests,
-                                       True, fallback)
-        dof = int(sum(jc.sizes[q] for q in best_hyp))
-        return hypothesis_from(compat, jc, best_hyp, best_nis, dof, nodes, budget_hit, fallback)
+                return hypothesis_from(compat, jc, hyp, nodes + tests, True, fallback)
+        return hypothesis_from(compat, jc, best_hyp, nodes, budget_hit, fallback)

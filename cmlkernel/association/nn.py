@@ -45,6 +45,7 @@ class GatedAssociator:
     def __init__(self, config: AssociationConfig | None = None):
         self.config = config or AssociationConfig()
         self.chi2 = ChiSquareTable(self.config.gate_probability)
+        self.near_chi2 = ChiSquareTable(self.config.new_feature_probability)
 
     def compatibility(
         self, ekf: Ekf, measurements: Sequence[Measurement], candidates: Sequence[int] | None
@@ -52,11 +53,29 @@ class GatedAssociator:
         """Validated individual compatibility of ``measurements`` with the candidates."""
         validate_measurements(measurements)
         feats = candidate_features(ekf, measurements, candidates, self.config)
-        return individual_compatibility(ekf, measurements, feats, self.chi2)
+        return individual_compatibility(ekf, measurements, feats, self.chi2, self.near_chi2)
 
     def joint(self, ekf: Ekf, compat: Compatibility) -> JointCompatibility:
-        """The incremental joint test over every individually compatible pair."""
+        """The incremental joint test over every pair inside the new-feature gate."""
         return JointCompatibility(ekf, compat, gated_pairs(compat), self.chi2)
+
+    def associate(
+        self,
+        ekf: Ekf,
+        measurements: Sequence[Measurement],
+        candidates: Sequence[int] | None = None,
+    ) -> Hypothesis:
+        """Pair ``measurements`` with the candidate features (see :class:`Associator`)."""
+        if not measurements:
+            return Hypothesis()
+        compat = self.compatibility(ekf, measurements, candidates)
+        if not compat.near.any():  # nothing near any feature: every measurement is new
+            return Hypothesis(unpaired=tuple(range(len(measurements))))
+        return self.solve(self.joint(ekf, compat))
+
+    def solve(self, jc: JointCompatibility) -> Hypothesis:
+        """The hypothesis of this method over the candidate pairings of ``jc``."""
+        raise NotImplementedError
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.config})"
@@ -67,25 +86,21 @@ class NearestNeighbour(GatedAssociator):
     Mahalanobis distance, each measurement and (with ``unique_features``) each feature at
     most once. No joint test; the reported joint NIS is that of the result."""
 
-    def associate(
-        self,
-        ekf: Ekf,
-        measurements: Sequence[Measurement],
-        candidates: Sequence[int] | None = None,
-    ) -> Hypothesis:
-        compat = self.compatibility(ekf, measurements, candidates)
-        jc = self.joint(ekf, compat)
-        order = sorted(range(jc.n_pairs), key=lambda q: compat.d2[jc.pairs[q]])
+    def solve(self, jc: JointCompatibility) -> Hypothesis:
+        compat = jc.compat
+        order = sorted((q for q in range(jc.n_pairs) if compat.gate[jc.pairs[q]]),
+                       key=lambda q: compat.d2[jc.pairs[q]])
         used_m: set[int] = set()
         used_f: set[int] = set()
+        chosen = []
         for q in order:
             i, j = jc.pairs[q]
             if i in used_m or (self.config.unique_features and j in used_f):
                 continue
-            if jc.push(q, test=False):
-                used_m.add(i)
-                used_f.add(j)
-        return hypothesis_from(compat, jc, jc.hypothesis, jc.nis, jc.M, jc.n_pairs)
+            chosen.append(q)
+            used_m.add(i)
+            used_f.add(j)
+        return hypothesis_from(compat, jc, chosen, len(order))
 
 
 def sequential_compatibility(
@@ -117,17 +132,10 @@ class SequentialCompatibilityNN(GatedAssociator):
     paired with its nearest individually compatible feature that passes the joint
     chi-square test together with the pairings already made, or left unpaired."""
 
-    def associate(
-        self,
-        ekf: Ekf,
-        measurements: Sequence[Measurement],
-        candidates: Sequence[int] | None = None,
-    ) -> Hypothesis:
-        compat = self.compatibility(ekf, measurements, candidates)
-        jc = self.joint(ekf, compat)
-        hyp, tests = sequential_compatibility(jc, range(len(measurements)),
+    def solve(self, jc: JointCompatibility) -> Hypothesis:
+        hyp, tests = sequential_compatibility(jc, range(len(jc.compat.measurements)),
                                               self.config.unique_features)
-        return hypothesis_from(compat, jc, hyp, jc.nis, jc.M, tests)
+        return hypothesis_from(jc.compat, jc, hyp, tests)
 
 
 class KnownAssociation:
