@@ -258,7 +258,9 @@ class Ekf:
             ) from None
         # W = P H^T L^-T  (n x M);  K = W L^-1;  dx = W L^-1 nu
         PHt_kept = PHt.copy() if self.joseph else PHt
-        W = blas.dtrsm(1.0, L, PHt, side=1, lower=1, trans_a=1, overwrite_b=not self.joseph)
+        # L in Fortran order: dtrsm on a C-ordered factor is ~100x slower (OpenBLAS)
+        W = blas.dtrsm(1.0, np.asfortranarray(L), PHt, side=1, lower=1, trans_a=1,
+                       overwrite_b=not self.joseph)
         v = solve_triangular(L, lin.nu, lower=True, check_finite=False)
         nis = float(v @ v)
         s.mean[:] += W @ v
