@@ -20,6 +20,8 @@ from cmlkernel.errors import CmlError
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("sensors.sim.command", "run the built-in demo loop and write its outputs"),
     "simulate": ("sensors.sim.command", "run a scenario file (YAML/TOML) and write outputs"),
+    "scanmatch": ("sensors.scanmatch.command",
+                  "scan-matching baseline (distance transform + simplex, ICP) on a log"),
 }
 
 
