@@ -453,3 +453,17 @@ def test_occupancy_grid_marks_hits_occupied_and_beams_free():
     mids = sp[:2] + 0.5 * (hits - sp[:2])
     assert np.mean([cell(x) < 0.5 for x in mids]) > 0.9
     assert 0.0 < grid.occupied_fraction() < 0.5
+
+
+def test_cropping_the_local_map_does_not_change_the_match():
+    scans, truth, odo = _room_run(n=10, seed=4)
+    out = []
+    for crop in (1.0, None):
+        cfg = ScanMatchConfig(local_map=LocalMapConfig(crop_margin=crop),
+                              prediction=PredictionConfig(mode="off"))
+        s = ScanMatchSlam(cfg, initial_pose=truth[0])
+        for scan, u in zip(scans, odo, strict=True):
+            s.step(scan, u)
+        out.append(s.trajectory[1])
+    e = geo.pose_difference(out[0], out[1])
+    assert np.abs(e[:, :2]).max() < 2e-3 and np.abs(e[:, 2]).max() < np.deg2rad(0.05)

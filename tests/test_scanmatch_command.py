@@ -13,9 +13,9 @@ from cmlkernel import geometry as geo
 from cmlkernel.cli import main
 from cmlkernel.outputs import read_tum
 from sensors.logs.urg import UrgConfig
+from sensors.sim.raycast import cast_rays
 from tests.conftest import data_dir
 from tests.test_scanmatch import ROOM
-from sensors.sim.raycast import cast_rays
 
 FIELDS = ("rpe_trans_m", "rpe_rot_deg", "scan_ms_median")
 

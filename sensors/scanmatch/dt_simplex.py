@@ -65,7 +65,7 @@ class DtSimplexConfig:
     xatol: float = 1e-4
     fatol: float = 1e-7
     max_iterations: int = 600
-    restarts: int = 1
+    restarts: int = 0
     subsample_cell: float = 0.0
     min_points: int = 20
     inlier_distance: float = 0.1

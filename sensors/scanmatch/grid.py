@@ -76,7 +76,9 @@ class DistanceGrid:
         if pts.shape[0] == 0:
             raise ShapeError("DistanceGrid: needs at least one obstacle point")
         h = cfg.cell_size
-        lo = pts.min(0) - cfg.margin
+        # cell centres on the lattice h * Z^2 of the frame, so that grids of overlapping
+        # point sets share their raster (and their quantization)
+        lo = np.floor((pts.min(0) - cfg.margin) / h) * h
         hi = pts.max(0) + cfg.margin
         shape = np.floor((hi - lo) / h).astype(int) + 2  # at least 2 x 2 for bilinear
         occupied = np.zeros((shape[1], shape[0]), dtype=bool)
@@ -121,15 +123,17 @@ class DistanceGrid:
         self._hi = np.array([cols - 1, rows - 1], dtype=float)
         # clip just below the last centre so that the lower-left corner index stays valid
         self._hi_col = (self._hi * (1.0 - 1e-12))[:, None]
-        # Bilinear patch per cell (lower-left corner c00): d = a + b u + c v + e u v.
+        # Bilinear patch per cell (lower-left corner d00): d = a + b u + c v + e u v with
+        # a = d00, b = d10 - d00, c = d01 - d00, e = d11 - d10 - d01 + d00.
         d = self.distance
-        c00, c10 = d[:-1, :-1], d[:-1, 1:]
-        c01, c11 = d[1:, :-1], d[1:, 1:]
-        coef = np.zeros((rows, cols, 4))
-        coef[:-1, :-1, 0] = c00
-        coef[:-1, :-1, 1] = c10 - c00
-        coef[:-1, :-1, 2] = c01 - c00
-        coef[:-1, :-1, 3] = c11 - c10 - c01 + c00
+        coef = np.empty((rows, cols, 4))
+        coef[..., 0] = d
+        np.subtract(d[:, 1:], d[:, :-1], out=coef[:, :-1, 1])
+        coef[:, -1, 1] = 0.0
+        np.subtract(d[1:], d[:-1], out=coef[:-1, :, 2])
+        coef[-1, :, 2] = 0.0
+        np.subtract(coef[1:, :, 1], coef[:-1, :, 1], out=coef[:-1, :, 3])
+        coef[-1, :, 3] = 0.0
         self._coef = coef.reshape(-1, 4)
 
     @property

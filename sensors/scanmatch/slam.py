@@ -68,12 +68,17 @@ class LocalMapConfig:
         keyframe_angle: ... or turned this much from it (rad); both 0 make every scan one.
         map_cell: the union of keyframe points is thinned to one point per square of this
             edge (m) before matching; 0 keeps all.
+        crop_margin: reference points further than this outside the bounding box of the
+            current scan at its predicted pose are left out of the reference (m); they
+            cannot be near a current point unless the match moves it further. None
+            keeps the whole local map (and lets an unchanged map be reused).
     """
 
     scans: int = 5
     keyframe_distance: float = 0.3
     keyframe_angle: float = 0.2
     map_cell: float = 0.03
+    crop_margin: float | None = 1.0
 
     def __post_init__(self) -> None:
         if self.scans < 1:
@@ -255,7 +260,7 @@ class ScanMatchSlam:
                 kp, kc = predict_overlap(kf.points, pts, rel, kf.view, view, cfg.prediction)
                 keep_cur |= kc
                 parts.append(geo.transform_point(kf.pose, kf.points[kp]))
-            ref = np.concatenate(parts) if parts else np.zeros((0, 2))
+            ref = self._crop(np.concatenate(parts) if parts else np.zeros((0, 2)), pts, predicted)
             cur = pts[keep_cur]
             if len(cur) < self.min_points or len(ref) < self.min_points:
                 self.status_counts["prediction_fallback"] += 1
@@ -265,14 +270,35 @@ class ScanMatchSlam:
                 prepared = self._matcher.prepare(ref)  # type: ignore[union-attr]
         if not predict:
             cur = pts
-            if self._cache is not None and self._cache[0] == self._generation:
+            cacheable = cfg.local_map.crop_margin is None
+            if cacheable and self._cache is not None and self._cache[0] == self._generation:
                 prepared = self._cache[1]
             else:
                 ref = np.concatenate([geo.transform_point(k.pose, k.points) for k in kfs])
+                ref = self._crop(ref, pts, predicted)
+                if len(ref) < self.min_points:
+                    return MatchResult(
+                        predicted.copy(),
+                        MatchStatus.TOO_FEW_POINTS,
+                        f"{len(ref)} local-map points near the scan < min_points {self.min_points}",
+                        n_points=len(pts),
+                    )
                 ref = ref[voxel_subsample(ref, cfg.local_map.map_cell)]
                 prepared = self._matcher.prepare(ref)  # type: ignore[union-attr]
-                self._cache = (self._generation, prepared)
+                if cacheable:
+                    self._cache = (self._generation, prepared)
         return self._matcher.match(prepared, cur, predicted)  # type: ignore[union-attr,arg-type]
+
+    def _crop(self, ref: Array, pts: Array, predicted: Array) -> Array:
+        """Reference points ``(m, 2)`` within ``crop_margin`` of the bounding box of the
+        current points ``pts`` (robot frame) placed at ``predicted``."""
+        margin = self.config.local_map.crop_margin
+        if margin is None or len(ref) == 0:
+            return ref
+        w = geo.transform_point(predicted, pts)
+        lo, hi = w.min(0) - margin, w.max(0) + margin
+        keep = np.all((ref >= lo) & (ref <= hi), axis=1)
+        return ref[keep]
 
     def _maybe_keyframe(self, pts: Array, view: ScannerView) -> bool:
         lm = self.config.local_map
