@@ -20,6 +20,11 @@ from cmlkernel.errors import CmlError
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("sensors.sim.command", "run the built-in demo loop and write its outputs"),
     "simulate": ("sensors.sim.command", "run a scenario file (YAML/TOML) and write outputs"),
+    "cross-check": ("cmlkernel.smoothing_command",
+                    "cross-check a run record with GTSAM smoothing (batch LM and iSAM2)"),
+    "nees": ("sensors.sim.nees_command", "Monte Carlo consistency (NEES) study of a scenario"),
+    "bench": ("sensors.sim.bench_command", "run every benchmark scenario and tabulate results"),
+    "run": ("sensors.logs.command", "run CML on a real log (victoria-park, utias, carmen, urg)"),
     "scanmatch": ("sensors.scanmatch.command",
                   "scan-matching baseline (distance transform + simplex, ICP) on a log"),
 }

@@ -103,7 +103,7 @@ def test_rear_axle_origin_puts_the_laser_offset_in_the_sensor_pose():
     cfg = VictoriaParkConfig(origin=VehicleOrigin.REAR_AXLE, range_to_centre=True)
     dets = list(VictoriaParkReader(FIX / "victoria_park", cfg).detections())
     m = dets[0].measurements[0]
-    np.testing.assert_allclose(m.sensor, [0.95, 0.5, 0.0])
+    np.testing.assert_allclose(m.sensor, [3.78, 0.5, 0.0])
     assert m.z[0] == pytest.approx(10.0 + 0.15)
 
 
@@ -197,3 +197,39 @@ def test_real_first_lines_and_counts(vp):
     np.testing.assert_allclose(first.measurements[0].z, [20.46202, 0.88575 - np.pi / 2])
     assert first.measurements[0].attrs["diameter"] == pytest.approx(0.35404)
     assert all(a.time <= b.time for a, b in zip(ev[:-1], ev[1:], strict=True))
+
+
+def _turning_agreement(reader, seconds):
+    """Median nearest-neighbour distance of tree detections of successive scans taken while
+    the car turns faster than 0.2 rad/s, projected with dead reckoning."""
+    pose = np.zeros(3)
+    prev = None
+    d = []
+    heading_prev, t_prev = 0.0, None
+    for e in _first_seconds(reader, seconds):
+        if isinstance(e, Odometry):
+            pose = geo.compose(pose, e.delta)
+        elif isinstance(e, Detections) and e.measurements:
+            z = np.array([m.z for m in e.measurements])
+            pts = np.stack([z[:, 0] * np.cos(z[:, 1]), z[:, 0] * np.sin(z[:, 1])], -1)
+            w = geo.transform_point(pose, pts)
+            turning = (
+                t_prev is not None
+                and abs(geo.wrap_angle(pose[2] - heading_prev)) / max(e.time - t_prev, 1e-3) > 0.2
+            )
+            if prev is not None and turning:
+                nn = np.linalg.norm(prev[:, None] - w[None], axis=2).min(1)
+                d.extend(nn[nn < 2.0])
+            prev, heading_prev, t_prev = w, pose[2], e.time
+    return float(np.median(d)), len(d)
+
+
+def test_real_laser_offset_is_ahead_of_the_front_axle(vp, real_data):
+    """The laser sits a = 3.78 m ahead of the rear axle (0.95 m ahead of the front axle):
+    with it, trees seen in successive scans during turns agree about twice as well as with
+    a = 0.95 m from the rear axle."""
+    good, n = _turning_agreement(vp, 150.0)
+    wrong = VictoriaParkReader(real_data, VictoriaParkConfig(car=CarModel(a=0.95)))
+    bad, _ = _turning_agreement(wrong, 150.0)
+    assert n > 300
+    assert good < 0.16 and bad > 1.5 * good

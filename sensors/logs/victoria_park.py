@@ -74,6 +74,12 @@ class VehicleOrigin(str, Enum):
 class CarModel:
     """Geometry of the utility car (dataset documentation).
 
+    The laser is ``a`` = 3.78 m ahead of the rear axle, i.e. 0.95 m ahead of the front
+    axle (the figure the data README gives as "ahead of the rear axle"). The log decides:
+    tree detections of successive scans taken while the car turns, projected with dead
+    reckoning, agree to 0.125 m (median, first 400 s) with a = 3.78 m but only to 0.27 m
+    with a = 0.95 m; agreement is flat from 3.8 m on and worse below.
+
     Attributes:
         a: laser ahead of the rear axle (m).
         b: laser beside the rear axle centre, to the left (m).
@@ -81,7 +87,7 @@ class CarModel:
         L: wheel base (m).
     """
 
-    a: float = 0.95
+    a: float = 3.78
     b: float = 0.5
     H: float = 0.76
     L: float = 2.83

@@ -1,0 +1,839 @@
+"""``cml run``: CML on a real log (Victoria Park, UTIAS MRCLAM, CARMEN, URG rover).
+
+``cml run --dataset victoria-park | utias --robot N | carmen FILE | urg FILE
+[--data-dir DIR] [--config YAML] [--out DIR] [--skip-bad-lines] [--max-time S]``
+
+A reader of :mod:`sensors.logs` streams the log's events; motion between two
+observations is compounded into one increment (exactly what successive EKF predictions
+would do), and every observation becomes one :meth:`cmlkernel.pipeline.Cml.step`.
+Association is never given: the defaults use JCBB; measurement labels (UTIAS barcodes) are
+used only to score it. Laser scans (CARMEN, URG) go through a scan front end first
+(line segments when a LINE feature type is registered, or point features from small
+clusters).
+
+Outputs in ``--out`` (default ``out/<dataset>``): ``config.yaml`` (the resolved
+configuration), ``trajectory.tum`` (the estimated robot pose after every step),
+``map.png`` and, last, ``summary.json`` with ``n_features_mapped``, ``realtime_factor``
+(log duration / processing time) and, where the log has a reference,
+``ate_vs_gps_m`` (Victoria Park, after the best rigid alignment, over GPS fix times without
+the jumping fixes; ``ate_vs_gps_all_m`` with them), ``ate_rmse_m``, ``robot_nees_mean``,
+``landmark_error_median_m`` and ``false_association_rate`` (UTIAS, against Vicon and the
+landmark survey), ``rpe_trans_m`` and ``rpe_rot_deg`` (CARMEN, against the log's corrected
+poses over scan pairs 1 to 10 s apart).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from enum import Enum, unique
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.linalg import cho_factor, cho_solve
+
+from cmlkernel import geometry as geo
+from cmlkernel.config import from_mapping, read_mapping, save_yaml
+from cmlkernel.ekf import motion_increment
+from cmlkernel.errors import CmlError, ConfigError
+from cmlkernel.metrics import align_rigid, ate_rmse, relative_pose_errors
+from cmlkernel.outputs import plot_map, write_json, write_tum
+from cmlkernel.pipeline import Cml, FilterConfig, ImmediateInitializer
+from cmlkernel.types import (
+    Detections,
+    GroundTruth,
+    Measurement,
+    MeasurementKind,
+    Odometry,
+    Velocity,
+)
+from sensors.laser import Scan
+from sensors.logs.carmen import CarmenConfig, CarmenReader
+from sensors.logs.common import Event, PositionFix, SonarReturns, resolve_data_dir
+from sensors.logs.urg import UrgConfig, UrgReader
+from sensors.logs.utias import UtiasConfig, UtiasReader
+from sensors.logs.victoria_park import VictoriaParkConfig, VictoriaParkReader
+
+Array = NDArray[np.float64]
+
+
+@unique
+class Dataset(str, Enum):
+    """Logs ``cml run`` knows."""
+
+    VICTORIA_PARK = "victoria-park"
+    UTIAS = "utias"
+    CARMEN = "carmen"
+    URG = "urg"
+
+
+# ----------------------------------------------------------------------------- config
+
+
+@dataclass(frozen=True)
+class ProvisionalConfig:
+    """Pruning of features that are not seen again (spurious detections).
+
+    A new feature is provisional until it has been paired ``min_observations`` times;
+    one still provisional ``window`` seconds after its creation is removed from the state.
+
+    Attributes:
+        min_observations: pairings that confirm a feature (0 disables pruning).
+        window: seconds a provisional feature has to collect them.
+    """
+
+    min_observations: int = 0
+    window: float = 5.0
+
+
+@unique
+class ScanFrontEnd(str, Enum):
+    """How laser scans become measurements."""
+
+    SEGMENTS = "segments"  #: line segments (needs a LINE feature type)
+    CLUSTERS = "clusters"  #: small clusters as range-bearing points (poles, legs, corners)
+
+
+@dataclass(frozen=True)
+class ScanFrontEndConfig:
+    """Scan front end of the laser logs.
+
+    Attributes:
+        kind: line segments or point clusters.
+        breakpoint_distance: successive returns farther apart start a new cluster (m).
+        min_points: smallest cluster kept.
+        max_cluster_size: largest extent of a point cluster (m).
+        sigma_range: range standard deviation of a cluster centre (m).
+        sigma_bearing: bearing standard deviation of a cluster centre (rad).
+        min_segment_length: shortest segment kept (m).
+    """
+
+    kind: ScanFrontEnd = ScanFrontEnd.SEGMENTS
+    breakpoint_distance: float = 0.2
+    min_points: int = 3
+    max_cluster_size: float = 0.3
+    sigma_range: float = 0.05
+    sigma_bearing: float = float(np.deg2rad(1.0))
+    min_segment_length: float = 0.5
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """Options of the run loop.
+
+    Attributes:
+        max_time: stop after this many seconds of log (``None``: the whole log).
+        provisional: pruning of unconfirmed features.
+        record: keep the pipeline's run record (``record.jsonl``; memory grows with the
+            run).
+        min_step_interval: observations closer than this to the previous step (s) are
+            skipped (``0``: use every observation).
+    """
+
+    max_time: float | None = None
+    provisional: ProvisionalConfig = field(default_factory=ProvisionalConfig)
+    record: bool = False
+    min_step_interval: float = 0.0
+
+
+@dataclass(frozen=True)
+class VictoriaParkRun:
+    """``cml run --dataset victoria-park`` configuration."""
+
+    reader: VictoriaParkConfig = field(default_factory=VictoriaParkConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    run: RunOptions = field(default_factory=RunOptions)
+
+
+@dataclass(frozen=True)
+class UtiasRun:
+    """``cml run --dataset utias`` configuration."""
+
+    reader: UtiasConfig = field(default_factory=UtiasConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    run: RunOptions = field(default_factory=RunOptions)
+
+
+@dataclass(frozen=True)
+class CarmenRun:
+    """``cml run --dataset carmen`` configuration."""
+
+    reader: CarmenConfig = field(default_factory=CarmenConfig)
+    frontend: ScanFrontEndConfig = field(default_factory=ScanFrontEndConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    run: RunOptions = field(default_factory=RunOptions)
+
+
+@dataclass(frozen=True)
+class UrgRun:
+    """``cml run --dataset urg`` configuration."""
+
+    reader: UrgConfig = field(default_factory=UrgConfig)
+    frontend: ScanFrontEndConfig = field(default_factory=ScanFrontEndConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    run: RunOptions = field(default_factory=RunOptions)
+
+
+RUN_CONFIGS: dict[Dataset, type] = {
+    Dataset.VICTORIA_PARK: VictoriaParkRun,
+    Dataset.UTIAS: UtiasRun,
+    Dataset.CARMEN: CarmenRun,
+    Dataset.URG: UrgRun,
+}
+
+#: default configuration file of each dataset, in ``sensors/logs/configs``
+DEFAULT_CONFIGS: dict[Dataset, str] = {
+    Dataset.VICTORIA_PARK: "victoria_park.yaml",
+    Dataset.UTIAS: "utias.yaml",
+    Dataset.CARMEN: "carmen.yaml",
+    Dataset.URG: "urg.yaml",
+}
+
+
+def default_config_data(dataset: Dataset) -> dict[str, Any]:
+    """The packaged default configuration of ``dataset`` as plain data."""
+    ref = resources.files("sensors.logs") / "configs" / DEFAULT_CONFIGS[dataset]
+    with resources.as_file(ref) as path:
+        return read_mapping(path)
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def load_run_config(dataset: Dataset, path: Path | None = None) -> Any:
+    """The run configuration of ``dataset``: the packaged defaults, overridden key by key by
+    the YAML/TOML file ``path`` when given.
+
+    Raises:
+        ConfigError: naming the file and the key path.
+    """
+    data = default_config_data(dataset)
+    source = "defaults"
+    if path is not None:
+        data = _merge(data, read_mapping(path))
+        source = str(path)
+    try:
+        return from_mapping(RUN_CONFIGS[dataset], data)
+    except ConfigError as e:
+        raise ConfigError(e.message, e.key, source) from None
+
+
+# ----------------------------------------------------------------------------- loop pieces
+
+
+class MotionAccumulator:
+    """Compounds motion events into one robot-frame increment with its covariance.
+
+    ``x (+) u1 (+) u2`` with ``cov = J1 cov J1^T + J2 Q2 J2^T``: one EKF prediction with
+    the result equals the successive predictions (the robot block only depends on the
+    increments).
+    """
+
+    def __init__(self) -> None:
+        self.delta = np.zeros(3)
+        self.cov = np.zeros((3, 3))
+        self.time: float | None = None
+        self.count = 0
+
+    def add(self, motion: Odometry | Velocity) -> None:
+        u, Q = motion_increment(motion)
+        new, J1, J2 = geo.compose(self.delta, u, jacobians=True)
+        self.cov = J1 @ self.cov @ J1.T + J2 @ Q @ J2.T
+        self.delta = new
+        self.time = motion.time
+        self.count += 1
+
+    def take(self) -> Odometry | None:
+        """The compounded increment (``None`` when nothing was added), and reset."""
+        if self.count == 0:
+            return None
+        out = Odometry(
+            delta=self.delta, cov=0.5 * (self.cov + self.cov.T), time=float(self.time or 0.0)
+        )
+        self.__init__()  # type: ignore[misc]
+        return out
+
+    def predicted(self, pose: Array, cov: Array) -> tuple[Array, Array]:
+        """The robot pose ``(3,)`` and covariance ``(3, 3)`` now, from the pose and
+        covariance after the last step."""
+        new, J1, J2 = geo.compose(pose, self.delta, jacobians=True)
+        return new, J1 @ cov @ J1.T + J2 @ self.cov @ J2.T
+
+
+class ProvisionalInitializer:
+    """Immediate initialization, with new features removed again when they are not
+    confirmed by ``min_observations`` pairings within ``window`` seconds.
+
+    Args:
+        config: the pruning rule.
+        base: the initializer that creates features (default immediate).
+    """
+
+    def __init__(self, config: ProvisionalConfig, base: Any = None):
+        self.config = config
+        self.base = base if base is not None else ImmediateInitializer()
+        self.pending: dict[int, float] = {}
+        self.removed = 0
+        #: labels of the removed features (to score pairings made before their removal)
+        self.removed_labels: dict[int, int | None] = {}
+
+    def initialize(
+        self, cml: Cml, measurements: Sequence[Measurement], indices: Sequence[int]
+    ) -> list[int]:
+        new = list(self.base.initialize(cml, measurements, indices))
+        if self.config.min_observations > 0:
+            for fid in new:
+                self.pending[fid] = cml.time
+        return new
+
+    def prune(self, cml: Cml) -> None:
+        self.base.prune(cml)
+        if not self.pending:
+            return
+        s = cml.state
+        drop = []
+        for fid, born in list(self.pending.items()):
+            if fid not in s:
+                del self.pending[fid]
+                continue
+            if s.entity(fid).info.get("observations", 0) >= self.config.min_observations:
+                del self.pending[fid]
+            elif cml.time - born > self.config.window:
+                drop.append(fid)
+                del self.pending[fid]
+        if drop:
+            for fid in drop:
+                self.removed_labels[fid] = s.entity(fid).label
+            s.remove(*drop)
+            self.removed += len(drop)
+
+
+def scan_measurements(scan: Scan, cfg: ScanFrontEndConfig) -> list[Measurement]:
+    """Measurements of one scan through the configured front end.
+
+    Raises:
+        CmlError: segments were asked for but no feature type explains LINE measurements.
+    """
+    if cfg.kind is ScanFrontEnd.SEGMENTS:
+        from cmlkernel.errors import UnknownFeatureTypeError
+        from cmlkernel.feature import feature_type_for
+
+        try:
+            feature_type_for(MeasurementKind.LINE)
+        except (UnknownFeatureTypeError, KeyError, LookupError):
+            raise CmlError(
+                "the 'segments' scan front end needs a feature type for LINE measurements; "
+                "none is registered (use frontend.kind: clusters)"
+            ) from None
+        from sensors.extract.segments import extract_segments
+
+        ms = [m for m in extract_segments(scan) if _segment_length(m) >= cfg.min_segment_length]
+        return ms
+    return cluster_points(scan, cfg)
+
+
+def _segment_length(m: Measurement) -> float:
+    ep = m.attrs.get("endpoints") if m.attrs else None
+    if ep is None:
+        return math.inf
+    ep = np.asarray(ep, dtype=float)
+    return float(np.hypot(*(ep[1] - ep[0])))
+
+
+def cluster_points(scan: Scan, cfg: ScanFrontEndConfig) -> list[Measurement]:
+    """Small clusters of a scan as RANGE_BEARING measurements of their centres."""
+    from sensors.extract.clustering import breakpoint_clusters
+
+    pts = scan.points("sensor")
+    if len(pts) == 0:
+        return []
+    R = np.diag([cfg.sigma_range**2, cfg.sigma_bearing**2])
+    out = []
+    for c in breakpoint_clusters(pts, cfg.breakpoint_distance, cfg.min_points):
+        p = pts[c]
+        if np.hypot(*(p.max(0) - p.min(0))) > cfg.max_cluster_size:
+            continue
+        ctr = p.mean(0)
+        out.append(
+            Measurement(
+                MeasurementKind.RANGE_BEARING,
+                np.array([np.hypot(*ctr), np.arctan2(ctr[1], ctr[0])]),
+                R,
+                time=scan.time,
+                sensor=scan.sensor,
+                sensor_id=scan.sensor_id,
+            )
+        )
+    return out
+
+
+# ----------------------------------------------------------------------------- the run
+
+
+@dataclass
+class RunResult:
+    """What a run produced.
+
+    Attributes:
+        cml: the filter at the end.
+        times: step times ``(K,)`` (s).
+        poses: estimated robot poses after each step ``(K, 3)``.
+        truth_times, truth_est, truth_poses, truth_nees: reference poses (GroundTruth
+            events) with the estimate and its NEES at their times.
+        fix_times, fix_est, fix_xy, fix_jump: position fixes (GPS) with the estimate.
+        pairings: ``(measurement label, feature label)`` of every pairing.
+        duration: log time covered (s).
+        wall: processing time (s, wall clock).
+        cpu: processing time (s, this process's CPU).
+        reader_stats: the reader's counts.
+        removed_features: provisional features pruned.
+    """
+
+    cml: Cml
+    times: Array
+    poses: Array
+    truth_times: Array
+    truth_est: Array
+    truth_poses: Array
+    truth_nees: Array
+    fix_times: Array
+    fix_est: Array
+    fix_xy: Array
+    fix_jump: NDArray[np.bool_]
+    pairings: list[tuple[int | None, int | None]]
+    duration: float
+    wall: float
+    cpu: float
+    reader_stats: dict[str, Any]
+    removed_features: int
+
+
+def run_events(
+    events: Iterator[Event],
+    filter_config: FilterConfig,
+    options: RunOptions,
+    measurements_of: Callable[[Event], Sequence[Measurement] | None],
+    initial_pose: Array | None = None,
+    start_from_truth: bool = False,
+    progress: bool = False,
+) -> RunResult:
+    """Run CML over an event stream.
+
+    Args:
+        events: time-ordered events of a reader.
+        filter_config: the filter.
+        options: loop options.
+        measurements_of: the measurements of an observation event, ``None`` for events
+            that are not observations.
+        initial_pose: the starting pose (default zero).
+        start_from_truth: take the starting pose from the first GroundTruth event (which
+            must come before any observation).
+        progress: show a progress bar (log seconds).
+
+    Returns:
+        The :class:`RunResult`.
+    """
+    init = ProvisionalInitializer(options.provisional)
+    cml: Cml | None = None
+    acc = MotionAccumulator()
+    times: list[float] = []
+    poses: list[Array] = []
+    t_truth: list[float] = []
+    est_truth: list[Array] = []
+    truth: list[Array] = []
+    nees: list[float] = []
+    t_fix: list[float] = []
+    est_fix: list[Array] = []
+    fix_xy: list[Array] = []
+    fix_jump: list[bool] = []
+    pairs: list[tuple[int | None, int | None]] = []
+    t_first: float | None = None
+    t_end = 0.0
+    t_shown = 0.0
+    last_step = -math.inf
+    bar = _progress_bar(progress)
+    wall0 = time.perf_counter()
+    cpu0 = time.process_time()
+
+    def make(pose: Array | None) -> Cml:
+        return Cml(
+            filter_config,
+            pose if pose is not None else initial_pose,
+            initializer=init,
+            record=options.record,
+        )
+
+    for ev in events:
+        t = float(ev.time)
+        if t_first is None:
+            t_first = t_shown = t
+        if options.max_time is not None and t - t_first > options.max_time:
+            break
+        t_end = t
+        if bar is not None and t - t_shown >= 1.0:
+            bar.update(int(t - t_shown))
+            t_shown += int(t - t_shown)
+        if isinstance(ev, (Odometry, Velocity)):
+            if cml is not None or not start_from_truth:
+                acc.add(ev)
+            continue
+        if isinstance(ev, GroundTruth):
+            if cml is None and start_from_truth:
+                cml = make(ev.pose)
+                continue
+            if cml is None:
+                cml = make(None)
+            p, P = acc.predicted(cml.state.robot, cml.state.cov[:3, :3])
+            t_truth.append(t)
+            est_truth.append(p)
+            truth.append(ev.pose)
+            nees.append(_nees(geo.pose_difference(ev.pose, p), P))
+            continue
+        if isinstance(ev, PositionFix):
+            if cml is None:
+                cml = make(None)
+            p, _ = acc.predicted(cml.state.robot, cml.state.cov[:3, :3])
+            t_fix.append(t)
+            est_fix.append(p)
+            fix_xy.append(ev.xy)
+            fix_jump.append(ev.jump)
+            continue
+        ms = measurements_of(ev)
+        if ms is None:
+            continue
+        if cml is None:
+            if start_from_truth:
+                continue  # no starting pose yet
+            cml = make(None)
+        if t - last_step < options.min_step_interval:
+            continue
+        rep = cml.step(acc.take(), ms, time_s=t)
+        last_step = t
+        s = cml.state
+        for pr in rep.pairings:
+            fid = pr.feature_id
+            label = s.entity(fid).label if fid in s else init.removed_labels.get(fid)
+            pairs.append((pr.measurement.label, label))
+        times.append(t)
+        poses.append(s.robot.copy())
+    wall = time.perf_counter() - wall0
+    cpu = time.process_time() - cpu0
+    if bar is not None:
+        bar.close()
+    if cml is None:
+        raise CmlError("the log produced no events")
+    # motion after the last observation
+    tail = acc.take()
+    if tail is not None:
+        cml.ekf.predict(tail)
+        times.append(tail.time)
+        poses.append(cml.state.robot.copy())
+
+    def arr(x: list[Any], shape: tuple[int, ...]) -> Array:
+        return np.array(x, dtype=float).reshape((-1,) + shape)
+
+    return RunResult(
+        cml=cml,
+        times=arr(times, ()),
+        poses=arr(poses, (3,)),
+        truth_times=arr(t_truth, ()),
+        truth_est=arr(est_truth, (3,)),
+        truth_poses=arr(truth, (3,)),
+        truth_nees=arr(nees, ()),
+        fix_times=arr(t_fix, ()),
+        fix_est=arr(est_fix, (3,)),
+        fix_xy=arr(fix_xy, (2,)),
+        fix_jump=np.array(fix_jump, dtype=bool),
+        pairings=pairs,
+        duration=t_end - (t_first or 0.0),
+        wall=wall,
+        cpu=cpu,
+        reader_stats={},
+        removed_features=init.removed,
+    )
+
+
+def _nees(e: Array, P: Array) -> float:
+    try:
+        c = cho_factor(0.5 * (P + P.T))
+    except np.linalg.LinAlgError:
+        return float("nan")
+    return float(e @ cho_solve(c, e))
+
+
+def _progress_bar(enabled: bool) -> Any:
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(unit="s", desc="log time", leave=False)
+
+
+# ----------------------------------------------------------------------------- summaries
+
+
+def base_summary(dataset: Dataset, res: RunResult) -> dict[str, Any]:
+    """Figures every run has."""
+    cml = res.cml
+    n_pair = len(res.pairings)
+    return {
+        "dataset": dataset.value,
+        "steps": int(res.times.size),
+        "n_features_mapped": len(cml.state.features()),
+        "provisional_features_removed": res.removed_features,
+        "n_pairings": n_pair,
+        "log_duration_s": res.duration,
+        "processing_s": res.wall,
+        "realtime_factor": res.duration / res.wall if res.wall > 0 else None,
+        "processing_cpu_s": res.cpu,
+        "realtime_factor_cpu": res.duration / res.cpu if res.cpu > 0 else None,
+        "reader": res.reader_stats,
+    }
+
+
+def gps_figures(res: RunResult) -> dict[str, Any]:
+    """ATE against position fixes after the best rigid alignment (with and without jumps)."""
+    out: dict[str, Any] = {"n_gps_fixes": int(res.fix_times.size)}
+    if res.fix_times.size < 3:
+        return out
+    ok = ~res.fix_jump
+    _, al = align_rigid(res.fix_est[ok, :2], res.fix_xy[ok])
+    out["ate_vs_gps_m"] = ate_rmse(al, res.fix_xy[ok])
+    _, al_all = align_rigid(res.fix_est[:, :2], res.fix_xy)
+    out["ate_vs_gps_all_m"] = ate_rmse(al_all, res.fix_xy)
+    out["n_gps_jumps"] = int(res.fix_jump.sum())
+    return out
+
+
+def truth_figures(res: RunResult) -> dict[str, Any]:
+    """ATE (in the common frame, no alignment) and robot NEES against reference poses."""
+    if res.truth_times.size == 0:
+        return {}
+    nees = res.truth_nees[np.isfinite(res.truth_nees)]
+    d = geo.pose_difference(res.truth_est, res.truth_poses)
+    return {
+        "ate_rmse_m": ate_rmse(res.truth_est, res.truth_poses),
+        "heading_rmse_deg": float(np.rad2deg(np.sqrt(np.mean(d[:, 2] ** 2)))),
+        "robot_nees_mean": float(np.mean(nees)) if nees.size else None,
+        "n_truth_poses": int(res.truth_times.size),
+    }
+
+
+def association_figures(res: RunResult) -> dict[str, Any]:
+    """False association rate of pairings whose measurement and feature carry labels."""
+    scored = [(a, b) for a, b in res.pairings if a is not None and b is not None]
+    if not scored:
+        return {}
+    false = sum(1 for a, b in scored if a != b)
+    return {"false_association_rate": false / len(scored), "n_scored_pairings": len(scored)}
+
+
+def landmark_figures(res: RunResult, truth: dict[int, Array]) -> dict[str, Any]:
+    """Position errors of mapped features against surveyed landmarks (by the label the
+    feature was created with)."""
+    errs = []
+    for f in res.cml.map():
+        if f.label is not None and f.label in truth:
+            errs.append(float(np.hypot(*(f.position[:2] - truth[f.label]))))
+    if not errs:
+        return {}
+    return {
+        "landmark_error_median_m": float(np.median(errs)),
+        "landmark_error_max_m": float(np.max(errs)),
+        "n_landmarks_true": len(truth),
+        "n_landmarks_mapped_distinct": len({f.label for f in res.cml.map() if f.label is not None}),
+    }
+
+
+def rpe_figures(res: RunResult) -> dict[str, Any]:
+    """Relative pose errors against the reference over pairs 1 to 10 s apart."""
+    if res.truth_times.size < 2:
+        return {}
+    tr, rot = relative_pose_errors(res.truth_est, res.truth_poses, res.truth_times, 1.0, 10.0)
+    if tr.size == 0:
+        return {}
+    return {
+        "rpe_trans_m": float(np.mean(tr)),
+        "rpe_rot_deg": float(np.rad2deg(np.mean(rot))),
+        "rpe_pairs": int(tr.size),
+    }
+
+
+# ----------------------------------------------------------------------------- command
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--dataset", required=True, choices=[d.value for d in Dataset], help="which log to run"
+    )
+    p.add_argument("file", nargs="?", type=Path, default=None, help="the log file (carmen, urg)")
+    p.add_argument("--robot", type=int, default=None, help="UTIAS robot number (1-5)")
+    p.add_argument(
+        "--data-dir",
+        type=Path,
+        default=None,
+        help="data folder (default $CML_DATA or ../shared/data)",
+    )
+    p.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="YAML/TOML overriding the dataset's default configuration",
+    )
+    p.add_argument("--out", type=Path, default=None, help="output folder (default out/<dataset>)")
+    p.add_argument(
+        "--skip-bad-lines",
+        action="store_true",
+        help="count malformed lines instead of stopping at the first",
+    )
+    p.add_argument(
+        "--max-time", type=float, default=None, help="stop after this many seconds of log"
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-plot", action="store_true", help="skip map.png")
+
+
+def run(args: argparse.Namespace) -> int:
+    dataset = Dataset(args.dataset)
+    cfg = load_run_config(dataset, args.config)
+    if args.max_time is not None:
+        cfg = _replace_run(cfg, max_time=args.max_time)
+    out = args.out or Path("out") / (
+        dataset.value if args.robot is None else f"{dataset.value}-robot{args.robot}"
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    stale = out / "summary.json"
+    if stale.exists():
+        stale.unlink()
+    save_yaml(cfg, out / "config.yaml")
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):  # small matrices: BLAS threads only contend
+        summary, res, extras = execute(dataset, cfg, args)
+    write_tum(out / "trajectory.tum", res.times, res.poses)
+    if res.truth_times.size:
+        write_tum(out / "trajectory_reference.tum", res.truth_times, res.truth_poses)
+    if cfg.run.record and res.cml.record is not None:
+        res.cml.record.save(out / "record.jsonl")
+    if not args.no_plot:
+        _plot(out / "map.png", dataset, res, extras)
+    write_json(out / "summary.json", summary)
+    print(format_summary(summary))
+    print(f"outputs in {out}/")
+    return 0
+
+
+def _replace_run(cfg: Any, **kw: Any) -> Any:
+    import dataclasses
+
+    return dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, **kw))
+
+
+def execute(
+    dataset: Dataset, cfg: Any, args: argparse.Namespace
+) -> tuple[dict[str, Any], RunResult, dict[str, Any]]:
+    """Run ``dataset`` with ``cfg``; returns the summary, the result and plot extras."""
+    progress = not getattr(args, "no_progress", False)
+    skip = bool(getattr(args, "skip_bad_lines", False))
+    extras: dict[str, Any] = {}
+    if dataset is Dataset.VICTORIA_PARK:
+        vp = VictoriaParkReader(resolve_data_dir(args.data_dir), cfg.reader, skip)
+        res = run_events(vp.events(), cfg.filter, cfg.run, _detections, progress=progress)
+        res.reader_stats = vp.stats.as_dict()
+        summary = base_summary(dataset, res) | gps_figures(res)
+        extras["fixes"] = res.fix_xy
+    elif dataset is Dataset.UTIAS:
+        if args.robot is None:
+            raise ConfigError("--robot N is required for the utias dataset", "robot")
+        ut = UtiasReader(args.robot, resolve_data_dir(args.data_dir), cfg.reader, skip)
+        res = run_events(
+            ut.events(), cfg.filter, cfg.run, _detections, start_from_truth=True, progress=progress
+        )
+        res.reader_stats = ut.stats.as_dict()
+        lm = {s: l.xy for s, l in ut.landmarks.items()}
+        summary = (
+            base_summary(dataset, res)
+            | {"robot": args.robot}
+            | truth_figures(res)
+            | landmark_figures(res, lm)
+            | association_figures(res)
+        )
+        extras["landmarks"] = np.array(list(lm.values()))
+    elif dataset in (Dataset.CARMEN, Dataset.URG):
+        if args.file is None:
+            raise ConfigError(f"the {dataset.value} dataset needs the log FILE", "file")
+        reader: Any = (
+            CarmenReader(args.file, cfg.reader, skip)
+            if dataset is Dataset.CARMEN
+            else UrgReader(args.file, cfg.reader, skip)
+        )
+        fe = cfg.frontend
+
+        def of(ev: Event) -> Sequence[Measurement] | None:
+            if isinstance(ev, Scan):
+                return scan_measurements(ev, fe)
+            if isinstance(ev, (Detections, SonarReturns)):
+                return None
+            return None
+
+        res = run_events(reader.events(), cfg.filter, cfg.run, of, progress=progress)
+        res.reader_stats = reader.stats.as_dict()
+        summary = base_summary(dataset, res) | {"file": str(args.file)} | rpe_figures(res)
+    else:  # pragma: no cover - argparse restricts the choices
+        raise ConfigError(f"unknown dataset {dataset}", "dataset")
+    return summary, res, extras
+
+
+def _detections(ev: Event) -> Sequence[Measurement] | None:
+    return ev.measurements if isinstance(ev, Detections) else None
+
+
+def _plot(path: Path, dataset: Dataset, res: RunResult, extras: dict[str, Any]) -> None:
+    extra = []
+    if "fixes" in extras and len(extras["fixes"]):
+        # GPS in the estimate's frame: align the fixes to the estimate
+        ok = ~res.fix_jump
+        pose, _ = align_rigid(res.fix_xy[ok], res.fix_est[ok, :2])
+        extra.append((geo.transform_point(pose, res.fix_xy), "g.", "GPS (aligned)"))
+    plot_map(
+        path,
+        est_traj=res.poses,
+        true_traj=res.truth_poses if res.truth_poses.size else None,
+        features=res.cml.map(),
+        true_points=extras.get("landmarks"),
+        title=f"cml run {dataset.value}",
+        extra_points=extra,
+    )
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """The main figures as a two-column table."""
+    keys = [
+        "steps",
+        "n_features_mapped",
+        "realtime_factor",
+        "ate_vs_gps_m",
+        "ate_vs_gps_all_m",
+        "ate_rmse_m",
+        "robot_nees_mean",
+        "landmark_error_median_m",
+        "false_association_rate",
+        "rpe_trans_m",
+        "rpe_rot_deg",
+    ]
+    rows = []
+    for k in keys:
+        if k in summary:
+            v = summary[k]
+            rows.append(f"  {k:<26} {v:.4g}" if isinstance(v, float) else f"  {k:<26} {v}")
+    return "\n".join(rows)
