@@ -1,5 +1,6 @@
 """Built-in feature types of cmlkernel. Importing this package registers them."""
 
 from features.point import PointFeature
+from features.region import RegionFeature
 
-__all__ = ["PointFeature"]
+__all__ = ["PointFeature", "RegionFeature"]
