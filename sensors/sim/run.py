@@ -148,8 +148,14 @@ def simulate(
     keep_cml: bool = True,
     record: bool = True,
     max_steps: int | None = None,
+    on_step: Callable[[int, Cml, StepReport, StepTruth], None] | None = None,
 ) -> SimulationResult:
-    """Run ``scenario`` end to end and return its :class:`SimulationResult`."""
+    """Run ``scenario`` end to end and return its :class:`SimulationResult`.
+
+    ``on_step(k, cml, report, truth)``, if given, is called after each filter step ``k``
+    (1-based) with the pipeline, its report and the step's truth (per-step statistics of
+    the whole map, e.g. the Monte Carlo landmark NEES).
+    """
     seq = np.random.SeedSequence(scenario.seed)
     world_ss, motion_ss, *sensor_ss = seq.spawn(2 + len(scenario.sensors))
     world = World.build(scenario.world, np.random.default_rng(world_ss))
@@ -196,6 +202,8 @@ def simulate(
         rep = cml.step(motion, meas, truth, time_s=t)
         step_ms[k] = (time.perf_counter() - t0) * 1e3
         counts.add(cml, rep, meas, labels_before)
+        if on_step is not None:
+            on_step(k + 1, cml, rep, truth)
         if rep.update is not None:
             nis_log.append((k + 1, rep.update.nis, rep.update.dof))
         est[k + 1] = cml.state.robot
