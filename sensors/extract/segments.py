@@ -1,0 +1,628 @@
+"""Line segments from a laser scan: breakpoint clusters, split-and-merge, robust fit.
+
+Paper 001 (section 2) extracts line segments from laser data "using robust statistics";
+Nguyen et al. (2007) found split-and-merge the fast and correct choice among six line
+extractors. The steps, all in the sensor frame:
+
+1. **Clusters** of successive returns closer than ``D_th`` (paper 000, section 2.1),
+   :func:`sensors.extract.clustering.breakpoint_clusters`, after dropping spikes (a
+   return nearer or farther than both neighbours by many stds).
+2. **Split**: a piece is cut at the point farthest from the chord between its ends while
+   that distance exceeds ``max(split_distance, split_sigmas * sigma_r)``. All pieces are
+   split at once, round after round (vectorized over the pieces).
+3. **Merge**: adjacent pieces of one cluster are joined while one line explains both: the
+   increase of the weighted residual from two lines to one (chi-square, 2 dof, when they
+   are collinear) is below ``merge_chi2``. Pieces too short to be a segment (a noise spike
+   split off) are absorbed when their neighbours merge, dropped otherwise.
+4. **Robust fit**: weighted total least squares of ``rho = x cos theta + y sin theta``,
+   iteratively reweighted with Tukey's biweight on residuals standardized by each point's
+   noise along the line normal, ``sigma_perp^2 = sigma_r^2 cos^2(phi - theta) +
+   r^2 sigma_phi^2 sin^2(phi - theta)``, so outliers (mixed pixels, clutter) get weight 0.
+5. **Covariance** of (rho, theta) from the point noise: the sandwich
+   ``A^-1 B A^-1`` with ``A = sum w_i/s_i^2 g_i g_i^T``, ``B = sum w_i^2/s_i^2 g_i g_i^T``
+   and ``g_i = (-1, t_i)`` the derivative of point ``i``'s residual (``t_i`` its position
+   along the line); with unit weights it is the Cramer-Rao bound ``A^-1``.
+6. **Endpoints**: each segment first grows over the unassigned points next to it that lie
+   on its line (a corner's last points, a dropped short piece); the first and last inlier
+   beams are then intersected with the fitted line and moved half a beam outwards.
+
+Each segment becomes a ``Measurement(kind=LINE, z=(rho, theta), R, attrs={"endpoints":
+(2, 2) sensor-frame array, "n_points": k})`` with ``rho >= 0``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.stats import chi2
+
+from cmlkernel import geometry as geo
+from cmlkernel.errors import ConfigError
+from cmlkernel.types import Measurement, MeasurementKind
+from sensors.extract.clustering import breakpoint_clusters
+from sensors.laser import RangeNoise, Scan
+
+Array = NDArray[np.float64]
+IntArray = NDArray[np.intp]
+
+
+@dataclass(frozen=True)
+class SegmentExtractorConfig:
+    """Parameters of the segment extractor.
+
+    Attributes:
+        breakpoint_distance: ``D_th`` (m): successive points farther apart start a new
+            cluster (paper 000 uses 0.2 m).
+        breakpoint_beams: at long range the gap threshold grows to this many beam spacings
+            (0 keeps ``D_th`` fixed).
+        min_cluster_points: ``n_l``: smaller clusters are ignored.
+        spike_sigmas: a return nearer (or farther) than both its neighbours by more than
+            this many stds of their difference is a spike (a mixed pixel, dust) and is
+            dropped before clustering; ``inf`` keeps every return.
+        split_distance: smallest distance (m) of a point from its piece's line that splits
+            the piece.
+        split_sigmas: ... and that distance in normal stds of the point.
+        merge_chi2: gate on the increase of the residual (chi-square, 2 dof) when two
+            adjacent pieces are fitted by one line. The split puts its cut where the data
+            deviate most, so the gate sits above the 99 % point (9.21): 13.82 is 99.9 %.
+        split_residual_p: chi-square quantile (``n - 2`` dof) that a piece's residual
+            about its own line must stay below, or it is split (a weak corner).
+        min_points: fewest inlier points of a segment.
+        extend_sigmas: a segment grows over neighbouring unassigned points of its cluster
+            lying within this many normal stds of its line.
+        min_length: shortest segment (m), endpoint to endpoint.
+        max_sigma_theta: segments whose direction std (rad) is larger are dropped.
+        tukey_c: Tukey biweight constant (in standardized residuals); 4.685 gives 95 %
+            efficiency for Gaussian noise.
+        robust_iterations: reweighting iterations of the final fit.
+        inlier_weight: robust weight above which a point counts as an inlier (for the
+            endpoints and ``n_points``).
+        sigma_bearing: angular noise of the beams (rad), added to the point noise.
+        sigma_floor: smallest noise along a line normal (m), for beams grazing a wall.
+        noise: range noise used when a scan carries none.
+        grazing_cos: below this ``|cos(phi - theta)|`` an endpoint is projected on the line
+            instead of intersecting its beam with it.
+        half_beam: move each endpoint half a beam outwards (the true end lies between the
+            last beam on the segment and the next one).
+    """
+
+    breakpoint_distance: float = 0.2
+    breakpoint_beams: float = 3.0
+    min_cluster_points: int = 5
+    spike_sigmas: float = 4.0
+    split_distance: float = 0.03
+    split_sigmas: float = 4.0
+    merge_chi2: float = 13.82
+    split_residual_p: float = 0.99
+    min_points: int = 5
+    extend_sigmas: float = 3.0
+    min_length: float = 0.2
+    max_sigma_theta: float = 0.1
+    tukey_c: float = 4.685
+    robust_iterations: int = 4
+    inlier_weight: float = 0.5
+    sigma_bearing: float = 0.0
+    sigma_floor: float = 0.002
+    noise: RangeNoise = field(default_factory=RangeNoise)
+    grazing_cos: float = 0.3
+    half_beam: bool = True
+
+    def __post_init__(self) -> None:
+        checks = {
+            "breakpoint_distance": self.breakpoint_distance > 0,
+            "breakpoint_beams": self.breakpoint_beams >= 0,
+            "min_cluster_points": self.min_cluster_points >= 2,
+            "spike_sigmas": self.spike_sigmas > 0,
+            "split_distance": self.split_distance > 0,
+            "split_sigmas": self.split_sigmas > 0,
+            "merge_chi2": self.merge_chi2 > 0,
+            "split_residual_p": 0 < self.split_residual_p < 1,
+            "min_points": self.min_points >= 2,
+            "extend_sigmas": self.extend_sigmas >= 0,
+            "min_length": self.min_length >= 0,
+            "max_sigma_theta": self.max_sigma_theta > 0,
+            "tukey_c": self.tukey_c > 0,
+            "robust_iterations": self.robust_iterations >= 1,
+            "inlier_weight": 0 <= self.inlier_weight < 1,
+            "sigma_bearing": self.sigma_bearing >= 0,
+            "sigma_floor": self.sigma_floor > 0,
+            "grazing_cos": 0 < self.grazing_cos < 1,
+        }
+        for key, ok in checks.items():
+            if not ok:
+                raise ConfigError(f"invalid value {getattr(self, key)!r}", key=key)
+
+
+@dataclass(frozen=True, eq=False)
+class LineSegment:
+    """One extracted segment in the sensor frame.
+
+    Attributes:
+        rho: distance (m) from the sensor to the line, ``>= 0``.
+        theta: direction (rad) of the line's normal, wrapped.
+        cov: ``(2, 2)`` covariance of ``(rho, theta)``.
+        endpoints: ``(2, 2)`` first and last inlier points projected on the line (m).
+        n_points: inlier points.
+        beams: ``(first, last)`` beam indices of the segment in the scan.
+        label: majority truth label of its beams (simulation), or None.
+    """
+
+    rho: float
+    theta: float
+    cov: Array
+    endpoints: Array
+    n_points: int
+    beams: tuple[int, int]
+    label: int | None = None
+
+    @property
+    def length(self) -> float:
+        return float(np.hypot(*(self.endpoints[1] - self.endpoints[0])))
+
+    def to_measurement(self, scan: Scan,
+                       extra: Mapping[str, Any] | None = None) -> Measurement:
+        """The LINE measurement of this segment, stamped with the scan's time and sensor."""
+        return Measurement(MeasurementKind.LINE, np.array([self.rho, self.theta]), self.cov,
+                           time=scan.time, sensor=scan.sensor, sensor_id=scan.sensor_id,
+                           label=self.label,
+                           attrs={"endpoints": self.endpoints, "n_points": self.n_points,
+                                  "beams": self.beams, **(extra or {})})
+
+
+def breakpoint_thresholds(r: Array, phi: Array, distance: float, beams: float) -> Array:
+    """Gap thresholds ``(k - 1,)`` (m) between successive returns: the fixed ``D_th``
+    (paper 000) or, when larger, ``beams`` times the spacing of the two beams at the
+    nearer range, so that far surfaces are not cut into single points (an adaptive
+    breakpoint)."""
+    if beams <= 0 or r.size < 2:
+        return np.full(max(r.size - 1, 0), distance)
+    return np.maximum(distance, beams * np.minimum(r[:-1], r[1:]) * np.abs(np.diff(phi)))
+
+
+# ---- closed-form weighted total least squares from moments ------------------------------
+
+def _moments(x: Array, y: Array, w: Array) -> Array:
+    """Per-point weighted moments ``(k, 6)``: w, wx, wy, wxx, wxy, wyy."""
+    out = np.empty((w.size, 6))
+    out[:, 0] = w
+    np.multiply(w, x, out=out[:, 1])
+    np.multiply(w, y, out=out[:, 2])
+    np.multiply(out[:, 1], x, out=out[:, 3])
+    np.multiply(out[:, 1], y, out=out[:, 4])
+    np.multiply(out[:, 2], y, out=out[:, 5])
+    return out
+
+
+def _tls(m: Array) -> tuple[Array, Array]:
+    """Line ``(rho >= 0, theta)`` minimizing the weighted squared normal distances, from
+    moments ``(..., 6)``."""
+    W = m[..., 0]
+    cx, cy = m[..., 1] / W, m[..., 2] / W
+    sxx = m[..., 3] - W * cx * cx
+    sxy = m[..., 4] - W * cx * cy
+    syy = m[..., 5] - W * cy * cy
+    theta = 0.5 * np.arctan2(-2.0 * sxy, syy - sxx)
+    rho = cx * np.cos(theta) + cy * np.sin(theta)
+    flip = rho < 0
+    rho = np.where(flip, -rho, rho)
+    theta = geo.wrap_angle(np.where(flip, theta + np.pi, theta))
+    return rho, theta
+
+
+def _information(m: Array, theta: Array) -> Array:
+    """``A = sum w g g^T`` ``(..., 2, 2)`` of a line at normal angle ``theta`` from moments,
+    with ``g = (-1, t)`` and ``t = -x sin theta + y cos theta``."""
+    c, s = np.cos(theta), np.sin(theta)
+    sw = m[..., 0]
+    swt = -s * m[..., 1] + c * m[..., 2]
+    swtt = s * s * m[..., 3] - 2 * s * c * m[..., 4] + c * c * m[..., 5]
+    return np.stack([np.stack([sw, -swt], -1), np.stack([-swt, swtt], -1)], -2)
+
+
+def _residual_chi2(m: Array) -> Array:
+    """Smallest weighted sum of squared normal distances of the points of moments
+    ``(..., 6)`` (the residual of their total-least-squares line): the small eigenvalue of
+    their weighted scatter."""
+    W = m[..., 0]
+    cx, cy = m[..., 1] / W, m[..., 2] / W
+    sxx = m[..., 3] - W * cx * cx
+    sxy = m[..., 4] - W * cx * cy
+    syy = m[..., 5] - W * cy * cy
+    return np.maximum(0.5 * (sxx + syy) - np.hypot(0.5 * (sxx - syy), sxy), 0.0)
+
+
+def _sym2_inverse(a: Array, b: Array, d: Array) -> tuple[Array, Array, Array, Array]:
+    """Closed-form solve ``[[a, b], [b, d]] X = I`` of symmetric 2x2 matrices (any shape):
+    returns the entries ``(X11, X12, X22)`` and the determinant (the caller refuses
+    ``det <= 0``)."""
+    det = a * d - b * b
+    safe = np.where(det > 0, det, 1.0)
+    return d / safe, -b / safe, a / safe, det
+
+
+# ---- the extractor ----------------------------------------------------------------------
+
+
+class SegmentExtractor:
+    """Split-and-merge segment extraction with a robust final fit.
+
+    Args:
+        config: :class:`SegmentExtractorConfig`.
+    """
+
+    def __init__(self, config: SegmentExtractorConfig | None = None):
+        self.config = config or SegmentExtractorConfig()
+        self._chi2_table = np.zeros(0)
+
+    def extract(self, scan: Scan, labels: NDArray[np.int64] | None = None,
+                exclude: NDArray[np.bool_] | None = None) -> list[Measurement]:
+        """LINE measurements of the segments of ``scan`` (see :meth:`segments`)."""
+        return [s.to_measurement(scan) for s in self.segments(scan, labels, exclude)]
+
+    def segments(self, scan: Scan, labels: NDArray[np.int64] | None = None,
+                 exclude: NDArray[np.bool_] | None = None) -> list[LineSegment]:
+        """Segments of one scan.
+
+        Args:
+            scan: the sweep; masked beams are never used. A scan with no valid return gives
+                no segment.
+            labels: optional ``(n,)`` truth label of each beam (simulation; -1 for none);
+                a segment takes the label of most of its beams.
+            exclude: optional ``(n,)`` mask of beams already explained (pillars).
+
+        Returns:
+            Segments in scan order.
+        """
+        c = self.config
+        idx = scan.valid_indices()
+        if exclude is not None:
+            idx = idx[~np.asarray(exclude, bool)[idx]]
+        if idx.size < c.min_points:
+            return []
+        r = scan.ranges[idx]
+        sig_r = (scan.noise or c.noise).std(r)
+        if math.isfinite(c.spike_sigmas) and idx.size >= 3:
+            # a return nearer (or farther) than both neighbours by many stds is a spike
+            d1 = r[1:-1] - r[:-2]
+            d2 = r[1:-1] - r[2:]
+            lim = c.spike_sigmas * math.sqrt(2.0) * sig_r[1:-1]
+            spike = (d1 * d2 > 0) & (np.abs(d1) > lim) & (np.abs(d2) > lim)
+            if spike.any():
+                keep = np.ones(idx.size, dtype=bool)
+                keep[1:-1] = ~spike
+                idx, r, sig_r = idx[keep], r[keep], sig_r[keep]
+        phi = scan.angles[idx]
+        x, y = r * np.cos(phi), r * np.sin(phi)
+        pts = np.stack([x, y], -1)
+        gaps = breakpoint_thresholds(r, phi, c.breakpoint_distance, c.breakpoint_beams)
+        clusters = breakpoint_clusters(pts, gaps, c.min_cluster_points)  # type: ignore[arg-type]
+        if not clusters:
+            return []
+        pieces = self._split(pts, phi, sig_r, [(int(k[0]), int(k[-1]) + 1) for k in clusters])
+        spans3, inits = self._merge(pieces, x, y, phi, sig_r)
+        if not spans3:
+            return []
+        # a span whose direction is too uncertain would only block its neighbours' growth;
+        # isotropic weights here: a short piece's own direction is too noisy to weight with
+        iso = np.vstack([np.zeros(6), np.cumsum(_moments(x, y, 1.0 / sig_r**2), axis=0)])
+        M = np.stack([iso[e] - iso[a] for a, e, _ in spans3])
+        A = _information(M, _tls(M)[1])
+        det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] ** 2
+        good = (det > 0) & (A[:, 0, 0] <= c.max_sigma_theta**2 * np.where(det > 0, det, 1.0))
+        spans3 = [sp for sp, g in zip(spans3, good, strict=True) if g]
+        inits = [m for m, g in zip(inits, good, strict=True) if g]
+        if not spans3:
+            return []
+        bounds = [(int(k[0]), int(k[-1]) + 1) for k in clusters]
+        spans = self._extend(spans3, inits, bounds, x, y, r, sig_r)
+        return self._fit(scan, idx, r, phi, x, y, sig_r, spans, inits, labels)
+
+    # ---- 2. split ----------------------------------------------------------------------
+    def _split(self, pts: Array, phi: Array, sig_r: Array,
+               clusters: list[tuple[int, int]]) -> list[tuple[int, int, int, Array | None]]:
+        """Recursive split, all pieces at once per round.
+
+        A piece is tested against its own weighted total-least-squares line (weights from
+        the noise along the line's normal): it is split when two neighbouring points lie
+        beyond ``split_sigmas`` normal stds (and ``split_distance``) of the line, or when
+        the residual exceeds the ``split_residual_p`` chi-square quantile (a weak corner
+        that no single point reveals still shows in the sum). A lone outlying point is a
+        spike (a mixed pixel): it neither splits nor counts in the residual, and is left to
+        the robust fit. The cut goes at the point farthest from the chord between the
+        piece's ends (the corner). Testing against the fitted
+        line rather than the chord keeps a noisy end point from splitting a straight wall.
+
+        Returns ``(start, stop, cluster, moments)`` in order: ranges of the point arrays
+        and, for pieces long enough to fit, the weighted moments ``(6,)`` of their points
+        but the two end ones (weights from the noise along the piece's normal; the ends
+        are left out of the merge test because a cut falls on a corner or a spike).
+        """
+        c = self.config
+        sr2 = sig_r**2
+        floor2 = c.sigma_floor**2
+        done: list[tuple[int, int, int, Array | None]] = []
+        todo = [(s, e, k) for k, (s, e) in enumerate(clusters)]
+        while todo:
+            active = [p for p in todo if p[1] - p[0] >= max(3, c.min_points)]
+            done.extend((*p, None) for p in todo if p[1] - p[0] < max(3, c.min_points))
+            if not active:
+                break
+            st = np.array([p[0] for p in active])
+            en = np.array([p[1] for p in active])
+            cnt = en - st
+            seg_of = np.repeat(np.arange(len(active)), cnt)
+            offs = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+            ii = np.arange(int(cnt.sum())) - np.repeat(offs, cnt) + np.repeat(st, cnt)
+            a, b = pts[st], pts[en - 1]
+            u = b - a
+            L = np.hypot(u[:, 0], u[:, 1])
+            u = u / np.where(L > 0, L, 1.0)[:, None]
+            d = pts[ii] - a[seg_of]
+            dist = np.abs(d[:, 0] * u[seg_of, 1] - d[:, 1] * u[seg_of, 0])
+            # the piece's line: isotropic fit, then weights from the noise along its normal
+            X, Y = pts[ii, 0], pts[ii, 1]
+            _, th0 = _tls(np.add.reduceat(_moments(X, Y, 1.0 / (sr2[ii] + floor2)), offs,
+                                          axis=0))
+            var = sr2[ii] * np.cos(phi[ii] - th0[seg_of]) ** 2 + floor2
+            pm = _moments(X, Y, 1.0 / var)
+            m = np.add.reduceat(pm, offs, axis=0)
+            # for the merge test: without the end points (a corner, a spike at the cut)
+            m_trim = m - pm[offs] - pm[offs + cnt - 1]
+            rho1, th1 = _tls(m)
+            res = X * np.cos(th1)[seg_of] + Y * np.sin(th1)[seg_of] - rho1[seg_of]
+            z2 = res * res / var
+            out = (z2 > c.split_sigmas**2) & (np.abs(res) > c.split_distance)
+            # an outlier with no outlying neighbour is a spike (a mixed pixel), not a corner
+            first = np.zeros(ii.size, dtype=bool)
+            first[offs] = True
+            last = np.roll(first, -1)
+            prev_out = np.roll(out, 1) & ~first
+            next_out = np.roll(out, -1) & ~last
+            spike = out & ~prev_out & ~next_out
+            split = np.logical_or.reduceat(out & ~spike, offs)
+            n_spike = np.add.reduceat(spike.astype(np.intp), offs)
+            chi = np.add.reduceat(np.where(spike, 0.0, z2), offs)
+            split |= chi > self._chi2_quantile(np.maximum(cnt - 2 - n_spike, 1))
+            # cut at the point farthest from the chord, spikes aside
+            dist = np.where(spike, 0.0, dist)
+            far = np.maximum.reduceat(dist, offs)
+            where = np.minimum.reduceat(
+                np.where(dist >= np.repeat(far, cnt), np.arange(ii.size), ii.size), offs)
+            todo = []
+            for j, p in enumerate(active):
+                if not split[j]:
+                    done.append((*p, m_trim[j]))
+                    continue
+                cut = int(ii[where[j]])
+                # the farthest point closes the left piece; keep both pieces non-empty
+                cut = min(max(cut, p[0] + 1), p[1] - 2)
+                todo.append((p[0], cut + 1, p[2]))
+                todo.append((cut + 1, p[1], p[2]))
+        done.sort(key=lambda p: p[0])
+        return done
+
+    def _chi2_quantile(self, dof: NDArray[np.intp]) -> Array:
+        """``split_residual_p`` quantiles of chi-square with ``dof`` (>= 1) degrees of
+        freedom, from a table grown on demand."""
+        need = int(np.max(dof, initial=1)) + 1
+        if self._chi2_table.size < need:
+            size = max(need, 2 * self._chi2_table.size, 1024)
+            self._chi2_table = chi2.ppf(self.config.split_residual_p,
+                                        np.maximum(np.arange(size), 1))
+        return self._chi2_table[np.maximum(dof, 1)]
+
+    # ---- 3. merge ----------------------------------------------------------------------
+    def _merge(self, pieces: list[tuple[int, int, int, Array | None]], x: Array, y: Array,
+               phi: Array, sig_r: Array
+               ) -> tuple[list[tuple[int, int, int]], list[Array]]:
+        """Join adjacent pieces of one cluster while one line explains both: the increase
+        of the residual when fitting one line instead of two, a generalized likelihood
+        ratio that is chi-square with 2 dof for collinear pieces, is below ``merge_chi2``.
+
+        The test leaves out each piece's end points. The points of the smaller side are
+        weighted with the noise along the normal of the larger side's line (a short
+        piece's own direction is too noisy to weight with). Pieces shorter than
+        ``min_length`` (chord) are absorbed when their neighbours merge, dropped otherwise.
+
+        Returns the spans ``(start, stop, cluster)`` to fit and the moments of the points
+        that take part in the initial fit of each span."""
+        c = self.config
+        floor2 = c.sigma_floor**2
+
+        def reweighted(parts: list[tuple[int, int]], theta: float) -> Array:
+            ii = np.concatenate([np.arange(a + 1, b - 1) for a, b in parts])
+            cos2 = np.cos(phi[ii] - theta) ** 2
+            return _moments(x[ii], y[ii], 1.0 / (sig_r[ii] ** 2 * cos2 + floor2)).sum(axis=0)
+
+        spans: list[tuple[int, int, int]] = []
+        inits: list[Array] = []
+        # current span: start, stop, cluster, moments, member ranges, number of points
+        cur: list | None = None
+        for s, e, k, m in pieces:
+            if (m is None or e - s < c.min_points
+                    or math.hypot(x[e - 1] - x[s], y[e - 1] - y[s]) < c.min_length):
+                continue
+            if cur is not None and cur[2] == k:
+                if cur[5] >= e - s:  # weight the new piece with the current line's normal
+                    ma, mb = cur[3], reweighted([(s, e)], float(_tls(cur[3])[1]))
+                else:  # weight the current span with the new piece's normal
+                    ma, mb = reweighted(cur[4], float(_tls(m)[1])), m
+                joined = ma + mb
+                gain = float(_residual_chi2(joined) - _residual_chi2(ma) - _residual_chi2(mb))
+                if gain < c.merge_chi2:
+                    cur[1], cur[3] = e, joined
+                    cur[4].append((s, e))
+                    cur[5] += e - s
+                    continue
+            if cur is not None:
+                spans.append((cur[0], cur[1], cur[2]))
+                inits.append(cur[3])
+            cur = [s, e, k, m, [(s, e)], e - s]
+        if cur is not None:
+            spans.append((cur[0], cur[1], cur[2]))
+            inits.append(cur[3])
+        return spans, inits
+
+    def _extend(self, spans: list[tuple[int, int, int]], inits: list[Array],
+                bounds: list[tuple[int, int]], x: Array, y: Array, r: Array,
+                sig_r: Array) -> list[tuple[int, int]]:
+        """Grow each span over the unassigned neighbouring points of its cluster (dropped
+        short pieces, a corner's last points) while they lie within ``extend_sigmas``
+        normal stds of the span's line."""
+        c = self.config
+        k_sig2 = c.extend_sigmas**2
+        floor2 = c.sigma_floor**2
+        rho, theta = _tls(np.stack(inits))
+        out = [[s, e] for s, e, _ in spans]
+        for j, (s, e, k) in enumerate(spans):
+            ct, st = math.cos(float(theta[j])), math.sin(float(theta[j]))
+            rj = float(rho[j])
+            lo = bounds[k][0] if j == 0 or spans[j - 1][2] != k else out[j - 1][1]
+            hi = bounds[k][1] if j + 1 == len(spans) or spans[j + 1][2] != k else spans[j + 1][0]
+
+            def inlier(i: int, ct: float = ct, st: float = st, rj: float = rj) -> bool:
+                proj = float(x[i]) * ct + float(y[i]) * st
+                cos2 = (proj / float(r[i])) ** 2
+                var = float(sig_r[i]) ** 2 * cos2 + floor2
+                return (proj - rj) ** 2 <= k_sig2 * var
+
+            # grow while the next point is an inlier, stepping over one outlier between
+            # inliers (the robust fit gives it no weight)
+            a = s
+            while a > lo:
+                if inlier(a - 1):
+                    a -= 1
+                elif a - 1 > lo and inlier(a - 2):
+                    a -= 2
+                else:
+                    break
+            b = e
+            while b < hi:
+                if inlier(b):
+                    b += 1
+                elif b + 1 < hi and inlier(b + 1):
+                    b += 2
+                else:
+                    break
+            out[j] = [a, b]
+        return [(a, b) for a, b in out]
+
+    # ---- 4-6. robust fit, covariance, endpoints ----------------------------------------
+    def _fit(self, scan: Scan, idx: IntArray, r: Array, phi: Array, x: Array, y: Array,
+             sig_r: Array, spans: list[tuple[int, int]], inits: list[Array],
+             labels: NDArray[np.int64] | None) -> list[LineSegment]:
+        c = self.config
+        st = np.array([s for s, _ in spans])
+        en = np.array([e for _, e in spans])
+        cnt = en - st
+        offs = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+        seg_of = np.repeat(np.arange(len(spans)), cnt)
+        ii = np.arange(int(cnt.sum())) - np.repeat(offs, cnt) + np.repeat(st, cnt)
+        X, Y, R, P, S = x[ii], y[ii], r[ii], phi[ii], sig_r[ii]
+        rho, theta = _tls(np.stack(inits))
+        sr2 = S * S
+        rs2 = (R * c.sigma_bearing) ** 2 if c.sigma_bearing > 0 else None
+        floor2 = c.sigma_floor**2
+        inv_R = 1.0 / R
+        inv_c2 = 1.0 / c.tukey_c**2
+
+        def weights(rho: Array, theta: Array) -> tuple[Array, Array]:
+            """Tukey weights ``wr`` and the normal noise variances of every point."""
+            proj = X * np.cos(theta)[seg_of] + Y * np.sin(theta)[seg_of]
+            cos2 = (proj * inv_R) ** 2  # cos^2 of the beam's incidence on the line
+            var = sr2 * cos2 + floor2
+            if rs2 is not None:
+                var += rs2 * (1.0 - cos2)
+            res = proj - rho[seg_of]
+            wr = np.maximum(1.0 - res * res / var * inv_c2, 0.0)
+            return wr * wr, var
+
+        for _ in range(c.robust_iterations):
+            wr, var = weights(rho, theta)
+            m = np.add.reduceat(_moments(X, Y, wr / var), offs, axis=0)
+            ok = m[:, 0] > 0
+            new_rho, new_theta = _tls(np.where(ok[:, None], m, 1.0))
+            rho = np.where(ok, new_rho, rho)
+            theta = np.where(ok, new_theta, theta)
+        # weights at the final line, then the sandwich covariance
+        wr, var = weights(rho, theta)
+        A = _information(np.add.reduceat(_moments(X, Y, wr / var), offs, axis=0), theta)
+        B = _information(np.add.reduceat(_moments(X, Y, wr * wr / var), offs, axis=0), theta)
+        inl = wr > c.inlier_weight
+        n_in = np.add.reduceat(inl.astype(np.intp), offs)
+        i11, i12, i22, det = _sym2_inverse(A[:, 0, 0], A[:, 0, 1], A[:, 1, 1])
+        Ainv = np.stack([np.stack([i11, i12], -1), np.stack([i12, i22], -1)], -2)
+        covs = Ainv @ B @ Ainv
+        covs = 0.5 * (covs + np.swapaxes(covs, -1, -2))
+        c11, c12, c22 = covs[:, 0, 0], covs[:, 0, 1], covs[:, 1, 1]
+        pd = (det > 0) & (c11 > 0) & (c11 * c22 - c12 * c12 > 0)
+        pd &= c22 <= c.max_sigma_theta**2
+
+        out: list[LineSegment] = []
+        pos = np.arange(ii.size)
+        for j in range(len(spans)):
+            if n_in[j] < c.min_points:
+                continue
+            sel = pos[offs[j]:offs[j] + cnt[j]][inl[offs[j]:offs[j] + cnt[j]]]
+            first, last = sel[0], sel[-1]
+            if not pd[j]:
+                continue
+            beams = (int(idx[ii[first]]), int(idx[ii[last]]))
+            ends = self._endpoints(rho[j], theta[j], P[[first, last]], X[[first, last]],
+                                   Y[[first, last]], scan.angles, beams)
+            if np.hypot(*(ends[1] - ends[0])) < c.min_length:
+                continue
+            cov = covs[j]
+            label = None
+            if labels is not None:
+                lab = np.asarray(labels)[idx[ii[sel]]]
+                vals, counts = np.unique(lab, return_counts=True)
+                top = int(np.argmax(counts))
+                if vals[top] >= 0 and counts[top] >= 0.5 * sel.size:
+                    label = int(vals[top])
+            out.append(LineSegment(float(rho[j]), float(theta[j]), cov, ends, int(n_in[j]),
+                                   beams, label))
+        return out
+
+    def _endpoints(self, rho: float, theta: float, phi: Array, x: Array, y: Array,
+                   angles: Array, beams: tuple[int, int]) -> Array:
+        """Endpoints ``(2, 2)`` of a segment whose first and last inlier beams are at
+        ``phi`` (2,) with points ``(x, y)``.
+
+        Each end beam is intersected with the line, or its point projected on the line when
+        the beam grazes it. With ``half_beam`` the end then moves half way towards where the
+        next beam outwards (``angles[beams[0] - 1]``, ``angles[beams[1] + 1]``), which
+        missed the segment, would have met the line: the true end lies anywhere between
+        the two beams, so the midpoint is unbiased."""
+        c, s = np.cos(theta), np.sin(theta)
+        cos_i = np.cos(phi - theta)
+        g = self.config.grazing_cos
+        ends = np.empty((2, 2))
+        for k in range(2):
+            if cos_i[k] > g:
+                t = rho / cos_i[k]
+                ends[k] = (t * np.cos(phi[k]), t * np.sin(phi[k]))
+            else:
+                e = x[k] * c + y[k] * s - rho
+                ends[k] = (x[k] - e * c, y[k] - e * s)
+            if not self.config.half_beam or cos_i[k] <= g:
+                continue
+            nb = beams[0] - 1 if k == 0 else beams[1] + 1
+            if not 0 <= nb < angles.size:
+                continue
+            cos_n = math.cos(float(angles[nb]) - theta)
+            if cos_n > g:
+                t = rho / cos_n
+                ends[k] = 0.5 * (ends[k] + (t * math.cos(angles[nb]), t * math.sin(angles[nb])))
+        return ends
+
+
+def extract_segments(scan: Scan, config: SegmentExtractorConfig | None = None,
+                     labels: NDArray[np.int64] | None = None) -> list[Measurement]:
+    """LINE measurements of ``scan`` with a :class:`SegmentExtractor` of ``config``."""
+    return SegmentExtractor(config).extract(scan, labels)
