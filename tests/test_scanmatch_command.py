@@ -185,3 +185,19 @@ def test_intel_start_dt_simplex_beats_odometry(tmp_path):
     assert m["dt_simplex"]["rpe_trans_m"] < 0.22
     assert m["dt_simplex"]["rpe_trans_m"] < m["odometry"]["rpe_trans_m"]
     assert m["dt_simplex"]["rpe_rot_deg"] < m["odometry"]["rpe_rot_deg"]
+
+
+def test_stride_keeps_every_nth_scan_and_composes_the_odometry(tmp_path):
+    log = tmp_path / "rover.dat"
+    write_urg(log, n=13)
+    poses = {}
+    for stride in (1, 3):
+        out = tmp_path / f"s{stride}"
+        assert main(["scanmatch", str(log), "--method", "odometry", "--stride", str(stride),
+                     "--out", str(out), "--no-plot"]) == 0
+        s = json.loads((out / "summary.json").read_text())
+        assert s["n_scans"] == (13 if stride == 1 else 5) and s["stride"] == stride
+        poses[stride] = read_tum(out / "trajectory.tum")
+    np.testing.assert_allclose(poses[3][0], poses[1][0][::3])
+    np.testing.assert_allclose(poses[3][1], poses[1][1][::3], atol=1e-6)
+    assert main(["scanmatch", str(log), "--stride", "0", "--out", str(tmp_path / "x")]) == 2

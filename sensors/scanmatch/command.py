@@ -1,7 +1,8 @@
 """``cml scanmatch LOG``: the scan-matching baseline of paper 002 on a CARMEN or URG log.
 
 ``cml scanmatch LOG [--method dt-simplex | icp] [--icp-variant point-to-line |
-point-to-point] [--no-prediction] [--compare] [--config FILE] [--max-scans N] [--out DIR]``
+point-to-point] [--no-prediction] [--compare] [--config FILE] [--stride N] [--max-scans N]
+[--out DIR]``
 
 Outputs in ``--out`` (default ``out/scanmatch/<log name>``):
 
@@ -109,6 +110,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sensor-id", default=None,
                    help="scanner to use when the log has several (default: the first seen)")
     p.add_argument("--max-scans", type=int, default=None, help="stop after this many scans")
+    p.add_argument("--stride", type=int, default=1,
+                   help="use every N-th scan (odometry composed over the skipped ones), e.g. "
+                        "to match at the paper's slow sample rate")
     p.add_argument("--skip-bad-lines", action="store_true",
                    help="count malformed log lines instead of stopping")
     p.add_argument("--no-plot", action="store_true", help="skip map.png and overlay.png")
@@ -140,12 +144,16 @@ def detect_format(path: Path) -> LogFormat:
 
 
 def load_log(path: Path, fmt: LogFormat = LogFormat.AUTO, sensor_id: str | None = None,
-             max_scans: int | None = None, skip_bad_lines: bool = False) -> LogData:
+             max_scans: int | None = None, skip_bad_lines: bool = False,
+             stride: int = 1) -> LogData:
     """Read a log into scans, per-scan odometry increments and reference poses.
 
-    Odometry increments between scans are composed; a reference pose counts for a scan when
-    the reader gives it at the scan's time (CARMEN corrected logs).
+    Odometry increments between the scans kept (every ``stride``-th of the chosen sensor)
+    are composed; a reference pose counts for a scan when the reader gives it at the
+    scan's time (CARMEN corrected logs).
     """
+    if stride < 1:
+        raise ConfigError(f"must be >= 1, got {stride}", key="--stride")
     if not path.exists():
         raise DataFormatError("no such file", str(path))
     if fmt is LogFormat.AUTO:
@@ -162,6 +170,7 @@ def load_log(path: Path, fmt: LogFormat = LogFormat.AUTO, sensor_id: str | None 
     odo: list[Array] = []
     refs: list[Array | None] = []
     acc = np.zeros(3)
+    seen = 0
     last_truth: GroundTruth | None = None
     for ev in reader:
         if isinstance(ev, Odometry):
@@ -172,6 +181,9 @@ def load_log(path: Path, fmt: LogFormat = LogFormat.AUTO, sensor_id: str | None 
             if sensor_id is None:
                 sensor_id = ev.sensor_id
             if ev.sensor_id != sensor_id:
+                continue
+            seen += 1
+            if (seen - 1) % stride:
                 continue
             scans.append(ev)
             odo.append(acc if scans[1:] else np.zeros(3))
@@ -286,12 +298,13 @@ def run(args: argparse.Namespace) -> int:
         stale.unlink()
     t0 = time.perf_counter()
     data = load_log(args.log, LogFormat(args.format), args.sensor_id, args.max_scans,
-                    args.skip_bad_lines)
+                    args.skip_bad_lines, args.stride)
     load_s = time.perf_counter() - t0
     summary: dict[str, Any] = {
         "log": str(args.log),
         "format": data.format.value,
         "n_scans": len(data.scans),
+        "stride": args.stride,
         "duration_s": float(data.times[-1] - data.times[0]),
         "reference": data.reference is not None,
         "odometry_source": (
