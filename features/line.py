@@ -1,0 +1,253 @@
+"""Line feature: an infinite line ``(rho, theta)`` in the world frame, with segment endpoints
+kept outside the filter (SPMap, paper 001 section 2; REFERENCE.md "Line extraction and
+the line feature").
+
+The line is the set of points ``p`` with ``p . (cos theta, sin theta) = rho``: ``theta`` is
+the direction of its normal (rad) and ``rho`` (m) its signed distance from the origin.
+A sensor at world pose ``(x, y, phi)`` measures the same line in its own frame as
+
+    theta_r = theta - phi,    rho_r = rho - x cos theta - y sin theta,
+
+and reports it with ``rho_r >= 0``: when ``rho_r < 0`` the prediction flips to
+``(-rho_r, theta_r + pi)`` and the ``rho`` row of the Jacobians changes sign. The
+innovation puts an observed line in the same branch as its prediction (a line passing
+near the sensor may be reported with either normal).
+
+Only the line is estimated; where along it the wall is seen is not observable from its
+parameters, so the *extent* -- the two world endpoints of the mapped segment -- lives
+outside the filter and grows by projecting each newly observed endpoint on the current
+line estimate. Pairing a segment with a mapped line also requires the two to overlap
+along the line (:meth:`LineFeature.pregate`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Hashable
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+
+from cmlkernel import geometry as geo
+from cmlkernel.errors import ConfigError, ShapeError
+from cmlkernel.feature import Array, FeatureType, Initialization, Prediction, register_feature
+from cmlkernel.types import Measurement, MeasurementKind
+
+_LINE = MeasurementKind.LINE
+
+
+@dataclass(frozen=True)
+class LineFeatureConfig:
+    """Settings of the line feature type.
+
+    Attributes:
+        overlap_tolerance: an observed segment may miss the mapped extent by this much
+            along the line (m) and still be paired with it.
+        half_length: half length (m) of the drawn geometry of a line that has no extent.
+    """
+
+    overlap_tolerance: float = 0.5
+    half_length: float = 5.0
+
+    def __post_init__(self) -> None:
+        if not self.overlap_tolerance >= 0:
+            raise ConfigError(f"must be >= 0, got {self.overlap_tolerance}",
+                              key="overlap_tolerance")
+        if not self.half_length > 0:
+            raise ConfigError(f"must be > 0, got {self.half_length}", key="half_length")
+
+
+def _normal(theta: Array) -> Array:
+    return np.stack([np.cos(theta), np.sin(theta)], -1)
+
+
+def _direction(theta: Array) -> Array:
+    """Unit direction along the line ``(-sin theta, cos theta)``."""
+    return np.stack([-np.sin(theta), np.cos(theta)], -1)
+
+
+def project(x: Array, points: Array) -> Array:
+    """Feet ``(..., 2)`` of world points ``(..., 2)`` on the line ``x = (rho, theta)``."""
+    n = _normal(np.asarray(x[1], dtype=float))
+    p = np.asarray(points, dtype=float)
+    return p - (p @ n - x[0])[..., None] * n
+
+
+def along(x: Array, points: Array) -> Array:
+    """Coordinates ``(...)`` (m) of points along the line ``x``, in its direction
+    ``(-sin theta, cos theta)``."""
+    return np.asarray(points, dtype=float) @ _direction(np.asarray(x[1], dtype=float))
+
+
+def observed_endpoints(measurement: Measurement, sensor_pose: Array) -> Array | None:
+    """World endpoints ``(2, 2)`` of a LINE measurement's segment, or None without any."""
+    e = (measurement.attrs or {}).get("endpoints")
+    if e is None:
+        return None
+    e = np.asarray(e, dtype=float)
+    if e.shape != (2, 2):
+        raise ShapeError(f"measurement endpoints must have shape (2, 2), got {e.shape}")
+    return geo.transform_point(np.asarray(sensor_pose, dtype=float), e)
+
+
+@register_feature
+class LineFeature(FeatureType):
+    """Infinite line ``(rho m, theta rad)`` in the world frame; extent: world endpoints
+    ``(2, 2)`` ordered along ``(-sin theta, cos theta)``.
+
+    Args:
+        config: :class:`LineFeatureConfig`.
+    """
+
+    name: ClassVar[str] = "line"
+    dim: ClassVar[int] = 2
+    measurement_kinds: ClassVar[frozenset[Hashable]] = frozenset({_LINE})
+    state_angles: ClassVar[tuple[int, ...]] = (1,)
+
+    def __init__(self, config: LineFeatureConfig | None = None):
+        self.config = config or LineFeatureConfig()
+
+    # ---- measurement model -------------------------------------------------------------
+    def measure(self, sensor_pose: Array, x: Array, kind: Hashable) -> Prediction:
+        """Sensor-frame line ``(rho_r >= 0, theta_r)`` seen from world pose ``sensor_pose``
+        ``(..., 3)``; Jacobians w.r.t. the sensor pose ``(..., 2, 3)`` and the line
+        ``(..., 2, 2)`` (REFERENCE.md, with the rho < 0 flip)."""
+        if kind != _LINE:
+            raise ValueError(f"line feature cannot explain measurements of kind {kind!r}")
+        s = np.asarray(sensor_pose, dtype=float)
+        x = np.asarray(x, dtype=float)
+        shape = np.broadcast_shapes(s.shape[:-1], x.shape[:-1])
+        rho_w, th_w = x[..., 0], x[..., 1]
+        c, sn = np.cos(th_w), np.sin(th_w)
+        rho_r = rho_w - s[..., 0] * c - s[..., 1] * sn
+        th_r = th_w - s[..., 2]
+        sign = np.where(rho_r < 0, -1.0, 1.0)
+        z = np.stack(np.broadcast_arrays(sign * rho_r,
+                                         geo.wrap_angle(th_r + np.where(sign < 0, np.pi, 0.0))),
+                     -1)
+        H_pose = np.zeros(shape + (2, 3))
+        H_pose[..., 0, 0] = -sign * c
+        H_pose[..., 0, 1] = -sign * sn
+        H_pose[..., 1, 2] = -1.0
+        H_feat = np.zeros(shape + (2, 2))
+        H_feat[..., 0, 0] = sign
+        H_feat[..., 0, 1] = sign * (s[..., 0] * sn - s[..., 1] * c)
+        H_feat[..., 1, 1] = 1.0
+        return Prediction(z, H_pose, H_feat)
+
+    def measurement_angles(self, kind: Hashable) -> tuple[int, ...]:
+        return (1,)
+
+    def innovation(self, z: Array, z_hat: Array, kind: Hashable) -> Array:
+        """``z - z_hat`` ``(..., 2)`` with the angle wrapped, after putting ``z`` in the
+        branch of ``z_hat``: when their normals differ by more than 90 deg, ``z`` is used
+        as ``(-rho, theta + pi)`` (the same line with the opposite normal)."""
+        z = np.asarray(z, dtype=float)
+        z_hat = np.asarray(z_hat, dtype=float)
+        d_th = geo.wrap_angle(z[..., 1] - z_hat[..., 1])
+        alt = np.abs(d_th) > np.pi / 2
+        nu_rho = np.where(alt, -z[..., 0] - z_hat[..., 0], z[..., 0] - z_hat[..., 0])
+        nu_th = np.where(alt, geo.wrap_angle(d_th + np.pi), d_th)
+        return np.stack(np.broadcast_arrays(nu_rho, nu_th), -1)
+
+    # ---- inverse model -----------------------------------------------------------------
+    def invert(self, sensor_pose: Array, measurement: Measurement) -> Initialization | None:
+        """World line from one sensor-frame line: ``theta = theta_r + phi``,
+        ``rho = rho_r + x cos theta + y sin theta`` (flipped to ``rho >= 0``)."""
+        if measurement.kind != _LINE:
+            return None
+        s = np.asarray(sensor_pose, dtype=float)
+        rho_r, th_r = (float(v) for v in measurement.z)
+        th = th_r + s[2]
+        c, sn = np.cos(th), np.sin(th)
+        rho = rho_r + s[0] * c + s[1] * sn
+        t = -s[0] * sn + s[1] * c  # d rho / d theta
+        G_s = np.array([[c, sn, t], [0.0, 0.0, 1.0]])
+        G_z = np.array([[1.0, t], [0.0, 1.0]])
+        if rho < 0:
+            rho, th = -rho, th + np.pi
+            G_s[0] *= -1.0
+            G_z[0] *= -1.0
+        return Initialization(np.array([rho, float(geo.wrap_angle(th))]), (G_s,), (G_z,))
+
+    # ---- extent (SPMap) ----------------------------------------------------------------
+    def new_extent(self, x: Array, measurement: Measurement, sensor_pose: Array) -> Any:
+        """World endpoints ``(2, 2)`` of the observed segment projected on the line ``x``,
+        ordered along the line; None when the measurement carries no endpoints."""
+        e = observed_endpoints(measurement, sensor_pose)
+        if e is None:
+            return None
+        return self._span(x, project(x, e))
+
+    def update_extent(self, extent: Any, x: Array, measurement: Measurement,
+                      sensor_pose: Array) -> Any:
+        """The union, along the current line ``x``, of the mapped extent and the newly
+        observed endpoints, all projected on ``x`` (SPMap)."""
+        e = observed_endpoints(measurement, sensor_pose)
+        if e is None:
+            return None if extent is None else self._span(x, project(x, extent))
+        pts = e if extent is None else np.vstack([np.asarray(extent, dtype=float), e])
+        return self._span(x, project(x, pts))
+
+    @staticmethod
+    def _span(x: Array, pts: Array) -> Array:
+        """The two extreme points of ``pts`` (on the line) along its direction."""
+        a = along(x, pts)
+        return np.stack([pts[int(np.argmin(a))], pts[int(np.argmax(a))]])
+
+    def pregate(self, x: Array, extent: Any, measurement: Measurement, sensor_pose: Array) -> bool:
+        """True when the observed segment, projected on the mapped line, overlaps the mapped
+        extent within ``overlap_tolerance`` (always True without an extent or endpoints)."""
+        if extent is None:
+            return True
+        e = observed_endpoints(measurement, sensor_pose)
+        if e is None:
+            return True
+        a = along(x, e)
+        b = along(x, np.asarray(extent, dtype=float))
+        tol = self.config.overlap_tolerance
+        return bool(a.min() <= b.max() + tol and a.max() >= b.min() - tol)
+
+    def in_view(self, sensor_pose: Array, x: Array, max_range: float, fov: float,
+                margin: float = 0.0) -> np.ndarray:
+        """Lines ``(f, 2)`` that cross the sensor's view sector (radius ``max_range``,
+        ``fov`` centred on its axis): the line must pass within range, and the part of it
+        within range must reach into the field of view."""
+        x = np.asarray(x, dtype=float).reshape(-1, 2)
+        s = np.asarray(sensor_pose, dtype=float)
+        rho_r = x[:, 0] - s[0] * np.cos(x[:, 1]) - s[1] * np.sin(x[:, 1])
+        d = np.abs(rho_r)
+        R = max_range + margin
+        ok = d <= R
+        if fov >= 2 * np.pi or not np.isfinite(R):
+            return ok
+        # the foot of the perpendicular is at bearing theta_r; the chord within range spans
+        # +- atan(half chord / distance) around it
+        foot = geo.wrap_angle(x[:, 1] - s[2] + np.where(rho_r < 0, np.pi, 0.0))
+        half = np.arctan2(np.sqrt(np.maximum(R * R - d * d, 0.0)), d)
+        return ok & (np.abs(foot) <= fov / 2 + half)
+
+    # ---- drawing -----------------------------------------------------------------------
+    def geometry(self, x: Array, extent: Any = None) -> Any:
+        """A shapely LineString: the extent, or ``half_length`` either side of the foot of
+        the perpendicular from the origin."""
+        from shapely.geometry import LineString
+
+        if extent is not None:
+            e = np.asarray(extent, dtype=float)
+        else:
+            foot = x[0] * _normal(np.asarray(x[1]))
+            d = _direction(np.asarray(x[1])) * self.config.half_length
+            e = np.stack([foot - d, foot + d])
+        return LineString([tuple(e[0]), tuple(e[1])])
+
+    def position(self, x: Array, extent: Any = None) -> Array:
+        """Middle of the extent, or the foot of the perpendicular from the origin (m)."""
+        if extent is not None:
+            return np.asarray(extent, dtype=float).mean(axis=0)
+        return float(x[0]) * _normal(np.asarray(float(x[1])))
+
+    def sample(self, rng: np.random.Generator, size: int | None = None) -> Array:
+        """Random lines: ``rho`` in [1, 5] m, ``theta`` uniform."""
+        shape = () if size is None else (size,)
+        return np.stack([rng.uniform(1.0, 5.0, shape), rng.uniform(-np.pi, np.pi, shape)], -1)

@@ -1,0 +1,225 @@
+"""The line feature: model and Jacobians (both branches), innovation, inverse model, SPMap
+extent, overlap pre-gate, view test, geometry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cmlkernel import geometry as geo
+from cmlkernel.feature import feature_type_for, get_feature_type
+from cmlkernel.types import Measurement, MeasurementKind
+from features.line import LineFeature, LineFeatureConfig
+from tests.helpers import numeric_jacobian
+
+LINE = MeasurementKind.LINE
+FT = LineFeature()
+
+
+def _meas(z, endpoints=None, R=None):
+    attrs = {} if endpoints is None else {"endpoints": np.asarray(endpoints, float)}
+    return Measurement(LINE, np.asarray(z, float), np.eye(2) * 1e-4 if R is None else R,
+                       attrs=attrs)
+
+
+def test_registered():
+    assert isinstance(get_feature_type("line"), LineFeature)
+    assert isinstance(feature_type_for(LINE), LineFeature)
+    assert LineFeature.dim == 2 and LineFeature.state_angles == (1,)
+
+
+def test_model_matches_reference_formulas():
+    x = np.array([4.0, 0.3])
+    s = np.array([1.0, -0.5, 0.2])
+    p = FT.measure(s, x, LINE)
+    rho_r = 4.0 - np.cos(0.3) - (-0.5) * np.sin(0.3)
+    np.testing.assert_allclose(p.z, [rho_r, 0.1])
+    np.testing.assert_allclose(p.H_pose, [[-np.cos(0.3), -np.sin(0.3), 0], [0, 0, -1]])
+    np.testing.assert_allclose(p.H_feature, [[1, 1.0 * np.sin(0.3) + 0.5 * np.cos(0.3)],
+                                             [0, 1]])
+    # the sensor beyond the line: rho_r < 0 flips, the rho row changes sign
+    s2 = np.array([6.0, 0.0, 0.0])
+    q = FT.measure(s2, x, LINE)
+    raw = 4.0 - 6.0 * np.cos(0.3)
+    assert raw < 0
+    np.testing.assert_allclose(q.z, [-raw, geo.wrap_angle(0.3 + np.pi)])
+    np.testing.assert_allclose(q.H_pose[0], [np.cos(0.3), np.sin(0.3), 0])
+    np.testing.assert_allclose(q.H_feature[0], [-1, -(6.0 * np.sin(0.3))])
+
+
+@pytest.mark.parametrize("flip", [False, True])
+def test_jacobians_against_finite_differences(flip):
+    rng = np.random.default_rng(1 + flip)
+    checked = 0
+    while checked < 20:
+        x = FT.sample(rng)
+        s = np.array([*rng.uniform(-6, 6, 2), rng.uniform(-np.pi, np.pi)])
+        raw = x[0] - s[0] * np.cos(x[1]) - s[1] * np.sin(x[1])
+        if (raw < 0) != flip or abs(raw) < 0.2:
+            continue
+        p = FT.measure(s, x, LINE)
+
+        def f_s(ss, x=x):
+            return FT.measure(ss, x, LINE).z
+
+        def f_x(xx, s=s):
+            return FT.measure(s, xx, LINE).z
+
+        np.testing.assert_allclose(p.H_pose, numeric_jacobian(f_s, s, angle_out=(1,)),
+                                   atol=1e-6)
+        np.testing.assert_allclose(p.H_feature, numeric_jacobian(f_x, x, angle_out=(1,)),
+                                   atol=1e-6)
+        checked += 1
+
+
+def test_innovation_across_the_flip():
+    """A line through (almost) the sensor may be reported with either normal: the
+    innovation is the same small difference either way."""
+    x = np.array([2.0, 0.4])
+    s = np.array([2.0 * np.cos(0.4) + 0.01 * np.cos(0.4), 2.0 * np.sin(0.4)
+                  + 0.01 * np.sin(0.4), 0.0])  # 1 cm beyond the line
+    z_hat = FT.measure(s, x, LINE).z
+    z_same = z_hat + np.array([0.003, 0.002])
+    z_other = np.array([-z_same[0], geo.wrap_angle(z_same[1] + np.pi)])
+    np.testing.assert_allclose(FT.innovation(z_same, z_hat, LINE), [0.003, 0.002], atol=1e-12)
+    np.testing.assert_allclose(FT.innovation(z_other, z_hat, LINE), [0.003, 0.002], atol=1e-12)
+    # wrapping near +-pi
+    a = np.array([1.0, np.pi - 0.01])
+    b = np.array([1.0, -np.pi + 0.01])
+    np.testing.assert_allclose(FT.innovation(a, b, LINE), [0.0, -0.02], atol=1e-12)
+    # batched as the association code calls it: (m, 1, 2) against (1, f, 2)
+    Z = np.stack([z_same, z_other])[:, None, :]
+    Zh = np.stack([z_hat, z_hat + [0.1, 0.0], z_hat])[None]
+    assert FT.innovation(Z, Zh, LINE).shape == (2, 3, 2)
+
+
+def test_broadcasting():
+    rng = np.random.default_rng(4)
+    X = FT.sample(rng, 5)
+    S = np.column_stack([rng.uniform(-2, 2, (5, 2)), rng.uniform(-3, 3, 5)])
+    batch = FT.measure(S, X, LINE)
+    assert batch.z.shape == (5, 2) and batch.H_pose.shape == (5, 2, 3)
+    for i in range(5):
+        one = FT.measure(S[i], X[i], LINE)
+        np.testing.assert_allclose(batch.z[i], one.z)
+        np.testing.assert_allclose(batch.H_pose[i], one.H_pose)
+        np.testing.assert_allclose(batch.H_feature[i], one.H_feature)
+    grid = FT.measure(S[:2, None, :], X[None, :, :], LINE)
+    assert grid.z.shape == (2, 5, 2) and grid.H_feature.shape == (2, 5, 2, 2)
+    np.testing.assert_allclose(grid.z[1, 3], FT.measure(S[1], X[3], LINE).z)
+
+
+@pytest.mark.parametrize("sensor", [(0.5, -1.0, 0.7), (9.0, 9.0, -2.0)])
+def test_invert_round_trip_and_jacobians(sensor):
+    s = np.array(sensor)
+    z = np.array([1.5, -2.5])
+    init = FT.invert(s, _meas(z))
+    assert init.x[0] >= 0
+    np.testing.assert_allclose(FT.innovation(FT.measure(s, init.x, LINE).z, z, LINE), 0,
+                               atol=1e-12)
+
+    def g_s(ss):
+        return FT.invert(ss, _meas(z)).x
+
+    def g_z(zz):
+        return FT.invert(s, _meas(zz)).x
+
+    np.testing.assert_allclose(init.G_poses[0], numeric_jacobian(g_s, s, angle_out=(1,)),
+                               atol=1e-6)
+    np.testing.assert_allclose(init.G_measurements[0],
+                               numeric_jacobian(g_z, z, angle_out=(1,)), atol=1e-6)
+
+
+def test_world_line_covariance_is_honest():
+    """Lines inverted from noisy measurements scatter as G_z R G_z^T says."""
+    rng = np.random.default_rng(7)
+    x_true = np.array([3.0, 2.0])
+    s = np.array([1.0, 0.5, 0.3])
+    z0 = FT.measure(s, x_true, LINE).z
+    R = np.array([[4e-4, -1e-4], [-1e-4, 2.5e-4]])
+    L = np.linalg.cholesky(R)
+    nees = []
+    for _ in range(2000):
+        m = _meas(z0 + L @ rng.standard_normal(2), R=R)
+        init = FT.invert(s, m)
+        P = init.noise_covariance([m])
+        e = np.array([init.x[0] - x_true[0], geo.wrap_angle(init.x[1] - x_true[1])])
+        nees.append(e @ np.linalg.solve(P, e))
+    assert 1.85 < np.mean(nees) < 2.15  # 2 dof; the std of the mean is 0.045
+
+
+def _segment_measurement(sensor_pose, a, b):
+    """The LINE measurement of the world segment a-b seen from ``sensor_pose``."""
+    ea = geo.inverse_transform_point(sensor_pose, np.asarray(a, float))
+    eb = geo.inverse_transform_point(sensor_pose, np.asarray(b, float))
+    d = eb - ea
+    n = np.array([-d[1], d[0]]) / np.hypot(*d)
+    rho = n @ ea
+    if rho < 0:
+        n, rho = -n, -rho
+    return _meas([rho, np.arctan2(n[1], n[0])], np.stack([ea, eb]))
+
+
+def test_extent_grows_spmap_style():
+    # the wall y = 2 (rho = 2, theta = pi/2), seen in two overlapping parts
+    x = np.array([2.0, np.pi / 2])
+    s1 = np.array([0.0, 0.0, 0.3])
+    s2 = np.array([3.0, -1.0, 1.2])
+    m1 = _segment_measurement(s1, (-1.0, 2.0), (2.0, 2.0))
+    ext = FT.new_extent(x, m1, s1)
+    np.testing.assert_allclose(np.sort(ext[:, 0]), [-1.0, 2.0], atol=1e-9)
+    np.testing.assert_allclose(ext[:, 1], 2.0)
+    m2 = _segment_measurement(s2, (1.5, 2.0), (4.0, 2.0))
+    ext = FT.update_extent(ext, x, m2, s2)
+    np.testing.assert_allclose(np.sort(ext[:, 0]), [-1.0, 4.0], atol=1e-9)
+    # endpoints are re-projected on the current line estimate
+    x_new = np.array([2.1, np.pi / 2 + 0.01])
+    ext2 = FT.update_extent(ext, x_new, m2, s2)
+    n = np.array([np.cos(x_new[1]), np.sin(x_new[1])])
+    np.testing.assert_allclose(ext2 @ n, x_new[0], atol=1e-12)
+    # ordered along the line's direction (-sin, cos)
+    d = np.array([-np.sin(x_new[1]), np.cos(x_new[1])])
+    assert ext2[0] @ d < ext2[1] @ d
+    assert FT.new_extent(x, _meas([2.0, 0.0]), s1) is None
+
+
+def test_pregate_requires_overlap():
+    ft = LineFeature(LineFeatureConfig(overlap_tolerance=0.5))
+    x = np.array([2.0, np.pi / 2])
+    extent = np.array([[3.0, 2.0], [-1.0, 2.0]])
+    s = np.array([0.0, 0.0, 0.0])
+    assert ft.pregate(x, extent, _segment_measurement(s, (2.5, 2.0), (5.0, 2.0)), s)
+    assert ft.pregate(x, extent, _segment_measurement(s, (3.4, 2.0), (5.0, 2.0)), s)
+    assert not ft.pregate(x, extent, _segment_measurement(s, (3.6, 2.0), (5.0, 2.0)), s)
+    assert not ft.pregate(x, extent, _segment_measurement(s, (-4.0, 2.0), (-1.8, 2.0)), s)
+    assert ft.pregate(x, None, _segment_measurement(s, (-4.0, 2.0), (-1.8, 2.0)), s)
+    assert ft.pregate(x, extent, _meas([2.0, np.pi / 2]), s)
+
+
+def test_in_view():
+    X = np.array([
+        [3.0, 0.0],  # x = 3, ahead
+        [3.0, np.pi],  # x = -3, behind
+        [9.0, 0.0],  # beyond range
+        [2.0, np.pi / 2],  # y = 2, to the left
+    ])
+    s = np.array([0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(FT.in_view(s, X, 5.0, np.pi / 2), [True, False, False, True])
+    # within 5 m the line y = 2 is seen between bearings 0.41 and pi - 0.41 rad
+    np.testing.assert_array_equal(FT.in_view(s, X, 5.0, 0.8), [True, False, False, False])
+    np.testing.assert_array_equal(FT.in_view(s, X, 5.0, 0.84), [True, False, False, True])
+    np.testing.assert_array_equal(FT.in_view(s, X, 2.1, 0.2), [False, False, False, False])
+    np.testing.assert_array_equal(FT.in_view(s, X, 5.0, 2 * np.pi), [True, True, False, True])
+    # robust to the sensor pose: turned around, the wall behind is ahead
+    np.testing.assert_array_equal(FT.in_view(np.array([0, 0, np.pi]), X, 5.0, np.pi / 2),
+                                  [False, True, False, True])
+
+
+def test_geometry_and_position():
+    x = np.array([2.0, np.pi / 2])
+    g = FT.geometry(x, np.array([[1.0, 2.0], [-1.0, 2.0]]))
+    assert g.geom_type == "LineString" and g.length == pytest.approx(2.0)
+    np.testing.assert_allclose(FT.position(x, np.array([[1.0, 2.0], [-1.0, 2.0]])), [0, 2])
+    free = FT.geometry(x)
+    assert free.length == pytest.approx(10.0)
+    np.testing.assert_allclose(FT.position(x), [0.0, 2.0], atol=1e-12)
