@@ -8,7 +8,9 @@ Cases:
 
 Each case reports the median time of one match including the reference preparation
 (distance transform or k-d tree + normals) and of the match alone, plus the median
-error against the simulated truth (room case). BLAS is pinned to one thread.
+error against the simulated truth (room case). BLAS is pinned to one thread. Times are
+wall clock and, as ``cpu``, the process's CPU time per match, which does not count the
+time spent waiting for a core on a shared machine.
 
 Run: ``.venv/bin/python benchmarks/bench_scanmatch.py [--pairs N] [--json FILE]``
 """
@@ -51,6 +53,15 @@ def room_points(pose: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.stack([r * np.cos(a), r * np.sin(a)], -1)
 
 
+def _blocked(pose: np.ndarray, clearance: float = 0.2) -> bool:
+    """Whether a pose is inside the pillar box or within ``clearance`` of any wall."""
+    if 5.0 <= pose[0] <= 5.4 and 3.0 <= pose[1] <= 3.4:
+        return True
+    p, e = ROOM[:, 0], ROOM[:, 1] - ROOM[:, 0]
+    s = np.clip(np.einsum("ij,ij->i", pose[:2] - p, e) / np.einsum("ij,ij->i", e, e), 0, 1)
+    return bool(np.min(np.hypot(*(p + s[:, None] * e - pose[:2]).T)) < clearance)
+
+
 def room_pairs(n: int, seed: int = 0):
     rng = np.random.default_rng(seed)
     out = []
@@ -59,6 +70,8 @@ def room_pairs(n: int, seed: int = 0):
         step = rng.uniform(0.1, 0.3)
         turn = np.deg2rad(rng.uniform(2.0, 10.0)) * rng.choice([-1, 1])
         T = np.array([step, rng.normal(0, 0.02), turn])
+        if _blocked(p0) or _blocked(geo.compose(p0, T)):
+            continue
         ref, cur = room_points(p0, rng), room_points(geo.compose(p0, T), rng)
         if len(ref) < 400 or len(cur) < 400:  # inside an obstacle or facing out of range
             continue
@@ -90,13 +103,15 @@ def urg_pairs(n: int):
 
 
 def bench(name, matcher, pairs):
-    total, match_only, errs, ok = [], [], [], 0
+    total, match_only, cpu, errs, ok = [], [], [], [], 0
     for ref, cur, init, truth in pairs:
+        c0 = time.process_time()
         t0 = time.perf_counter()
         prepared = matcher.prepare(ref)
         t1 = time.perf_counter()
         res = matcher.match(prepared, cur, init)
         t2 = time.perf_counter()
+        cpu.append(time.process_time() - c0)
         total.append(t2 - t0)
         match_only.append(t2 - t1)
         ok += res.ok
@@ -110,6 +125,7 @@ def bench(name, matcher, pairs):
         "ms_median": 1e3 * float(np.median(total)),
         "ms_match_median": 1e3 * float(np.median(match_only)),
         "ms_p90": 1e3 * float(np.percentile(total, 90)),
+        "cpu_ms_median": 1e3 * float(np.median(cpu)),
         "points_median": int(np.median([len(c) for _, c, _, _ in pairs])),
     }
     if errs:
@@ -144,14 +160,14 @@ def main(argv=None) -> int:
                 rows.append(row)
     print(
         f"{'case':5s} {'matcher':19s} {'pts':>4s} {'ok':>7s} {'ms':>6s} {'match':>6s} "
-        f"{'p90':>6s} {'err mm':>7s} {'err deg':>7s}"
+        f"{'p90':>6s} {'cpu':>6s} {'err mm':>7s} {'err deg':>7s}"
     )
     nan = float("nan")
     for r in rows:
         print(
             f"{r['case']:5s} {r['matcher']:19s} {r['points_median']:4d} "
             f"{r['ok']:3d}/{r['pairs']:<3d} {r['ms_median']:6.2f} {r['ms_match_median']:6.2f} "
-            f"{r['ms_p90']:6.2f} {r.get('err_mm_median', nan):7.2f} "
+            f"{r['ms_p90']:6.2f} {r['cpu_ms_median']:6.2f} {r.get('err_mm_median', nan):7.2f} "
             f"{r.get('err_deg_median', nan):7.3f}"
         )
     if args.json:
