@@ -9,7 +9,7 @@ smoothing cross-check can run long after the filter did.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -66,6 +66,18 @@ class RecordedInit:
 
 
 @dataclass
+class RecordedFeature:
+    """A feature of the filter's final map: id, type, mean ``(dim,)`` and marginal covariance
+    ``(dim, dim)`` in the world frame, association label."""
+
+    feature_id: int
+    ftype: str
+    x: list[float]
+    cov: list[list[float]]
+    label: int | None = None
+
+
+@dataclass
 class StepRecord:
     step: int
     time: float
@@ -90,6 +102,8 @@ class RunRecord:
     #: true landmark positions by label (simulation), for evaluation
     landmarks_true: dict[int, list[float]] = field(default_factory=dict)
     meta: dict[str, Any] = field(default_factory=dict)
+    #: the filter's map at the end of the run (set by the driver when the run ends)
+    final_map: list[RecordedFeature] = field(default_factory=list)
 
     def save(self, path: str | Path) -> None:
         """Write JSON lines: a header object, then one object per step."""
@@ -98,7 +112,8 @@ class RunRecord:
         with tmp.open("w") as f:
             head = {"initial_pose": self.initial_pose, "initial_cov": self.initial_cov,
                     "landmarks_true": {str(k): v for k, v in self.landmarks_true.items()},
-                    "meta": self.meta}
+                    "meta": self.meta,
+                    "final_map": [asdict(f) for f in self.final_map]}
             f.write(json.dumps(head) + "\n")
             for s in self.steps:
                 f.write(json.dumps(_step_to_json(s)) + "\n")
@@ -117,7 +132,10 @@ class RunRecord:
                 head = json.loads(first)
                 rec = cls(head["initial_pose"], head["initial_cov"],
                           landmarks_true={int(k): v for k, v in head.get("landmarks_true", {}).items()},
-                          meta=head.get("meta", {}))
+                          meta=head.get("meta", {}),
+                          final_map=[RecordedFeature(int(f["feature_id"]), f["ftype"], f["x"],
+                                                     f["cov"], f.get("label"))
+                                     for f in head.get("final_map", [])])
             except (KeyError, ValueError, TypeError) as e:
                 raise DataFormatError(f"bad record header: {e}", str(path), 1) from None
             for no, line in lines:

@@ -14,6 +14,8 @@ from typing import Any
 
 from cmlkernel.config import save_yaml
 from cmlkernel.outputs import plot_map, write_json, write_tum
+from cmlkernel.smoothing_command import add_options as add_smoothing_options
+from cmlkernel.smoothing_command import simulation_hook as smoothing_hook
 from sensors.sim.scenario import Scenario, load_scenario
 
 DEMO = "demo.yaml"
@@ -41,6 +43,9 @@ def add_simulate_arguments(p: argparse.ArgumentParser) -> None:
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--progress", action="store_true", help="show a progress bar")
     p.add_argument("--no-plot", action="store_true", help="skip map.png")
+    p.add_argument("--smoothing-check", action="store_true",
+                   help="cross-check the run with GTSAM smoothing (smoothing.json)")
+    add_smoothing_options(p)
 
 
 def run_demo(args: argparse.Namespace) -> int:
@@ -76,7 +81,7 @@ def _run(sc: Scenario, out: Path, args: argparse.Namespace) -> int:
 
 #: ``hook(result, out_dir, args) -> extra summary entries``, run after each simulation
 #: (for example the smoothing cross-check).
-POST_RUN_HOOKS: list[Any] = []
+POST_RUN_HOOKS: list[Any] = [smoothing_hook]
 
 
 def write_outputs(res: Any, out: Path, plot: bool = True) -> None:

@@ -229,3 +229,4 @@ def _progress(total: int, enabled: bool, desc: str) -> Any:
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, unit="step", leave=False)
+        cml.finish_record()
