@@ -104,7 +104,7 @@ class SegmentExtractorConfig:
     min_length: float = 0.2
     max_sigma_theta: float = 0.1
     tukey_c: float = 4.685
-    robust_iterations: int = 4
+    robust_iterations: int = 3
     inlier_weight: float = 0.5
     sigma_bearing: float = 0.0
     sigma_floor: float = 0.002
@@ -212,6 +212,25 @@ def _tls(m: Array) -> tuple[Array, Array]:
     rho = np.where(flip, -rho, rho)
     theta = geo.wrap_angle(np.where(flip, theta + np.pi, theta))
     return rho, theta
+
+
+def _scatter1(m: Array) -> tuple[float, float, float]:
+    """Weighted scatter ``(sxx, sxy, syy)`` about the centroid of one set of moments."""
+    w, sx, sy, sxx, sxy, syy = m.tolist()
+    return sxx - sx * sx / w, sxy - sx * sy / w, syy - sy * sy / w
+
+
+def _normal_angle1(m: Array) -> float:
+    """Scalar :func:`_tls` normal angle (unwrapped, sign of rho not fixed): for the
+    weighting of a merge test only."""
+    sxx, sxy, syy = _scatter1(m)
+    return 0.5 * math.atan2(-2.0 * sxy, syy - sxx)
+
+
+def _residual1(m: Array) -> float:
+    """Scalar :func:`_residual_chi2`."""
+    sxx, sxy, syy = _scatter1(m)
+    return max(0.5 * (sxx + syy) - math.hypot(0.5 * (sxx - syy), sxy), 0.0)
 
 
 def _information(m: Array, theta: Array) -> Array:
@@ -334,8 +353,8 @@ class SegmentExtractor:
         that no single point reveals still shows in the sum). A lone outlying point is a
         spike (a mixed pixel): it neither splits nor counts in the residual, and is left to
         the robust fit. The cut goes at the point farthest from the chord between the
-        piece's ends (the corner). Testing against the fitted
-        line rather than the chord keeps a noisy end point from splitting a straight wall.
+        piece's ends (the corner). Testing against the fitted line rather than the chord
+        keeps a noisy end point from splitting a straight wall.
 
         Returns ``(start, stop, cluster, moments)`` in order: ranges of the point arrays
         and, for pieces long enough to fit, the weighted moments ``(6,)`` of their points
@@ -345,30 +364,37 @@ class SegmentExtractor:
         c = self.config
         sr2 = sig_r**2
         floor2 = c.sigma_floor**2
+        w_iso = 1.0 / (sr2 + floor2)
+        x, y = pts[:, 0], pts[:, 1]
+        inv_r = 1.0 / np.hypot(x, y)
+        k2 = c.split_sigmas**2
+        min_len = max(3, c.min_points)
         done: list[tuple[int, int, int, Array | None]] = []
         todo = [(s, e, k) for k, (s, e) in enumerate(clusters)]
         while todo:
-            active = [p for p in todo if p[1] - p[0] >= max(3, c.min_points)]
-            done.extend((*p, None) for p in todo if p[1] - p[0] < max(3, c.min_points))
+            active = [p for p in todo if p[1] - p[0] >= min_len]
+            done.extend((*p, None) for p in todo if p[1] - p[0] < min_len)
             if not active:
                 break
             st = np.array([p[0] for p in active])
             en = np.array([p[1] for p in active])
             cnt = en - st
+            n = int(cnt.sum())
             seg_of = np.repeat(np.arange(len(active)), cnt)
-            offs = np.concatenate([[0], np.cumsum(cnt)[:-1]])
-            ii = np.arange(int(cnt.sum())) - np.repeat(offs, cnt) + np.repeat(st, cnt)
-            a, b = pts[st], pts[en - 1]
-            u = b - a
-            L = np.hypot(u[:, 0], u[:, 1])
-            u = u / np.where(L > 0, L, 1.0)[:, None]
-            d = pts[ii] - a[seg_of]
-            dist = np.abs(d[:, 0] * u[seg_of, 1] - d[:, 1] * u[seg_of, 0])
+            offs = np.zeros(len(active), dtype=np.intp)
+            np.cumsum(cnt[:-1], out=offs[1:])
+            ii = np.arange(n) + np.repeat(st - offs, cnt)
+            X, Y = x[ii], y[ii]
+            # distance of each point from its piece's chord
+            ux, uy = x[en - 1] - x[st], y[en - 1] - y[st]
+            L = np.hypot(ux, uy)
+            L[L == 0] = 1.0
+            ux, uy = (ux / L)[seg_of], (uy / L)[seg_of]
+            dist = np.abs((X - x[st][seg_of]) * uy - (Y - y[st][seg_of]) * ux)
             # the piece's line: isotropic fit, then weights from the noise along its normal
-            X, Y = pts[ii, 0], pts[ii, 1]
-            _, th0 = _tls(np.add.reduceat(_moments(X, Y, 1.0 / (sr2[ii] + floor2)), offs,
-                                          axis=0))
-            var = sr2[ii] * np.cos(phi[ii] - th0[seg_of]) ** 2 + floor2
+            _, th0 = _tls(np.add.reduceat(_moments(X, Y, w_iso[ii]), offs, axis=0))
+            cos2 = ((X * np.cos(th0)[seg_of] + Y * np.sin(th0)[seg_of]) * inv_r[ii]) ** 2
+            var = sr2[ii] * cos2 + floor2
             pm = _moments(X, Y, 1.0 / var)
             m = np.add.reduceat(pm, offs, axis=0)
             # for the merge test: without the end points (a corner, a spike at the cut)
@@ -376,23 +402,27 @@ class SegmentExtractor:
             rho1, th1 = _tls(m)
             res = X * np.cos(th1)[seg_of] + Y * np.sin(th1)[seg_of] - rho1[seg_of]
             z2 = res * res / var
-            out = (z2 > c.split_sigmas**2) & (np.abs(res) > c.split_distance)
+            out = (z2 > k2) & (np.abs(res) > c.split_distance)
             # an outlier with no outlying neighbour is a spike (a mixed pixel), not a corner
-            first = np.zeros(ii.size, dtype=bool)
-            first[offs] = True
-            last = np.roll(first, -1)
-            prev_out = np.roll(out, 1) & ~first
-            next_out = np.roll(out, -1) & ~last
-            spike = out & ~prev_out & ~next_out
-            split = np.logical_or.reduceat(out & ~spike, offs)
-            n_spike = np.add.reduceat(spike.astype(np.intp), offs)
-            chi = np.add.reduceat(np.where(spike, 0.0, z2), offs)
-            split |= chi > self._chi2_quantile(np.maximum(cnt - 2 - n_spike, 1))
+            near = np.zeros(n, dtype=bool)
+            near[1:] = out[:-1]
+            near[:-1] |= out[1:]
+            near[offs] = out[offs + 1]  # a piece's first point has no left neighbour
+            near[offs + cnt - 1] = out[offs + cnt - 2]  # nor its last a right one
+            spike = out & ~near
+            split = np.logical_or.reduceat(out & near, offs)
+            n_spike = np.add.reduceat(spike, offs, dtype=np.intp)
+            z2[spike] = 0.0
+            split |= np.add.reduceat(z2, offs) > self._chi2_quantile(
+                np.maximum(cnt - 2 - n_spike, 1))
+            if not split.any():
+                done.extend((*p, m_trim[j]) for j, p in enumerate(active))
+                break
             # cut at the point farthest from the chord, spikes aside
-            dist = np.where(spike, 0.0, dist)
+            dist[spike] = 0.0
             far = np.maximum.reduceat(dist, offs)
             where = np.minimum.reduceat(
-                np.where(dist >= np.repeat(far, cnt), np.arange(ii.size), ii.size), offs)
+                np.where(dist >= np.repeat(far, cnt), np.arange(n), n), offs)
             todo = []
             for j, p in enumerate(active):
                 if not split[j]:
@@ -449,11 +479,11 @@ class SegmentExtractor:
                 continue
             if cur is not None and cur[2] == k:
                 if cur[5] >= e - s:  # weight the new piece with the current line's normal
-                    ma, mb = cur[3], reweighted([(s, e)], float(_tls(cur[3])[1]))
+                    ma, mb = cur[3], reweighted([(s, e)], _normal_angle1(cur[3]))
                 else:  # weight the current span with the new piece's normal
-                    ma, mb = reweighted(cur[4], float(_tls(m)[1])), m
+                    ma, mb = reweighted(cur[4], _normal_angle1(m)), m
                 joined = ma + mb
-                gain = float(_residual_chi2(joined) - _residual_chi2(ma) - _residual_chi2(mb))
+                gain = _residual1(joined) - _residual1(ma) - _residual1(mb)
                 if gain < c.merge_chi2:
                     cur[1], cur[3] = e, joined
                     cur[4].append((s, e))
@@ -549,77 +579,87 @@ class SegmentExtractor:
             new_rho, new_theta = _tls(np.where(ok[:, None], m, 1.0))
             rho = np.where(ok, new_rho, rho)
             theta = np.where(ok, new_theta, theta)
-        # weights at the final line, then the sandwich covariance
+        # weights at the final line, then the sandwich covariance A^-1 B A^-1 with
+        # A = sum w g g^T, B = sum w^2 s^2 g g^T / s^4, g = (-1, t)
         wr, var = weights(rho, theta)
-        A = _information(np.add.reduceat(_moments(X, Y, wr / var), offs, axis=0), theta)
-        B = _information(np.add.reduceat(_moments(X, Y, wr * wr / var), offs, axis=0), theta)
-        inl = wr > c.inlier_weight
-        n_in = np.add.reduceat(inl.astype(np.intp), offs)
-        i11, i12, i22, det = _sym2_inverse(A[:, 0, 0], A[:, 0, 1], A[:, 1, 1])
+        t = -X * np.sin(theta)[seg_of] + Y * np.cos(theta)[seg_of]
+        wa = wr / var
+        wb = wa * wr
+        sums = np.add.reduceat(np.stack([wa, wa * t, wa * t * t, wb, wb * t, wb * t * t], -1),
+                               offs, axis=0)
+        i11, i12, i22, det = _sym2_inverse(sums[:, 0], -sums[:, 1], sums[:, 2])
         Ainv = np.stack([np.stack([i11, i12], -1), np.stack([i12, i22], -1)], -2)
+        B = np.stack([np.stack([sums[:, 3], -sums[:, 4]], -1),
+                      np.stack([-sums[:, 4], sums[:, 5]], -1)], -2)
         covs = Ainv @ B @ Ainv
         covs = 0.5 * (covs + np.swapaxes(covs, -1, -2))
         c11, c12, c22 = covs[:, 0, 0], covs[:, 0, 1], covs[:, 1, 1]
-        pd = (det > 0) & (c11 > 0) & (c11 * c22 - c12 * c12 > 0)
-        pd &= c22 <= c.max_sigma_theta**2
-
-        out: list[LineSegment] = []
+        inl = wr > c.inlier_weight
+        n_in = np.add.reduceat(inl, offs, dtype=np.intp)
+        good = (det > 0) & (c11 > 0) & (c11 * c22 - c12 * c12 > 0)
+        good &= (c22 <= c.max_sigma_theta**2) & (n_in >= c.min_points)
+        # first and last inlier of each segment, and its endpoints
         pos = np.arange(ii.size)
-        for j in range(len(spans)):
-            if n_in[j] < c.min_points:
+        first = np.minimum.reduceat(np.where(inl, pos, ii.size), offs)
+        last = np.maximum.reduceat(np.where(inl, pos, -1), offs)
+        sel = np.flatnonzero(good)
+        if sel.size == 0:
+            return []
+        first, last = first[sel], last[sel]
+        b0, b1 = idx[ii[first]], idx[ii[last]]
+        ends = self._endpoints(rho[sel], theta[sel], P[first], P[last], X[first], Y[first],
+                               X[last], Y[last], scan.angles, b0, b1)
+        length = np.hypot(ends[:, 1, 0] - ends[:, 0, 0], ends[:, 1, 1] - ends[:, 0, 1])
+        out: list[LineSegment] = []
+        lab_all = None if labels is None else np.asarray(labels)
+        for k, j in enumerate(sel):
+            if length[k] < c.min_length:
                 continue
-            sel = pos[offs[j]:offs[j] + cnt[j]][inl[offs[j]:offs[j] + cnt[j]]]
-            first, last = sel[0], sel[-1]
-            if not pd[j]:
-                continue
-            beams = (int(idx[ii[first]]), int(idx[ii[last]]))
-            ends = self._endpoints(rho[j], theta[j], P[[first, last]], X[[first, last]],
-                                   Y[[first, last]], scan.angles, beams)
-            if np.hypot(*(ends[1] - ends[0])) < c.min_length:
-                continue
-            cov = covs[j]
             label = None
-            if labels is not None:
-                lab = np.asarray(labels)[idx[ii[sel]]]
+            if lab_all is not None:
+                span = slice(offs[j], offs[j] + cnt[j])
+                lab = lab_all[idx[ii[span][inl[span]]]]
                 vals, counts = np.unique(lab, return_counts=True)
                 top = int(np.argmax(counts))
-                if vals[top] >= 0 and counts[top] >= 0.5 * sel.size:
+                if vals[top] >= 0 and counts[top] >= 0.5 * lab.size:
                     label = int(vals[top])
-            out.append(LineSegment(float(rho[j]), float(theta[j]), cov, ends, int(n_in[j]),
-                                   beams, label))
+            out.append(LineSegment(float(rho[j]), float(theta[j]), covs[j], ends[k],
+                                   int(n_in[j]), (int(b0[k]), int(b1[k])), label))
         return out
 
-    def _endpoints(self, rho: float, theta: float, phi: Array, x: Array, y: Array,
-                   angles: Array, beams: tuple[int, int]) -> Array:
-        """Endpoints ``(2, 2)`` of a segment whose first and last inlier beams are at
-        ``phi`` (2,) with points ``(x, y)``.
+    def _endpoints(self, rho: Array, theta: Array, phi0: Array, phi1: Array, x0: Array,
+                   y0: Array, x1: Array, y1: Array, angles: Array, b0: IntArray,
+                   b1: IntArray) -> Array:
+        """Endpoints ``(k, 2, 2)`` of ``k`` segments whose first and last inlier beams are at
+        ``phi0, phi1`` ``(k,)`` with points ``(x0, y0)``, ``(x1, y1)`` and beam indices
+        ``b0, b1`` in the scan.
 
         Each end beam is intersected with the line, or its point projected on the line when
         the beam grazes it. With ``half_beam`` the end then moves half way towards where the
-        next beam outwards (``angles[beams[0] - 1]``, ``angles[beams[1] + 1]``), which
-        missed the segment, would have met the line: the true end lies anywhere between
-        the two beams, so the midpoint is unbiased."""
-        c, s = np.cos(theta), np.sin(theta)
-        cos_i = np.cos(phi - theta)
+        next beam outwards (``angles[b0 - 1]``, ``angles[b1 + 1]``), which missed the
+        segment, would have met the line: the true end lies anywhere between the two beams,
+        so the midpoint is unbiased."""
         g = self.config.grazing_cos
-        ends = np.empty((2, 2))
-        for k in range(2):
-            if cos_i[k] > g:
-                t = rho / cos_i[k]
-                ends[k] = (t * np.cos(phi[k]), t * np.sin(phi[k]))
-            else:
-                e = x[k] * c + y[k] * s - rho
-                ends[k] = (x[k] - e * c, y[k] - e * s)
-            if not self.config.half_beam or cos_i[k] <= g:
-                continue
-            nb = beams[0] - 1 if k == 0 else beams[1] + 1
-            if not 0 <= nb < angles.size:
-                continue
-            cos_n = math.cos(float(angles[nb]) - theta)
-            if cos_n > g:
-                t = rho / cos_n
-                ends[k] = 0.5 * (ends[k] + (t * math.cos(angles[nb]), t * math.sin(angles[nb])))
-        return ends
+        cn, sn = np.cos(theta), np.sin(theta)
+        out = np.empty((rho.size, 2, 2))
+        for k, (phi, x, y, nb) in enumerate(((phi0, x0, y0, b0 - 1), (phi1, x1, y1, b1 + 1))):
+            cos_i = np.cos(phi - theta)
+            beam = cos_i > g
+            t = rho / np.where(beam, cos_i, 1.0)
+            e = x * cn + y * sn - rho
+            ex = np.where(beam, t * np.cos(phi), x - e * cn)
+            ey = np.where(beam, t * np.sin(phi), y - e * sn)
+            if self.config.half_beam:
+                inside = (nb >= 0) & (nb < angles.size)
+                pn = angles[np.clip(nb, 0, angles.size - 1)]
+                cos_n = np.cos(pn - theta)
+                move = beam & inside & (cos_n > g)
+                tn = rho / np.where(move, cos_n, 1.0)
+                ex = np.where(move, 0.5 * (ex + tn * np.cos(pn)), ex)
+                ey = np.where(move, 0.5 * (ey + tn * np.sin(pn)), ey)
+            out[:, k, 0] = ex
+            out[:, k, 1] = ey
+        return out
 
 
 def extract_segments(scan: Scan, config: SegmentExtractorConfig | None = None,
