@@ -23,8 +23,8 @@ from cmlkernel.config import require
 from cmlkernel.ekf import Ekf, Linearization, UpdateResult, motion_increment
 from cmlkernel.feature import FeatureType, feature_type_for, get_feature_type
 from cmlkernel.record import (
-    RecordedInit,
     RecordedFeature,
+    RecordedInit,
     RecordedMeasurement,
     RecordedPairing,
     RunRecord,
@@ -271,6 +271,14 @@ class Cml:
         self.record.steps.append(rec)
         self._step_record = None
 
+    def finish_record(self) -> RunRecord | None:
+        """Store the final map (means and marginal covariances) in the run record, which a
+        smoothing cross-check compares against; call once when the run ends."""
+        if self.record is not None:
+            self.record.final_map = [RecordedFeature(f.id, f.ftype, f.x.tolist(), f.cov.tolist(),
+                                                     f.label) for f in self.map()]
+        return self.record
+
     # ---- results ---------------------------------------------------------------------
     def map(self) -> list[MappedFeature]:
         """The features of the map with their marginal covariances."""
@@ -306,14 +314,6 @@ class ImmediateInitializer:
                    indices: Sequence[int]) -> list[int]:
         new = []
         for i in indices:
-    def finish_record(self) -> RunRecord | None:
-        """Store the final map (means and marginal covariances) in the run record, which a
-        smoothing cross-check compares against; call once when the run ends."""
-        if self.record is not None:
-            self.record.final_map = [RecordedFeature(f.id, f.ftype, f.x.tolist(), f.cov.tolist(),
-                                                     f.label) for f in self.map()]
-        return self.record
-
             m = measurements[i]
             ft = cml.feature_type_for(m.kind)
             init = ft.initialize(cml.state.robot, m)

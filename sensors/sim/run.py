@@ -219,6 +219,7 @@ def simulate(
     if cml.record is not None:
         cml.record.landmarks_true = {int(i): p.tolist() for i, p in enumerate(world.landmarks)}
         cml.record.meta = {"scenario": scenario.name, "seed": scenario.seed}
+        cml.finish_record()
     return SimulationResult(scenario, world, traj, np.arange(K + 1) * dt, est, cov, nees,
                             step_ms, cml.map(), counts, nis_log, cml if keep_cml else None)
 
@@ -229,4 +230,3 @@ def _progress(total: int, enabled: bool, desc: str) -> Any:
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, unit="step", leave=False)
-        cml.finish_record()
