@@ -359,7 +359,8 @@ def run_sweep(
         A :class:`SweepResult`.
 
     Raises:
-        SweepInterrupted: on Ctrl-C, after stopping the workers; finished runs stay stored.
+        SweepInterrupted: on Ctrl-C (or SIGTERM), after stopping the workers; finished runs
+            stay stored.
     """
     cfg = config or SweepConfig()
     t0 = time.perf_counter()
@@ -384,6 +385,7 @@ def run_sweep(
         runner = (execute_task(fn, t, cfg.blas_threads) for t in todo)
     bar = _progress_bar(cfg, len(tasks), reused)
     n_failed = 0
+    previous_term = _term_as_interrupt()
     try:
         for o in runner:
             store.save(o)
@@ -401,10 +403,26 @@ def run_sweep(
             close()
         raise SweepInterrupted(len(outcomes), len(tasks), store.directory) from None
     finally:
+        if previous_term is not None:
+            signal.signal(signal.SIGTERM, previous_term)
         if bar is not None:
             bar.close()
     return SweepResult(tasks, [outcomes[t] for t in tasks], len(tasks) - reused, reused,
                        time.perf_counter() - t0, executor)
+
+
+def _raise_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+def _term_as_interrupt() -> Any:
+    """Treat SIGTERM like Ctrl-C while a sweep runs (so ``kill`` also stops the workers and
+    keeps the finished runs); returns the previous handler, None off the main thread."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, _raise_interrupt)
 
 
 def _progress_bar(cfg: SweepConfig, total: int, done: int) -> Any:

@@ -21,7 +21,7 @@ from cmlkernel import geometry as geo
 from cmlkernel.association import AssociationConfig
 from cmlkernel.config import require
 from cmlkernel.ekf import Ekf, Linearization, UpdateResult, motion_increment
-from cmlkernel.feature import FeatureType, feature_type_for, get_feature_type
+from cmlkernel.feature import FeatureType, Initialization, feature_type_for, get_feature_type
 from cmlkernel.record import (
     RecordedFeature,
     RecordedInit,
@@ -218,6 +218,8 @@ class Cml:
         """Augment the state with a feature from an :class:`~cmlkernel.feature.Initialization`
         whose ``G_poses`` refer to the pose entities ``pose_ids`` (robot or trajectory)."""
         s = self.state
+        if self.ekf.linearization is Linearization.IDEAL:
+            init = self._ideal_initialization(ftype, init, measurements, pose_ids)
         jac: dict[int, Array] = {}
         for pid, G in zip(pose_ids, init.G_poses):
             jac[pid] = jac[pid] + G if pid in jac else G
@@ -239,6 +241,32 @@ class Cml:
                 fid, ftype.name, x.tolist(), [RecordedMeasurement.of(m) for m in measurements],
                 steps))
         return fid
+
+    def _ideal_initialization(
+        self,
+        ftype: FeatureType,
+        init: Initialization,
+        measurements: Sequence[Measurement],
+        pose_ids: Sequence[int],
+    ) -> Initialization:
+        """``ideal`` linearization: the initialization Jacobians (G_x, G_z) re-evaluated at
+        the true poses, the new feature's mean kept from the estimate.
+
+        The ideal EKF of Huang, Mourikis & Roumeliotis (2010, section 3) evaluates every
+        Jacobian at the true state; initialization Jacobians at the estimate would give
+        the new feature a cross-covariance with the robot that is linearized elsewhere than
+        all its later updates, and the ideal filter drifts optimistic. Unchanged when a
+        true pose is unknown.
+        """
+        truths = [self._true_block(self.state.entity(pid)) for pid in pose_ids]
+        if any(t is None for t in truths):
+            return init
+        poses = np.asarray(truths, dtype=float).reshape(-1, 3)
+        at_truth = (ftype.initialize(poses[0], measurements[0]) if len(measurements) == 1
+                    else ftype.initialize_multi(poses, measurements))
+        if at_truth is None or len(at_truth.G_poses) != len(init.G_poses):
+            return init
+        return Initialization(init.x, at_truth.G_poses, at_truth.G_measurements)
 
     # ---- truth and records -----------------------------------------------------------
     def _true_block(self, ent: Entity) -> Array | None:

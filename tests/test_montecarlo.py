@@ -234,7 +234,7 @@ def test_failed_run_is_recorded_and_the_sweep_continues(tmp_path):
 # ---- the science: the ideal EKF is consistent ----------------------------------------------
 def test_ideal_ekf_sweep_is_inside_the_bounds(tmp_path):
     res = run_scenario_sweep(_small_loop(), ["ideal"], 20, tmp_path,
-                             SweepConfig(workers=2, progress=False))
+                             SweepConfig(workers=1, progress=False))
     s = sweep_statistics(res)["ideal"]["summary"]
     assert s["runs"] == 20 and s["failed"] == 0
     assert s["robot_inside"] >= 0.90
@@ -270,3 +270,38 @@ def test_cml_nees_writes_the_report_and_resumes(tmp_path, capsys):
     assert main(["nees", str(scenario), "--variants", "ideal,sideways"]) == 2
     err = capsys.readouterr().err
     assert "sigma_range" in err and "sideways" in err
+
+
+@pytest.mark.parametrize("lin", ["ideal", "standard"])
+def test_ideal_ekf_initializes_features_with_jacobians_at_the_truth(lin):
+    """A new point from one range-bearing measurement: its covariance and cross-covariance
+    with the robot follow G P G^T + G_z R G_z^T with the inverse model's Jacobians taken by
+    finite differences at the true robot pose (ideal) or at the estimate (standard); the
+    mean always comes from the estimate."""
+    from cmlkernel.geometry import wrap_angle
+    from cmlkernel.pipeline import Cml, FilterConfig, StepTruth
+    from cmlkernel.types import Measurement, MeasurementKind
+    from tests.helpers import numeric_jacobian
+
+    est = np.array([1.0, 2.0, 0.3])
+    truth = np.array([1.2, 1.9, 0.45])  # far enough that the two Jacobians differ
+    P0 = np.diag([0.04, 0.09, 0.01])
+    cml = Cml(FilterConfig(linearization=lin), est, P0, record=False)
+    z = np.array([4.0, 0.7])
+    R = np.diag([0.01, 0.001])
+    m = Measurement(MeasurementKind.RANGE_BEARING, z, R, label=0)
+    cml.step(None, [m], StepTruth(truth, truth, lambda e: None))
+    (f,) = cml.state.features()
+
+    def inverse(pose, zz):
+        return pose[:2] + zz[0] * np.array([np.cos(pose[2] + zz[1]), np.sin(pose[2] + zz[1])])
+
+    at = truth if lin == "ideal" else est
+    Gr = numeric_jacobian(lambda p: inverse(p, z), at)
+    Gz = numeric_jacobian(lambda zz: inverse(at, zz), z)
+    P = cml.state.cov
+    sl = f.slice
+    np.testing.assert_allclose(cml.state.mean[sl], inverse(est, z), atol=1e-12)
+    np.testing.assert_allclose(P[sl, :3], Gr @ P0, atol=1e-8)
+    np.testing.assert_allclose(P[sl, sl], Gr @ P0 @ Gr.T + Gz @ R @ Gz.T, atol=1e-8)
+    assert wrap_angle(truth[2] - est[2]) != 0

@@ -188,9 +188,39 @@ class ScenarioRun:
         }
 
 
+def explicit_mapping(obj: Any) -> Any:
+    """Plain data of a config without the fields left at their defaults (so a field added
+    to the schema later, with a default, leaves the mapping unchanged)."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        out: dict[str, Any] = {}
+        tn = getattr(type(obj), "type_name", None)
+        if tn is not None:
+            out["type"] = tn
+        for f in dataclasses.fields(obj):
+            if not f.init or f.name.startswith("_"):
+                continue
+            value = getattr(obj, f.name)
+            if f.default is not dataclasses.MISSING:
+                default = f.default
+            elif f.default_factory is not dataclasses.MISSING:
+                default = f.default_factory()
+            else:
+                default = dataclasses.MISSING
+            if default is not dataclasses.MISSING and to_mapping(default) == to_mapping(value):
+                continue
+            out[f.name] = explicit_mapping(value)
+        return out
+    if isinstance(obj, (list, tuple)):
+        return [explicit_mapping(v) for v in obj]
+    if isinstance(obj, dict):
+        return {str(k): explicit_mapping(v) for k, v in obj.items()}
+    return to_mapping(obj)
+
+
 def sweep_fingerprint(scenario: Scenario, master_seed: int, max_steps: int | None) -> dict:
-    """What identifies a sweep's stored runs (variants and run count may grow)."""
-    return {"scenario": to_mapping(scenario), "master_seed": int(master_seed),
+    """What identifies a sweep's stored runs (variants and run count may grow): the
+    scenario's explicit settings, the master seed and the step cap."""
+    return {"scenario": explicit_mapping(scenario), "master_seed": int(master_seed),
             "max_steps": max_steps, "kind": "scenario-nees"}
 
 
