@@ -76,12 +76,17 @@ class FeatureType(ABC):
         dim: size of the feature's state block.
         measurement_kinds: the measurement kinds this type explains.
         state_angles: indices of angle components of the state (wrapped after updates).
+        new_feature_kinds: the kinds for which this type is a default type of new
+            features (:func:`feature_type_for`); ``None`` means every kind it explains. A
+            type that explains a kind only secondarily (a line explaining sonar ranges,
+            whose new features are points unless a front end says otherwise) leaves it out.
     """
 
     name: ClassVar[str]
     dim: ClassVar[int]
     measurement_kinds: ClassVar[frozenset[Hashable]]
     state_angles: ClassVar[tuple[int, ...]] = ()
+    new_feature_kinds: ClassVar[frozenset[Hashable] | None] = None
 
     # ---- sensor-frame model (implemented by each type) ---------------------------------
     @abstractmethod
@@ -138,6 +143,12 @@ class FeatureType(ABC):
     def pregate(self, x: Array, extent: Any, measurement: Measurement, sensor_pose: Array) -> bool:
         """Cheap geometric test before Mahalanobis gating (segment overlap, region tests)."""
         return True
+
+    def pregates(self, measurement: Measurement) -> bool:
+        """Whether :meth:`pregate` may refuse pairs with ``measurement``; association skips
+        the per-pair test when it cannot. Default: whenever the type overrides
+        :meth:`pregate`."""
+        return type(self).pregate is not FeatureType.pregate
 
     def in_view(
         self, sensor_pose: Array, x: Array, max_range: float, fov: float, margin: float = 0.0
@@ -262,10 +273,16 @@ def get_feature_type(name: str) -> FeatureType:
 def feature_type_for(kind: Hashable, initializable: bool = True) -> FeatureType:
     """The registered feature type that explains measurements of ``kind``.
 
-    Types are tried in registration order; with ``initializable`` the point type (or the
-    first type) that lists ``kind`` is returned.
+    Types are tried in registration order; the first whose
+    :attr:`FeatureType.new_feature_kinds` include ``kind`` is returned, else the first
+    that explains ``kind`` at all.
     """
-    for name, cls in feature_types().items():
+    types_ = feature_types()
+    for name, cls in types_.items():
+        default = cls.new_feature_kinds
+        if kind in (cls.measurement_kinds if default is None else default):
+            return get_feature_type(name)
+    for name, cls in types_.items():
         if kind in cls.measurement_kinds:
             return get_feature_type(name)
     raise UnknownFeatureTypeError(f"no registered feature type explains measurements of kind {kind!r}")

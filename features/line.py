@@ -18,6 +18,16 @@ parameters, so the *extent* -- the two world endpoints of the mapped segment -- 
 outside the filter and grows by projecting each newly observed endpoint on the current
 line estimate. Pairing a segment with a mapped line also requires the two to overlap
 along the line (:meth:`LineFeature.pregate`).
+
+Sonar (paper 001 section 3; REFERENCE.md, Polaroid sonar ring): a wall answers a
+transducer specularly, so a line also explains a range-only return
+(``MeasurementKind.RANGE``) as the perpendicular distance from the transducer,
+
+    r = |rho - x cos theta - y sin theta|,
+
+when the direction of the line's normal from the transducer lies within the beam (its
+``attrs["beam_width"]``) plus a margin (:meth:`LineFeature.pregate`). The foot of that
+perpendicular is the point of the wall that answered; it extends the mapped extent.
 """
 
 from __future__ import annotations
@@ -34,6 +44,7 @@ from cmlkernel.feature import Array, FeatureType, Initialization, Prediction, re
 from cmlkernel.types import Measurement, MeasurementKind
 
 _LINE = MeasurementKind.LINE
+_RANGE = MeasurementKind.RANGE
 
 
 @dataclass(frozen=True)
@@ -44,10 +55,15 @@ class LineFeatureConfig:
         overlap_tolerance: an observed segment may miss the mapped extent by this much
             along the line (m) and still be paired with it.
         half_length: half length (m) of the drawn geometry of a line that has no extent.
+        beam_margin_deg: a sonar return (RANGE with ``beam_width`` in its attrs) may come
+            from the line when the line's normal from the transducer lies within half the
+            beam plus this margin (deg), unless the measurement's ``attrs["beam_margin"]``
+            (rad) says otherwise.
     """
 
     overlap_tolerance: float = 0.5
     half_length: float = 5.0
+    beam_margin_deg: float = 5.0
 
     def __post_init__(self) -> None:
         if not self.overlap_tolerance >= 0:
@@ -55,6 +71,9 @@ class LineFeatureConfig:
                               key="overlap_tolerance")
         if not self.half_length > 0:
             raise ConfigError(f"must be > 0, got {self.half_length}", key="half_length")
+        if not 0 <= self.beam_margin_deg < 90:
+            raise ConfigError(f"must be in [0, 90), got {self.beam_margin_deg}",
+                              key="beam_margin_deg")
 
 
 def _normal(theta: Array) -> Array:
@@ -90,10 +109,22 @@ def observed_endpoints(measurement: Measurement, sensor_pose: Array) -> Array | 
     return geo.transform_point(np.asarray(sensor_pose, dtype=float), e)
 
 
+def _observed_points(x: Array, measurement: Measurement, sensor_pose: Array) -> Array | None:
+    """World points ``(k, 2)`` of the line a measurement saw: a segment's endpoints, or the
+    foot of the perpendicular from the transducer for a sonar range; None without any."""
+    if measurement.kind == _RANGE:
+        return project(x, np.asarray(sensor_pose, dtype=float)[None, :2])
+    return observed_endpoints(measurement, sensor_pose)
+
+
 @register_feature
 class LineFeature(FeatureType):
     """Infinite line ``(rho m, theta rad)`` in the world frame; extent: world endpoints
     ``(2, 2)`` ordered along ``(-sin theta, cos theta)``.
+
+    Explains LINE measurements (a segment in the sensor frame) and sonar RANGE returns
+    (perpendicular distance); new features of RANGE measurements are points by default
+    (:attr:`new_feature_kinds`), a sonar front end creates lines explicitly.
 
     Args:
         config: :class:`LineFeatureConfig`.
@@ -101,7 +132,8 @@ class LineFeature(FeatureType):
 
     name: ClassVar[str] = "line"
     dim: ClassVar[int] = 2
-    measurement_kinds: ClassVar[frozenset[Hashable]] = frozenset({_LINE})
+    measurement_kinds: ClassVar[frozenset[Hashable]] = frozenset({_LINE, _RANGE})
+    new_feature_kinds: ClassVar[frozenset[Hashable] | None] = frozenset({_LINE})
     state_angles: ClassVar[tuple[int, ...]] = (1,)
 
     def __init__(self, config: LineFeatureConfig | None = None):
@@ -111,7 +143,13 @@ class LineFeature(FeatureType):
     def measure(self, sensor_pose: Array, x: Array, kind: Hashable) -> Prediction:
         """Sensor-frame line ``(rho_r >= 0, theta_r)`` seen from world pose ``sensor_pose``
         ``(..., 3)``; Jacobians w.r.t. the sensor pose ``(..., 2, 3)`` and the line
-        ``(..., 2, 2)`` (REFERENCE.md, with the rho < 0 flip)."""
+        ``(..., 2, 2)`` (REFERENCE.md, with the rho < 0 flip).
+
+        For ``kind`` RANGE (a sonar return): ``z = |rho_r|`` ``(..., 1)``, the perpendicular
+        distance, with the rho rows of the same Jacobians ``(..., 1, 3)`` and ``(..., 1, 2)``.
+        """
+        if kind == _RANGE:
+            return self._measure_range(sensor_pose, x)
         if kind != _LINE:
             raise ValueError(f"line feature cannot explain measurements of kind {kind!r}")
         s = np.asarray(sensor_pose, dtype=float)
@@ -135,15 +173,37 @@ class LineFeature(FeatureType):
         H_feat[..., 1, 1] = 1.0
         return Prediction(z, H_pose, H_feat)
 
+    @staticmethod
+    def _measure_range(sensor_pose: Array, x: Array) -> Prediction:
+        """Perpendicular distance ``(..., 1)`` (m) from world pose ``sensor_pose``
+        ``(..., 3)`` to lines ``x`` ``(..., 2)``, with its Jacobians."""
+        s = np.asarray(sensor_pose, dtype=float)
+        x = np.asarray(x, dtype=float)
+        shape = np.broadcast_shapes(s.shape[:-1], x.shape[:-1])
+        c, sn = np.cos(x[..., 1]), np.sin(x[..., 1])
+        rho_r = x[..., 0] - s[..., 0] * c - s[..., 1] * sn
+        sign = np.where(rho_r < 0, -1.0, 1.0)
+        z = np.broadcast_to(np.abs(rho_r), shape)[..., None].copy()
+        H_pose = np.zeros(shape + (1, 3))
+        H_pose[..., 0, 0] = -sign * c
+        H_pose[..., 0, 1] = -sign * sn
+        H_feat = np.zeros(shape + (1, 2))
+        H_feat[..., 0, 0] = sign
+        H_feat[..., 0, 1] = sign * (s[..., 0] * sn - s[..., 1] * c)
+        return Prediction(z, H_pose, H_feat)
+
     def measurement_angles(self, kind: Hashable) -> tuple[int, ...]:
-        return (1,)
+        return () if kind == _RANGE else (1,)
 
     def innovation(self, z: Array, z_hat: Array, kind: Hashable) -> Array:
         """``z - z_hat`` ``(..., 2)`` with the angle wrapped, after putting ``z`` in the
         branch of ``z_hat``: when their normals differ by more than 90 deg, ``z`` is used
-        as ``(-rho, theta + pi)`` (the same line with the opposite normal)."""
+        as ``(-rho, theta + pi)`` (the same line with the opposite normal). A RANGE
+        innovation is the plain difference ``(..., 1)``."""
         z = np.asarray(z, dtype=float)
         z_hat = np.asarray(z_hat, dtype=float)
+        if kind == _RANGE:
+            return z - z_hat
         d_th = geo.wrap_angle(z[..., 1] - z_hat[..., 1])
         alt = np.abs(d_th) > np.pi / 2
         nu_rho = np.where(alt, -z[..., 0] - z_hat[..., 0], z[..., 0] - z_hat[..., 0])
@@ -173,8 +233,9 @@ class LineFeature(FeatureType):
     # ---- extent (SPMap) ----------------------------------------------------------------
     def new_extent(self, x: Array, measurement: Measurement, sensor_pose: Array) -> Any:
         """World endpoints ``(2, 2)`` of the observed segment projected on the line ``x``,
-        ordered along the line; None when the measurement carries no endpoints."""
-        e = observed_endpoints(measurement, sensor_pose)
+        ordered along the line (both at the foot of the perpendicular for a sonar range);
+        None when the measurement carries no endpoints."""
+        e = _observed_points(x, measurement, sensor_pose)
         if e is None:
             return None
         return self._span(x, project(x, e))
@@ -182,8 +243,8 @@ class LineFeature(FeatureType):
     def update_extent(self, extent: Any, x: Array, measurement: Measurement,
                       sensor_pose: Array) -> Any:
         """The union, along the current line ``x``, of the mapped extent and the newly
-        observed endpoints, all projected on ``x`` (SPMap)."""
-        e = observed_endpoints(measurement, sensor_pose)
+        observed endpoints (or sonar foot point), all projected on ``x`` (SPMap)."""
+        e = _observed_points(x, measurement, sensor_pose)
         if e is None:
             return None if extent is None else self._span(x, project(x, extent))
         pts = e if extent is None else np.vstack([np.asarray(extent, dtype=float), e])
@@ -197,7 +258,14 @@ class LineFeature(FeatureType):
 
     def pregate(self, x: Array, extent: Any, measurement: Measurement, sensor_pose: Array) -> bool:
         """True when the observed segment, projected on the mapped line, overlaps the mapped
-        extent within ``overlap_tolerance`` (always True without an extent or endpoints)."""
+        extent within ``overlap_tolerance`` (always True without an extent or endpoints).
+
+        A sonar return (RANGE with ``attrs["beam_width"]``) passes when the direction of the
+        line's normal from the transducer lies within half the beam plus the margin (a wall
+        answers only near normal incidence); the extent is not tested (a wall is seen again
+        past a door). A RANGE measurement without a beam width passes."""
+        if measurement.kind == _RANGE:
+            return self._in_beam(x, measurement, sensor_pose)
         if extent is None:
             return True
         e = observed_endpoints(measurement, sensor_pose)
@@ -207,6 +275,17 @@ class LineFeature(FeatureType):
         b = along(x, np.asarray(extent, dtype=float))
         tol = self.config.overlap_tolerance
         return bool(a.min() <= b.max() + tol and a.max() >= b.min() - tol)
+
+    def _in_beam(self, x: Array, measurement: Measurement, sensor_pose: Array) -> bool:
+        attrs = measurement.attrs or {}
+        width = attrs.get("beam_width")
+        if width is None:
+            return True
+        margin = float(attrs.get("beam_margin", np.deg2rad(self.config.beam_margin_deg)))
+        s = np.asarray(sensor_pose, dtype=float)
+        rho_r = x[0] - s[0] * np.cos(x[1]) - s[1] * np.sin(x[1])
+        normal = x[1] + (np.pi if rho_r < 0 else 0.0)  # direction from the sensor to the foot
+        return bool(abs(geo.wrap_angle(normal - s[2])) <= 0.5 * float(width) + margin)
 
     def in_view(self, sensor_pose: Array, x: Array, max_range: float, fov: float,
                 margin: float = 0.0) -> np.ndarray:

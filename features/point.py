@@ -3,6 +3,10 @@
 Measured by range-bearing, range-only and bearing-only sensors. Range ``r`` is in metres,
 bearing ``b`` in radians anticlockwise from the sensor's x axis:
 ``r = |p - s|``, ``b = atan2(p_y - s_y, p_x - s_x) - s_theta``.
+
+A sonar return is a range measurement whose ``attrs`` carry the transducer's
+``beam_width`` (rad): a point (a corner, an edge) can only have answered from inside the
+beam, so :meth:`PointFeature.pregate` refuses points outside it (paper 001 section 3).
 """
 
 from __future__ import annotations
@@ -77,6 +81,21 @@ class PointFeature(FeatureType):
         G_s = np.array([[1.0, 0.0, -r * s], [0.0, 1.0, r * c]])
         G_z = np.array([[c, -r * s], [s, r * c]])
         return Initialization(x, (G_s,), (G_z,))
+
+    def pregate(self, x: Array, extent: Any, measurement: Measurement, sensor_pose: Array) -> bool:
+        """For a sonar return (RANGE with ``attrs["beam_width"]``): whether the point's
+        bearing from the transducer at world pose ``sensor_pose`` lies within half the beam
+        plus ``attrs.get("beam_margin", 0)`` (rad). Every other measurement passes."""
+        attrs = measurement.attrs
+        if measurement.kind != _R or not attrs or "beam_width" not in attrs:
+            return True
+        half = 0.5 * float(attrs["beam_width"]) + float(attrs.get("beam_margin", 0.0))
+        b = np.arctan2(x[1] - sensor_pose[1], x[0] - sensor_pose[0]) - sensor_pose[2]
+        return bool(abs(geo.wrap_angle(b)) <= half)
+
+    def pregates(self, measurement: Measurement) -> bool:
+        """Only sonar returns (RANGE with a beam width) are pre-gated."""
+        return measurement.kind == _R and "beam_width" in (measurement.attrs or {})
 
     def in_view(
         self, sensor_pose: Array, x: Array, max_range: float, fov: float, margin: float = 0.0

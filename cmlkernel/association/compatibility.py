@@ -255,6 +255,8 @@ def individual_compatibility(
             if _overrides_pregate(ft):
                 sp = geo.compose(robot, sensor)
                 for a, i in enumerate(rows_l):
+                    if not ft.pregates(measurements[i]):
+                        continue
                     for b, j in enumerate(cols_l):
                         e = features[j]
                         if not ft.pregate(state.x(e.id), e.extent, measurements[i], sp):
