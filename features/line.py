@@ -257,13 +257,22 @@ class LineFeature(FeatureType):
         return np.stack([pts[int(np.argmin(a))], pts[int(np.argmax(a))]])
 
     def pregate(self, x: Array, extent: Any, measurement: Measurement, sensor_pose: Array) -> bool:
-        """True when the observed segment, projected on the mapped line, overlaps the mapped
-        extent within ``overlap_tolerance`` (always True without an extent or endpoints).
+        """Whether the observed segment may be the mapped one (before the Mahalanobis gate).
+
+        True when, projected on the mapped line, the segment overlaps the mapped extent
+        within ``overlap_tolerance``. When they are apart, the segment's end facing the
+        extent decides: if the scan showed the surface really ending there (the
+        measurement's ``attrs["open_ends"]``, see
+        :attr:`sensors.extract.segments.LineSegment.open_ends`), the two are different
+        segments of one line (a door between collinear walls); if that end is open
+        (beyond range, occluded), the gap was simply not seen and the pairing is allowed.
+        Always True without an extent or endpoints.
 
         A sonar return (RANGE with ``attrs["beam_width"]``) passes when the direction of the
         line's normal from the transducer lies within half the beam plus the margin (a wall
         answers only near normal incidence); the extent is not tested (a wall is seen again
-        past a door). A RANGE measurement without a beam width passes."""
+        past a door). A RANGE measurement without a beam width passes.
+        """
         if measurement.kind == _RANGE:
             return self._in_beam(x, measurement, sensor_pose)
         if extent is None:
@@ -274,7 +283,13 @@ class LineFeature(FeatureType):
         a = along(x, e)
         b = along(x, np.asarray(extent, dtype=float))
         tol = self.config.overlap_tolerance
-        return bool(a.min() <= b.max() + tol and a.max() >= b.min() - tol)
+        if a.min() <= b.max() + tol and a.max() >= b.min() - tol:
+            return True
+        open_ends = (measurement.attrs or {}).get("open_ends")
+        if open_ends is None:
+            return False
+        facing = int(np.argmax(a)) if a.max() < b.min() else int(np.argmin(a))
+        return bool(open_ends[facing])
 
     def _in_beam(self, x: Array, measurement: Measurement, sensor_pose: Array) -> bool:
         attrs = measurement.attrs or {}

@@ -58,8 +58,10 @@ class SegmentExtractorConfig:
     Attributes:
         breakpoint_distance: ``D_th`` (m): successive points farther apart start a new
             cluster (paper 000 uses 0.2 m).
-        breakpoint_beams: at long range the gap threshold grows to this many beam spacings
-            (0 keeps ``D_th`` fixed).
+        breakpoint_incidence_deg: surfaces seen at least this far from grazing (deg) stay
+            one cluster: the gap threshold grows with range as the adaptive breakpoint
+            of Borges and Aldon (:func:`breakpoint_thresholds`; 0 keeps ``D_th`` fixed).
+        breakpoint_sigmas: range stds added to the adaptive gap threshold.
         min_cluster_points: ``n_l``: smaller clusters are ignored.
         spike_sigmas: a return nearer (or farther) than both its neighbours by more than
             this many stds of their difference is a spike (a mixed pixel, dust) and is
@@ -92,7 +94,8 @@ class SegmentExtractorConfig:
     """
 
     breakpoint_distance: float = 0.2
-    breakpoint_beams: float = 3.0
+    breakpoint_incidence_deg: float = 15.0
+    breakpoint_sigmas: float = 3.0
     min_cluster_points: int = 5
     spike_sigmas: float = 4.0
     split_distance: float = 0.03
@@ -115,7 +118,8 @@ class SegmentExtractorConfig:
     def __post_init__(self) -> None:
         checks = {
             "breakpoint_distance": self.breakpoint_distance > 0,
-            "breakpoint_beams": self.breakpoint_beams >= 0,
+            "breakpoint_incidence_deg": 0 <= self.breakpoint_incidence_deg < 90,
+            "breakpoint_sigmas": self.breakpoint_sigmas >= 0,
             "min_cluster_points": self.min_cluster_points >= 2,
             "spike_sigmas": self.spike_sigmas > 0,
             "split_distance": self.split_distance > 0,
@@ -150,6 +154,10 @@ class LineSegment:
         n_points: inlier points.
         beams: ``(first, last)`` beam indices of the segment in the scan.
         label: majority truth label of its beams (simulation), or None.
+        open_ends: for each endpoint, whether the scan leaves open that the surface goes
+            on beyond it: the next beam outwards returned nothing, something nearer
+            (an occlusion) or grazes the line. False means that beam passed where the line
+            would be and hit something farther: the surface really ends there.
     """
 
     rho: float
@@ -159,6 +167,7 @@ class LineSegment:
     n_points: int
     beams: tuple[int, int]
     label: int | None = None
+    open_ends: tuple[bool, bool] = (True, True)
 
     @property
     def length(self) -> float:
@@ -171,17 +180,32 @@ class LineSegment:
                            time=scan.time, sensor=scan.sensor, sensor_id=scan.sensor_id,
                            label=self.label,
                            attrs={"endpoints": self.endpoints, "n_points": self.n_points,
-                                  "beams": self.beams, **(extra or {})})
+                                  "beams": self.beams, "open_ends": self.open_ends,
+                                  **(extra or {})})
 
 
-def breakpoint_thresholds(r: Array, phi: Array, distance: float, beams: float) -> Array:
-    """Gap thresholds ``(k - 1,)`` (m) between successive returns: the fixed ``D_th``
-    (paper 000) or, when larger, ``beams`` times the spacing of the two beams at the
-    nearer range, so that far surfaces are not cut into single points (an adaptive
-    breakpoint)."""
-    if beams <= 0 or r.size < 2:
-        return np.full(max(r.size - 1, 0), distance)
-    return np.maximum(distance, beams * np.minimum(r[:-1], r[1:]) * np.abs(np.diff(phi)))
+def breakpoint_thresholds(r: Array, sig_r: Array, resolution: float, distance: float,
+                          incidence_deg: float, sigmas: float) -> Array:
+    """Gap thresholds ``(k - 1,)`` (m) between successive returns ``r`` ``(k,)`` with range
+    stds ``sig_r``: the fixed ``D_th`` of paper 000 or, when larger, the adaptive
+    breakpoint of Borges and Aldon (2004): the spacing of two beams ``resolution`` (rad,
+    the scan's nominal step) apart on a surface seen at ``incidence_deg`` from grazing,
+    ``r resolution / sin(incidence)``, plus ``sigmas`` stds of the difference of two
+    ranges. Beams without a return between two returns do not widen it: a gap of missing
+    returns stays a break."""
+    if r.size < 2:
+        return np.zeros(0)
+    if incidence_deg <= 0:
+        return np.full(r.size - 1, distance)
+    near = np.minimum(r[:-1], r[1:])
+    noise = sigmas * np.hypot(sig_r[:-1], sig_r[1:])
+    return np.maximum(distance, near * resolution / math.sin(math.radians(incidence_deg))
+                      + noise)
+
+
+def scan_resolution(scan: Scan) -> float:
+    """Nominal angular step (rad) of a scan's beams."""
+    return float(np.median(np.abs(np.diff(scan.angles)))) if len(scan) > 1 else 0.0
 
 
 # ---- closed-form weighted total least squares from moments ------------------------------
@@ -318,7 +342,8 @@ class SegmentExtractor:
         phi = scan.angles[idx]
         x, y = r * np.cos(phi), r * np.sin(phi)
         pts = np.stack([x, y], -1)
-        gaps = breakpoint_thresholds(r, phi, c.breakpoint_distance, c.breakpoint_beams)
+        gaps = breakpoint_thresholds(r, sig_r, scan_resolution(scan), c.breakpoint_distance,
+                                     c.breakpoint_incidence_deg, c.breakpoint_sigmas)
         clusters = breakpoint_clusters(pts, gaps, c.min_cluster_points)  # type: ignore[arg-type]
         if not clusters:
             return []
@@ -610,6 +635,8 @@ class SegmentExtractor:
         ends = self._endpoints(rho[sel], theta[sel], P[first], P[last], X[first], Y[first],
                                X[last], Y[last], scan.angles, b0, b1)
         length = np.hypot(ends[:, 1, 0] - ends[:, 0, 0], ends[:, 1, 1] - ends[:, 0, 1])
+        open0 = self._open_end(scan, rho[sel], theta[sel], b0 - 1)
+        open1 = self._open_end(scan, rho[sel], theta[sel], b1 + 1)
         out: list[LineSegment] = []
         lab_all = None if labels is None else np.asarray(labels)
         for k, j in enumerate(sel):
@@ -624,8 +651,26 @@ class SegmentExtractor:
                 if vals[top] >= 0 and counts[top] >= 0.5 * lab.size:
                     label = int(vals[top])
             out.append(LineSegment(float(rho[j]), float(theta[j]), covs[j], ends[k],
-                                   int(n_in[j]), (int(b0[k]), int(b1[k])), label))
+                                   int(n_in[j]), (int(b0[k]), int(b1[k])), label,
+                                   (bool(open0[k]), bool(open1[k]))))
         return out
+
+    def _open_end(self, scan: Scan, rho: Array, theta: Array, nb: IntArray) -> NDArray[np.bool_]:
+        """Whether each segment's end next to beam ``nb`` ``(k,)`` is open (see
+        :attr:`LineSegment.open_ends`): the beam is outside the scan, grazes or misses the
+        line, has no return, or returns nearer than the line (occlusion). It is closed
+        only when the beam's return lies beyond the line by more than three range stds."""
+        n = len(scan)
+        inside = (nb >= 0) & (nb < n)
+        k = np.clip(nb, 0, n - 1)
+        cos_n = np.cos(scan.angles[k] - theta)
+        meets = inside & (cos_n > self.config.grazing_cos)
+        t = rho / np.where(meets, cos_n, 1.0)
+        assert scan.valid is not None
+        r = scan.ranges[k]
+        sig = (scan.noise or self.config.noise).std(t)
+        beyond = meets & scan.valid[k] & (r > t + 3.0 * sig)
+        return ~beyond
 
     def _endpoints(self, rho: Array, theta: Array, phi0: Array, phi1: Array, x0: Array,
                    y0: Array, x1: Array, y1: Array, angles: Array, b0: IntArray,

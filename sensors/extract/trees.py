@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 from cmlkernel.errors import ConfigError
 from cmlkernel.types import Measurement, MeasurementKind
 from sensors.extract.clustering import breakpoint_clusters
-from sensors.extract.segments import breakpoint_thresholds
+from sensors.extract.segments import breakpoint_thresholds, scan_resolution
 from sensors.laser import RangeNoise, Scan
 
 Array = NDArray[np.float64]
@@ -39,7 +39,8 @@ class TreeExtractorConfig:
 
     Attributes:
         breakpoint_distance: ``D_th`` (m) of the clustering.
-        breakpoint_beams: at long range the gap threshold grows to this many beam spacings.
+        breakpoint_incidence_deg, breakpoint_sigmas: the adaptive gap threshold
+            (:func:`sensors.extract.segments.breakpoint_thresholds`).
         min_points: fewest returns on a trunk.
         min_diameter: smallest accepted diameter (m).
         max_diameter: largest accepted diameter (m); also bounds the cluster's chord.
@@ -56,7 +57,8 @@ class TreeExtractorConfig:
     """
 
     breakpoint_distance: float = 0.2
-    breakpoint_beams: float = 3.0
+    breakpoint_incidence_deg: float = 15.0
+    breakpoint_sigmas: float = 3.0
     min_points: int = 2
     min_diameter: float = 0.05
     max_diameter: float = 1.5
@@ -71,7 +73,8 @@ class TreeExtractorConfig:
     def __post_init__(self) -> None:
         checks = {
             "breakpoint_distance": self.breakpoint_distance > 0,
-            "breakpoint_beams": self.breakpoint_beams >= 0,
+            "breakpoint_incidence_deg": 0 <= self.breakpoint_incidence_deg < 90,
+            "breakpoint_sigmas": self.breakpoint_sigmas >= 0,
             "min_points": self.min_points >= 1,
             "min_diameter": self.min_diameter >= 0,
             "max_diameter": self.max_diameter > self.min_diameter,
@@ -149,7 +152,8 @@ class TreeExtractor:
         sig = (scan.noise or c.noise).std(r)
         spacing = float(np.median(np.diff(scan.angles))) if len(scan) > 1 else 0.0
         out: list[Trunk] = []
-        gaps = breakpoint_thresholds(r, phi, c.breakpoint_distance, c.breakpoint_beams)
+        gaps = breakpoint_thresholds(r, sig, scan_resolution(scan), c.breakpoint_distance,
+                                     c.breakpoint_incidence_deg, c.breakpoint_sigmas)
         for k in breakpoint_clusters(pts, gaps, c.min_points):  # type: ignore[arg-type]
             s, e = int(k[0]), int(k[-1]) + 1
             if math.hypot(*(pts[e - 1] - pts[s])) > c.max_diameter:

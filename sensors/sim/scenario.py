@@ -25,6 +25,7 @@ from typing import Any, Mapping
 from cmlkernel.config import from_mapping, load, require
 from cmlkernel.errors import ConfigError
 from cmlkernel.pipeline import FilterConfig
+from sensors.sim import laser_sensor  # noqa: F401  (registers sensor type "laser")
 from sensors.sim.sensors import SensorConfig
 from sensors.sim.trajectory import TrajectoryConfig
 from sensors.sim.world import WorldConfig
