@@ -27,13 +27,15 @@ class LaserFrontEndConfig:
 
     Attributes:
         lines: extract line segments.
-        trees: detect trunks/pillars as point (range-bearing) measurements.
+        trees: detect trunks/pillars as point (range-bearing) measurements. Off by
+            default: indoors the convex corner of a box passes for a trunk, and the centre
+            it implies moves with the viewpoint; turn it on for trees and pillars.
         segments: the segment extractor's parameters.
         tree: the tree detector's parameters.
     """
 
     lines: bool = True
-    trees: bool = True
+    trees: bool = False
     segments: SegmentExtractorConfig = field(default_factory=SegmentExtractorConfig)
     tree: TreeExtractorConfig = field(default_factory=TreeExtractorConfig)
 

@@ -2,7 +2,8 @@
 
 A trunk or a pillar shows up as a short cluster of successive returns (paper 000, section
 2.1 clustering) standing in front of its surroundings: the beams on either side return
-nothing or something farther away. Such a cluster becomes a ``RANGE_BEARING``
+nothing or something farther away; and, when it has enough points, a circle explains
+them at least as well as a straight line (a box face is not a trunk). Such a cluster becomes a ``RANGE_BEARING``
 measurement of the circle's centre with ``attrs={"diameter": d}`` (the Victoria Park
 landmarks).
 
@@ -47,6 +48,11 @@ class TreeExtractorConfig:
         isolation_margin: each neighbouring beam must return nothing or at least this much
             (m) beyond the cluster's nearest return, so a partly hidden object (whose width
             would be underestimated) is not taken.
+        flat_test_points: clusters with this many points are refused when a straight
+            line explains them better than the circle (a box face, not a trunk) ...
+        flat_margin: ... that is, when the line's residual (chi-square, 2 parameters)
+            plus this margin is below the circle's (1 parameter, the scale); 2 is the
+            Akaike penalty of the extra parameter.
         circle_fit_points: with this many points the geometric circle fit is tried.
         fit_iterations: Gauss-Newton iterations of the circle fit.
         max_fit_rms: largest RMS of the fit's standardized residuals to accept it.
@@ -63,6 +69,8 @@ class TreeExtractorConfig:
     min_diameter: float = 0.05
     max_diameter: float = 1.5
     isolation_margin: float = 0.3
+    flat_test_points: int = 4
+    flat_margin: float = 2.0
     circle_fit_points: int = 6
     fit_iterations: int = 8
     max_fit_rms: float = 2.5
@@ -79,6 +87,8 @@ class TreeExtractorConfig:
             "min_diameter": self.min_diameter >= 0,
             "max_diameter": self.max_diameter > self.min_diameter,
             "isolation_margin": self.isolation_margin >= 0,
+            "flat_test_points": self.flat_test_points >= 3,
+            "flat_margin": self.flat_margin >= 0,
             "circle_fit_points": self.circle_fit_points >= 3,
             "fit_iterations": self.fit_iterations >= 1,
             "max_fit_rms": self.max_fit_rms > 0,
@@ -163,9 +173,13 @@ class TreeExtractor:
                 continue  # an invalid beam inside the cluster: width unknown
             if not self._isolated(scan, b0, b1, float(np.min(r[s:e]))):
                 continue
-            est = self._angular(r[s:e], sig[s:e], phi[s:e], spacing)
-            if est is None:
+            ang = self._angular(r[s:e], sig[s:e], phi[s:e], spacing)
+            if ang is None:
                 continue
+            est, circle_chi2 = ang
+            if (e - s >= c.flat_test_points
+                    and self._line_chi2(pts[s:e], sig[s:e]) + c.flat_margin < circle_chi2):
+                continue  # a straight face (a box, a door frame) explains it better
             fitted = False
             if e - s >= c.circle_fit_points:
                 fit = self._circle_fit(pts[s:e], sig[s:e], est)
@@ -183,6 +197,18 @@ class TreeExtractor:
             out.append(Trunk(rng, brg, diam, cov, e - s, (b0, b1), fitted, label))
         return out
 
+    @staticmethod
+    def _line_chi2(pts: Array, sig: Array) -> float:
+        """Weighted residual (chi-square) of the points about their total-least-squares
+        line (range noise taken as isotropic)."""
+        w = 1.0 / sig**2
+        W = float(w.sum())
+        c = (w[:, None] * pts).sum(axis=0) / W
+        d = pts - c
+        sxx, syy = float((w * d[:, 0] ** 2).sum()), float((w * d[:, 1] ** 2).sum())
+        sxy = float((w * d[:, 0] * d[:, 1]).sum())
+        return max(0.5 * (sxx + syy) - math.hypot(0.5 * (sxx - syy), sxy), 0.0)
+
     def _isolated(self, scan: Scan, b0: int, b1: int, r_near: float) -> bool:
         """Both neighbouring beams return nothing or something clearly farther."""
         assert scan.valid is not None
@@ -194,8 +220,9 @@ class TreeExtractor:
         return True
 
     def _angular(self, r: Array, sig: Array, phi: Array, spacing: float
-                 ) -> tuple[float, float, float, Array] | None:
-        """Centre and diameter from the angular width, with covariance.
+                 ) -> tuple[tuple[float, float, float, Array], float] | None:
+        """Centre and diameter from the angular width, with covariance, and the residual
+        (chi-square) of the ranges about that circle.
 
         The half width ``a`` (the span of the hits widened by one beam spacing) and the
         bearing ``b`` (the middle of the span) fix the shape up to scale: a beam at
@@ -218,12 +245,14 @@ class TreeExtractor:
             return float(np.sum(w * k * r)) / swk2, 1.0 / swk2
 
         D, var_noise = scale(half)
+        k = np.cos(psi) - np.sqrt(np.maximum(np.sin(half) ** 2 - np.sin(psi) ** 2, 0.0))
+        circle_chi2 = float(np.sum(w * (r - D * k) ** 2))
         eps = 1e-4
         dD_dh = (scale(half + eps)[0] - scale(half - eps)[0]) / (2 * eps)
         var_half = spacing**2 / 24.0
         var_D = var_noise + dD_dh**2 * var_half
         var_b = var_half + self.config.sigma_bearing**2
-        return D, bearing, 2.0 * D * math.sin(half), np.diag([var_D, var_b])
+        return (D, bearing, 2.0 * D * math.sin(half), np.diag([var_D, var_b])), circle_chi2
 
     def _circle_fit(self, pts: Array, sig: Array, init: tuple[float, float, float, Array]
                     ) -> tuple[float, float, float, Array] | None:

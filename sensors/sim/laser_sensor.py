@@ -63,7 +63,8 @@ class LaserSensorConfig(SensorConfig):
         range_mode: the SICK's ``8m`` or ``80m``.
         dropout: probability that a beam returns nothing.
         lines: extract line segments.
-        trees: detect pillars as point measurements.
+        trees: detect pillars as point measurements (off by default, see
+            :class:`~sensors.extract.frontend.LaserFrontEndConfig`).
         breakpoint_distance: the front end's clustering gap ``D_th`` (m).
     """
 
@@ -78,7 +79,7 @@ class LaserSensorConfig(SensorConfig):
     range_mode: str | None = None
     dropout: float = 0.0
     lines: bool = True
-    trees: bool = True
+    trees: bool = False
     breakpoint_distance: float = 0.2
 
     def __post_init__(self) -> None:
