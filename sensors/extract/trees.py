@@ -3,9 +3,9 @@
 A trunk or a pillar shows up as a short cluster of successive returns (paper 000, section
 2.1 clustering) standing in front of its surroundings: the beams on either side return
 nothing or something farther away; and, when it has enough points, a circle explains
-them at least as well as a straight line (a box face is not a trunk). Such a cluster becomes a ``RANGE_BEARING``
-measurement of the circle's centre with ``attrs={"diameter": d}`` (the Victoria Park
-landmarks).
+them at least as well as a straight line (a box face is not a trunk). Such a cluster
+becomes a ``RANGE_BEARING`` measurement of the circle's centre with
+``attrs={"diameter": d}`` (the Victoria Park landmarks).
 
 The centre and diameter come from the cluster's angular width: beams that hit a circle
 of radius ``R`` at centre distance ``D`` span ``2 a = 2 asin(R / D)`` (the hits miss up to
