@@ -114,6 +114,28 @@ def test_unpaired_measurement_that_gates_is_reported():
     assert h.gated == frozenset({1})
 
 
+def test_new_landmark_next_to_a_mapped_one_becomes_free_given_the_other_pairings():
+    # A new landmark 0.35 m beside a mapped one, 8 m away, robot heading sigma 3 deg: its
+    # return is individually compatible with the neighbour, and alone it is paired with it
+    # (nothing tells them apart). With three other landmarks paired the heading is pinned:
+    # the neighbour's own return takes it and, given those pairings, the new return is far
+    # from every feature, so it is not held back from becoming a feature.
+    R = np.diag([0.03**2, np.radians(0.3) ** 2])
+    mapped = [(5.0, 0.0), (5.0, 3.0), (5.0, -3.0), (8.0, 1.0)]
+    st, ids = map_state(np.zeros(3), np.diag([1e-4, 1e-4, np.radians(3.0) ** 2]), mapped, 1e-4)
+    ekf = Ekf(st)
+    new = observe(np.zeros(3), (8.0, 1.35), R, 99)
+    jcbb = Jcbb(UNHURRIED)
+    compat = jcbb.compatibility(ekf, [new], None)
+    assert compat.gate[0].tolist() == [False, False, False, True]
+    alone = jcbb.associate(ekf, [new])
+    assert [p.feature_id for p in alone.pairings] == [ids[3]]
+    ms = [observe(np.zeros(3), p, R, k) for k, p in enumerate(mapped)] + [new]
+    h = jcbb.associate(ekf, ms)
+    assert [(p.measurement.label, p.feature_id) for p in h.pairings] == list(enumerate(ids))
+    assert h.unpaired == (4,) and h.gated == frozenset()
+
+
 # ---------------------------------------------------------------------------------------
 # random small problems
 # ---------------------------------------------------------------------------------------

@@ -63,7 +63,9 @@ class AssociationConfig:
             for 2 dof, close to the usual 25).
         node_budget: JCBB stops after visiting this many interpretation-tree nodes.
             Default 3000.
-        time_budget: JCBB stops after this wall time in seconds. Default 0.05 s.
+        time_budget: JCBB stops after this many seconds of CPU time of the calling thread
+            (the wall time on an unloaded machine; CPU time keeps results independent of
+            other load). Default 0.05 s.
         fallback: what JCBB returns when a budget is hit. Default ``best``.
         view_margin: metres added to the sensor range (and as an angular margin at the
             feature's distance) by the field-of-view pre-filter. Default 1 m.
