@@ -527,23 +527,36 @@ class UrgDriver:
         self.skipped = 0
         self._clock = TimestampUnwrapper()
         self._models: dict[tuple[int, int, int], ScannerModel] = {}
+        self._owned: Any = None
 
     @classmethod
     def open_serial(cls, port: str, baudrate: int = 19200,
                     config: UrgDriverConfig | None = None, **kwargs: Any) -> UrgDriver:
-        """Open a serial port with pyserial (``pip install cmlkernel[serial]``)."""
+        """Open a serial port with pyserial (``pip install cmlkernel[serial]``).
+
+        ``port`` is a device (``/dev/ttyACM0``, ``COM3``) or any pyserial URL
+        (``socket://host:port`` for a URG behind a serial-to-network bridge)."""
         try:
             import serial
         except ImportError:
             raise ConfigError("pyserial is not installed: pip install 'cmlkernel[serial]'",
                               key="port") from None
         cfg = config or UrgDriverConfig()
-        port_obj = serial.Serial(port, baudrate=baudrate, timeout=cfg.timeout)
-        return cls(port_obj, cfg, **kwargs)
+        try:
+            port_obj = serial.serial_for_url(port, baudrate=baudrate, timeout=cfg.timeout)
+        except (serial.SerialException, ValueError) as e:
+            raise ScipDisconnectedError(f"cannot open {port!r}: {e}") from None
+        drv = cls(port_obj, cfg, **kwargs)
+        drv._owned = port_obj
+        return drv
 
     def close(self) -> None:
-        """Release the stream's reader (the caller closes the stream itself)."""
+        """Release the stream's reader; a port opened by :meth:`open_serial` is closed too
+        (other streams belong to the caller)."""
         self._ch.close()
+        if self._owned is not None:
+            self._owned.close()
+            self._owned = None
 
     # ---- low level ---------------------------------------------------------------------
     def send(self, command: str) -> None:

@@ -448,3 +448,31 @@ def test_over_a_pty():
     np.testing.assert_allclose(scan.ranges[scan.valid], exp[exp >= 20] / 1000.0)
     port.close()
     os.close(master)
+
+
+def test_through_pyserial():
+    """The driver on a pyserial port (a socket:// URL to the fake device)."""
+    pytest.importorskip("serial")
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    port = server.getsockname()[1]
+    box = {}
+
+    def accept():
+        conn, _ = server.accept()
+        box["dev"] = FakeUrg(conn)
+        box["dev"].serve()
+
+    th = threading.Thread(target=accept, daemon=True)
+    th.start()
+    drv = UrgDriver.open_serial(f"socket://127.0.0.1:{port}", config=UrgDriverConfig(timeout=2.0))
+    drv.connect()
+    scan = drv.get_scan(44, 200)
+    exp = expected_mm(44, 200)
+    np.testing.assert_allclose(scan.ranges[scan.valid], exp[exp >= 20] / 1000.0)
+    drv.close()
+    th.join(timeout=2.0)
+    server.close()
+    with pytest.raises(ScipDisconnectedError):
+        UrgDriver.open_serial("socket://127.0.0.1:1", config=UrgDriverConfig(timeout=0.2))
