@@ -152,11 +152,14 @@ def main() -> int:
         rows = [time_scan(jcbb, *make_scan(rng, 40, setup, motion_scale=scale))
                 for _ in range(args.trials)]
         nodes = [r["nodes"] for r in rows]
+        deep = [r["us_per_node"] for r in rows if r["nodes"] >= 500]
         print(f"stress m=40, {scale:.0f}x motion noise: nodes median {np.median(nodes):.0f} "
               f"max {max(nodes)}, total ms median "
               f"{np.median([r['total_ms'] for r in rows]):.2f} "
               f"max {max(r['total_ms'] for r in rows):.2f}, budget hits "
-              f"{sum(r['budget_hit'] for r in rows):.0f}/{len(rows)}")
+              f"{sum(r['budget_hit'] for r in rows):.0f}/{len(rows)}; us/node in trees of "
+              f">= 500 nodes: median {np.median(deep) if deep else float('nan'):.1f} "
+              f"({len(deep)} trees)")
     print(f"(gate probability {jcbb.config.gate_probability}, node budget "
           f"{jcbb.config.node_budget}, time budget {jcbb.config.time_budget * 1e3:.0f} ms)")
     return 0

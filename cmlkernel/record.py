@@ -51,6 +51,17 @@ class RecordedPairing:
     measurement: RecordedMeasurement
     feature_id: int
     pose_id: int | None = None  #: None: the robot pose of this step
+    #: association label of the feature when the pairing was made (simulation truth)
+    feature_label: int | None = None
+
+    @property
+    def true(self) -> bool | None:
+        """Whether the pairing is right by the labels: the measurement's label (none for
+        clutter) equals the feature's. ``None`` when neither carries a label (no truth:
+        real data, or clutter paired with a feature made from clutter)."""
+        if self.feature_label is None and self.measurement.label is None:
+            return None
+        return self.measurement.label == self.feature_label
 
 
 @dataclass
@@ -166,7 +177,8 @@ def _step_to_json(s: StepRecord) -> dict[str, Any]:
 def _step_from_json(d: dict[str, Any]) -> StepRecord:
     return StepRecord(
         step=int(d["step"]), time=float(d["time"]), delta=d["delta"], delta_cov=d["delta_cov"],
-        pairings=[RecordedPairing(_meas_from(p["measurement"]), int(p["feature_id"]), p.get("pose_id"))
+        pairings=[RecordedPairing(_meas_from(p["measurement"]), int(p["feature_id"]), p.get("pose_id"),
+                                  p.get("feature_label"))
                   for p in d.get("pairings", [])],
         inits=[RecordedInit(int(i["feature_id"]), i["ftype"], i["x"],
                             [_meas_from(m) for m in i["measurements"]], list(i["steps"]))

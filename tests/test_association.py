@@ -300,3 +300,41 @@ def test_nan_measurement_raises_naming_it(method):
                            sensor=np.zeros(3), time=7.0, attrs={}, label=None, dim=2)
     with pytest.raises(AssociationError, match=r"measurement 0 .*t=7.0"):
         make_associator(method).associate(ekf, [duck])
+
+
+# ---------------------------------------------------------------------------------------
+# pipeline integration
+# ---------------------------------------------------------------------------------------
+def test_simulation_records_each_pairing_and_whether_it_was_true(tmp_path):
+    from cmlkernel.record import RunRecord
+    from sensors.sim.run import simulate
+    from sensors.sim.scenario import scenario_from_mapping
+
+    ang = np.linspace(0, 2 * np.pi, 10, endpoint=False)
+    pts = np.column_stack([6 * np.cos(ang), 6 * np.sin(ang)])
+    pts = np.vstack([pts, pts[:3] + [0.4, 0.0]]).round(2).tolist()  # three close pairs
+    sc = scenario_from_mapping({
+        "seed": 3,
+        "world": {"landmarks": pts},
+        "trajectory": {"circle": {"radius": 3.0}, "speed": 1.0, "loops": 1.0, "dt": 0.2},
+        "robot": {"sigma_v": 0.1, "sigma_omega_deg": 8.0},
+        "sensors": [{"type": "range_bearing", "max_range": 8.0, "fov_deg": 180, "rate_hz": 2.5,
+                     "sigma_range": 0.05, "sigma_bearing_deg": 1.0, "clutter": 1.0}],
+        "filter": {"association": "nn"},
+    })
+    res = simulate(sc)
+    record = res.cml.record
+    outcomes = [p.true for s in record.steps for p in s.pairings]
+    counts = res.association
+    assert len(outcomes) == counts.true_pairings + counts.false_pairings > 50
+    assert outcomes.count(True) == counts.true_pairings
+    assert outcomes.count(False) + outcomes.count(None) == counts.false_pairings
+    assert counts.false_pairings > 0  # nearest neighbour with clutter and close pairs
+    state = res.cml.state
+    for s in record.steps:
+        for p in s.pairings:
+            if p.feature_id in state:
+                assert p.feature_label == state.entity(p.feature_id).label
+    record.save(tmp_path / "record.jsonl")
+    again = RunRecord.load(tmp_path / "record.jsonl")
+    assert [p.true for s in again.steps for p in s.pairings] == outcomes

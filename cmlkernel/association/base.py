@@ -65,7 +65,8 @@ class AssociationConfig:
             Default 3000.
         time_budget: JCBB stops after this many seconds of CPU time of the calling thread
             (the wall time on an unloaded machine; CPU time keeps results independent of
-            other load). Default 0.05 s.
+            other load). Default 0.04 s, so that with the set-up of a 40-measurement batch
+            a scan stays under 60 ms.
         fallback: what JCBB returns when a budget is hit. Default ``best``.
         view_margin: metres added to the sensor range (and as an angular margin at the
             feature's distance) by the field-of-view pre-filter. Default 1 m.
@@ -80,7 +81,7 @@ class AssociationConfig:
     gate_probability: float = 0.99
     new_feature_probability: float = 0.99999
     node_budget: int = 3000
-    time_budget: float = 0.05
+    time_budget: float = 0.04
     fallback: FallbackPolicy = FallbackPolicy.BEST
     view_margin: float = 1.0
     max_range: float = math.inf
