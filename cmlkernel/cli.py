@@ -27,6 +27,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("sensors.logs.command", "run CML on a real log (victoria-park, utias, carmen, urg)"),
     "scanmatch": ("sensors.scanmatch.command",
                   "scan-matching baseline (distance transform + simplex, ICP) on a log"),
+    "regions": ("sensors.regions_command",
+                "stochastic obstacle-region map of a quasi-static scenario (paper 000)"),
 }
 
 

@@ -35,6 +35,8 @@ association conditions, which serve as the pre-gate before the Mahalanobis test.
 
 from __future__ import annotations
 
+import math
+import weakref
 from collections.abc import Hashable
 from dataclasses import dataclass
 from enum import Enum, IntEnum, unique
@@ -363,10 +365,15 @@ def association(
     (2) ``d_i = |phi_k Q1 dm^T| < lambda_2k + Delta p_max`` with ``phi_k = (cos theta_k,
     sin theta_k)``, ``Q1 = [[0, -1], [1, 0]]``, ``dm = m_i - m_k``;
     (3) ``|phi_k . dm| < lambda_1k + lambda_1i``, split into
-    (3.i) ``|phi_k . dm| < lambda_1k`` and ``|lambda_1k - lambda_1i| < lambda_th``: fixed;
+    (3.i) ``|phi_k . dm| < lambda_1k + Delta p_max`` and ``|lambda_1k - lambda_1i| <
+    lambda_th``: fixed;
     (3.ii) ``|lambda_1k - lambda_1i| >= lambda_th``: reduced or enlarged;
-    (3.iii) ``lambda_1k <= |phi_k . dm|`` and ``|lambda_1k - lambda_1i| < lambda_th``: moved.
-    Every ``lambda`` in a gate is floored at ``gate.lambda_floor``.
+    (3.iii) ``lambda_1k + Delta p_max <= |phi_k . dm|`` and ``|lambda_1k - lambda_1i| <
+    lambda_th``: moved.
+    The paper widens only (1) and (2); the position error moves R_i along the axis as
+    well, so the (3.i)/(3.iii) boundary gets the same ``Delta p_max`` (with
+    ``delta_p_max = 0`` the rule is the paper's). Every ``lambda`` in a gate is floored at
+    ``gate.lambda_floor``.
 
     Args:
         m_k, lam_k, theta_k: obstacle regions ``(L, 2)``, ``(L, 2)``, ``(L,)``.
@@ -400,10 +407,46 @@ def association(
     ok = cond1 & cond2 & cond3
     same_size = dlam < gate.lambda_th
     case = np.full(proj.shape, int(RegionCase.NONE), dtype=int)
-    case[ok & same_size & (proj < l1k)] = RegionCase.FIXED
-    case[ok & same_size & (proj >= l1k)] = RegionCase.MOVED
+    # the robot's position error shifts R_i along the axis as much as across it (section
+    # 3.4: "Delta p_c causes a proportional effect on all of the object positions"), so
+    # the fixed/moved boundary of (3.i)/(3.iii) is widened by Delta p_max like (2)
+    fixed_zone = proj < l1k + dp
+    case[ok & same_size & fixed_zone] = RegionCase.FIXED
+    case[ok & same_size & ~fixed_zone] = RegionCase.MOVED
     case[ok & ~same_size] = RegionCase.RESIZED
     return Association(case, proj, dist, dlam, dtheta)
+
+
+def classify_pair(
+    m_k: tuple[float, float], lam_k: tuple[float, float], theta_k: float,
+    m_i: tuple[float, float], lam_i: tuple[float, float], theta_i: float,
+    gate: RegionGateConfig, delta_l_max: float | None = None,
+    delta_p_max: float | None = None,
+) -> RegionCase:
+    """:func:`association` for one pair, in scalar arithmetic (the EKF pre-gate calls it
+    once per measurement-feature pair, where array overhead would dominate).
+
+    Args:
+        m_k, lam_k, theta_k: the obstacle region (m, m, rad), world frame.
+        m_i, lam_i, theta_i: the clustered region (m, m, rad), world frame.
+        gate: thresholds; delta_l_max, delta_p_max: overrides (rad, m).
+    """
+    dl = gate.delta_l_max if delta_l_max is None else float(delta_l_max)
+    dp = gate.delta_p_max if delta_p_max is None else float(delta_p_max)
+    f = gate.lambda_floor
+    l1k, l2k = max(float(lam_k[0]), f), max(float(lam_k[1]), f)
+    l1i = max(float(lam_i[0]), f)
+    c, s = math.cos(theta_k), math.sin(theta_k)
+    dx, dy = float(m_i[0]) - float(m_k[0]), float(m_i[1]) - float(m_k[1])
+    proj = abs(c * dx + s * dy)
+    dist = abs(c * dy - s * dx)
+    d2 = (2.0 * (theta_k - theta_i) + math.pi) % (2.0 * math.pi) - math.pi
+    sig = max(math.atan2(l2k, l1k), gate.sigma_theta_floor)
+    if not (abs(d2) / 2.0 < sig + dl and dist < l2k + dp and proj < l1k + l1i):
+        return RegionCase.NONE
+    if abs(l1k - l1i) >= gate.lambda_th:
+        return RegionCase.RESIZED
+    return RegionCase.FIXED if proj < l1k + dp else RegionCase.MOVED
 
 
 def segment_ends(m: ArrayLike, lam: ArrayLike, theta: ArrayLike) -> tuple[Array, Array]:
@@ -476,6 +519,10 @@ class RegionFeature(FeatureType):
         self.gate = gate or RegionGateConfig()
         self.weighting = weighting
         self.draw = draw or RegionDrawConfig()
+        # world-frame shape of each live measurement (the pre-gate meets every measurement
+        # once per candidate feature)
+        self._shapes: weakref.WeakKeyDictionary[Measurement, tuple[bytes, tuple]] = \
+            weakref.WeakKeyDictionary()
 
     # ---- measurement model -------------------------------------------------------------
     def measure(self, sensor_pose: Array, x: Array, kind: Hashable) -> Prediction:
@@ -499,23 +546,33 @@ class RegionFeature(FeatureType):
         return Initialization(x, (g_pose,), (g_z,))
 
     # ---- extent: the shape ---------------------------------------------------------------
-    @staticmethod
     def measured_shape(
-        measurement: Measurement, sensor_pose: Array
+        self, measurement: Measurement, sensor_pose: Array
     ) -> tuple[Array, Array, float, int]:
         """World-frame ``(mean (2,), lam (2,), theta, n)`` of a region measurement taken
         from the world sensor pose ``sensor_pose`` ``(3,)``."""
+        sp = np.asarray(sensor_pose, dtype=float)[:3]
+        key = sp.tobytes()
+        hit = self._shapes.get(measurement)
+        if hit is not None and hit[0] == key:
+            return hit[1]
         attrs = measurement.attrs
         try:
-            lam = np.asarray(attrs["lam"], dtype=float).reshape(2)
+            lam = attrs["lam"]
             theta = float(attrs["theta"])
         except KeyError as e:
             raise ShapeError(f"region measurement at t={measurement.time} lacks attribute "
                              f"{e.args[0]!r} (needs lam, theta, n)") from None
+        lam = np.asarray(lam, dtype=float).reshape(2)
         n = int(attrs.get("n", 1))
-        sp = np.asarray(sensor_pose, dtype=float)
-        mean = geo.transform_point(sp, measurement.z)
-        return mean, lam, float(axis_angle(theta + sp[2])), n
+        sx, sy, st = float(sp[0]), float(sp[1]), float(sp[2])
+        zx, zy = float(measurement.z[0]), float(measurement.z[1])
+        c, s = math.cos(st), math.sin(st)
+        mean = np.array([sx + c * zx - s * zy, sy + s * zx + c * zy])
+        wrapped = (2.0 * (theta + st) + math.pi) % (2.0 * math.pi) - math.pi
+        out = (mean, lam, wrapped / 2.0, n)
+        self._shapes[measurement] = (key, out)
+        return out
 
     def new_extent(self, x: Array, measurement: Measurement, sensor_pose: Array) -> RegionShape:
         _, lam, theta, n = self.measured_shape(measurement, sensor_pose)
@@ -528,9 +585,9 @@ class RegionFeature(FeatureType):
         if extent is None:
             return RegionCase.NONE
         mean, lam, theta, _ = self.measured_shape(measurement, sensor_pose)
-        a = association(np.asarray(x, dtype=float)[:2], np.asarray(extent.lam), extent.theta,
-                        mean, lam, theta, self.gate)
-        return RegionCase(int(a.case[0, 0]))
+        return classify_pair((float(x[0]), float(x[1])), extent.lam, extent.theta,
+                             (float(mean[0]), float(mean[1])), (float(lam[0]), float(lam[1])),
+                             theta, self.gate)
 
     def update_extent(self, extent: Any, x: Array, measurement: Measurement,
                       sensor_pose: Array) -> RegionShape:

@@ -30,7 +30,12 @@ switch):
   (``absorb_duplicates``, logged as ``deleted`` with ``merged_into``);
 * an associated region is not updated while part of it is out of the field of view (the
   paper's M7 in Fig. 9) and, with ``hold_when_occluded``, also while part of it is hidden
-  behind a nearer clustered region (only part of it can have been seen).
+  behind a nearer clustered region (only part of it can have been seen);
+* step 4 (:class:`DeletionRule`): the ``paper`` rule deletes every unassociated region in
+  the angular range that nearer clustered regions do not hide; the default
+  ``seen_through`` rule reads "in the field of view" as *short of the view distance*: a
+  region is deleted only when the beams pass behind its place, and a region the view ends
+  on was seen again (replaced when its shape changed beyond conditions (1)-(2)).
 """
 
 from __future__ import annotations
@@ -63,6 +68,7 @@ from sensors.extract.regions import (
     RegionExtractionConfig,
     ScanRegions,
     scan_regions,
+    within_range,
 )
 from sensors.laser import Scan
 
@@ -81,6 +87,27 @@ class ChangeKind(str, Enum):
     MOVED = "moved"  #: step 3, (3.iii): replaced at its new place
     RESIZED = "resized"  #: step 3, (3.ii): obstacles added or removed; replaced
     DELETED = "deleted"  #: step 4: in view and not re-observed (or merged into another)
+
+
+@unique
+class DeletionRule(str, Enum):
+    """When step 4 deletes a region that no clustered region is associated with.
+
+    Along each beam of the region's angle interval the view (section 3.3: the range to the
+    clustered region the beam hit, otherwise ``d_c``) ends in front of the region (the
+    beam is *hidden*), on it, or behind it (the beam *sees through* the region's place).
+    """
+
+    #: the literal rule: delete unless the interval is hidden behind nearer clustered
+    #: regions (at least ``hidden_fraction`` of it; the paper: fully covered, 1.0)
+    PAPER = "paper"
+    #: delete only when at least ``through_fraction`` of the beams see through the region's
+    #: place (the region lies inside the field of view, short of the view distance); a
+    #: region the view ends on was seen again: replaced by the clustered region it ends on
+    #: when that one is associated with nothing (its shape changed so much that conditions
+    #: (1)-(2) failed; logged ``resized``), merged away when that clustered region updated
+    #: another region, otherwise kept
+    SEEN_THROUGH = "seen_through"
 
 
 @dataclass(frozen=True)
@@ -130,18 +157,21 @@ class RegionMapConfig:
         weighting: the merge weights of a fixed region (paper: equal).
         occlusion_margin: a beam hides a region when it ends on a clustered region more
             than this (m) in front of the region's axis.
-        hidden_fraction: a region not re-observed is kept (behind nearer regions) when at
-            least this fraction of the beams over its angle interval is hidden; 1.0 is the
-            paper's rule (the interval fully covered by nearer clustered regions).
+        deletion: which regions step 4 deletes (:class:`DeletionRule`).
+        hidden_fraction: with the ``paper`` rule, a region not re-observed is kept (behind
+            nearer regions) when at least this fraction of the beams over its angle
+            interval is hidden; 1.0 is the paper's rule (the interval fully covered by
+            nearer clustered regions).
+        through_fraction: with the ``seen_through`` rule, the fraction of the beams over
+            the interval that must see through the region's place to delete it.
+        reobserved_fraction: with the ``seen_through`` rule, a region the view ends on for
+            at least this fraction of its beams was seen again.
+        min_beams: with the ``seen_through`` rule, the fewest beams that must see through a
+            region to delete it (one beam grazing past a leg proves little).
+        view_ends_on_any_return: the view along a beam also ends on a return that belongs
+            to no clustered region (a cluster of fewer than ``n_l`` points is still an
+            obstacle); ``False`` is the paper's definition (clustered regions only).
         hold_when_occluded: do not update an associated region while part of it is hidden.
-        replace_reobserved: a region in view that no clustered region is associated with,
-            but whose beams mostly end on it (at least ``reobserved_fraction`` of them, on
-            one clustered region that is itself associated with nothing), was seen again
-            with a changed shape (condition (1) or (2) failed): it is replaced by that
-            clustered region (logged ``resized``) instead of being deleted and created
-            again; on a clustered region that updated another region, it is a duplicate
-            and merged away. ``False`` is the paper's literal step 4 (delete, then create).
-        reobserved_fraction: see ``replace_reobserved``.
         extent_sigmas: points of a region lie within this many ``lambda`` of its mean
             along each axis (``sqrt(3)``: a uniform segment), used to tell along each beam
             whether the view ends in front of, on or behind the region.
@@ -158,10 +188,13 @@ class RegionMapConfig:
     gate: RegionGateConfig = field(default_factory=RegionGateConfig)
     weighting: MergeWeighting = MergeWeighting.EQUAL
     occlusion_margin: float = 0.10
+    deletion: DeletionRule = DeletionRule.SEEN_THROUGH
     hidden_fraction: float = 1.0
-    hold_when_occluded: bool = True
-    replace_reobserved: bool = True
+    through_fraction: float = 0.5
     reobserved_fraction: float = 0.5
+    min_beams: int = 2
+    view_ends_on_any_return: bool = True
+    hold_when_occluded: bool = True
     extent_sigmas: float = float(np.sqrt(3.0))
     absorb_duplicates: bool = True
     pose_sigma_scale: float = 3.0
@@ -176,6 +209,11 @@ class RegionMapConfig:
         if not 0 < self.hidden_fraction <= 1:
             raise ConfigError(f"must be in (0, 1], got {self.hidden_fraction}",
                               "hidden_fraction")
+        if not 0 < self.through_fraction <= 1:
+            raise ConfigError(f"must be in (0, 1], got {self.through_fraction}",
+                              "through_fraction")
+        if self.min_beams < 1:
+            raise ConfigError(f"must be >= 1, got {self.min_beams}", "min_beams")
         if not 0 < self.reobserved_fraction <= 1:
             raise ConfigError(f"must be in (0, 1], got {self.reobserved_fraction}",
                               "reobserved_fraction")
@@ -238,6 +276,7 @@ class Visibility:
         hidden: ``(L,)`` fraction of the beams over the interval that end on a nearer
             clustered region (0 for regions outside the angular range).
         on: ``(L,)`` fraction of the beams that end on the region.
+        through: ``(L,)`` fraction of the beams that see through the region's place.
         on_cluster: ``(L,)`` the clustered region (index in this scan) most of those
             beams ended on, -1 if none.
     """
@@ -245,6 +284,7 @@ class Visibility:
     in_fov: NDArray[np.bool_]
     hidden: Array
     on: Array
+    through: Array
     on_cluster: NDArray[np.intp]
 
 
@@ -424,8 +464,19 @@ class RegionMap:
         st = float(np.sqrt(max(P[2, 2], 0.0)))
         return max(gate.delta_l_max, k * st), max(gate.delta_p_max, k * sp)
 
+    def _pose_sigma(self, pose_cov: ArrayLike | None) -> tuple[float, float]:
+        """``pose_sigma_scale`` standard deviations of the position (m, largest axis) and
+        heading (rad) of a ``(3, 3)`` pose covariance; zero without one."""
+        if pose_cov is None:
+            return (0.0, 0.0)
+        P = np.asarray(pose_cov, dtype=float)
+        k = self.config.pose_sigma_scale
+        sp = float(np.sqrt(max(np.linalg.eigvalsh(0.5 * (P[:2, :2] + P[:2, :2].T))[-1], 0.0)))
+        return (k * sp, k * float(np.sqrt(max(P[2, 2], 0.0))))
+
     def visibility(self, scan: Scan, sr: ScanRegions, sensor_pose: ArrayLike,
-                   idx: NDArray[np.intp], max_range: float | None = None) -> Visibility:
+                   idx: NDArray[np.intp], max_range: float | None = None,
+                   pose_sigma: tuple[float, float] = (0.0, 0.0)) -> Visibility:
         """Field of view of regions ``idx`` for a scan (section 3.3, Figs. 9-10).
 
         The field of view is the scanner's angular range; along each beam the view ends
@@ -442,6 +493,11 @@ class RegionMap:
             idx: region indices (storage order).
             max_range: the scanner's maximum range (m); the view distance is
                 ``min(d_c, max_range)``.
+            pose_sigma: bounds ``(position m, heading rad)`` of the error of the sensor
+                pose; a region at range ``r`` may then sit ``s = position + r heading``
+                off where it is drawn, so a beam sees through it only when it crosses the
+                region's rectangle shrunk by ``s`` and ends ``s`` beyond it, and is hidden
+                only when it ends ``s`` short of it (section 3.4 applied to the view).
         """
         cfg = self.config
         L = idx.size
@@ -449,7 +505,7 @@ class RegionMap:
         zero = np.zeros(L)
         none = np.full(L, -1, dtype=np.intp)
         if L == 0 or len(scan) == 0:
-            return Visibility(in_fov, zero, zero.copy(), none)
+            return Visibility(in_fov, zero, zero.copy(), zero.copy(), none)
         sp = np.asarray(sensor_pose, dtype=float)
         d_view = cfg.d_c if max_range is None else min(cfg.d_c, float(max_range))
         m, lam, th = self._mean[idx], self._lam[idx], self._theta[idx]
@@ -482,38 +538,59 @@ class RegionMap:
         b1 = np.where(in_span, np.where(empty, near + 1, b1), 0)
         counts = b1 - b0
         if counts.sum() == 0:
-            return Visibility(in_fov, zero, zero.copy(), none)
+            return Visibility(in_fov, zero, zero.copy(), zero.copy(), none)
         label = np.repeat(np.arange(L), counts)
         beams = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts) \
             + np.repeat(b0, counts)
         beam_region = sr.beam_region if order is None else sr.beam_region[order]
         ranges = scan.ranges if order is None else scan.ranges[order]
         hit = beam_region[beams]
-        view = np.where(hit >= 0, ranges[beams], d_view)
-        t_near, t_far = self._depths(sp, m, lam, th, angles[beams], label)
-        hid = view < t_near - cfg.occlusion_margin
-        on = ~hid & (view <= t_far + cfg.occlusion_margin) & (hit >= 0)
-        norm = np.maximum(counts, 1)
+        assert scan.valid is not None  # set by Scan.__post_init__
+        valid = scan.valid if order is None else scan.valid[order]
+        ends = (hit >= 0) | (valid[beams] if cfg.view_ends_on_any_return else False)
+        view = np.where(ends, np.minimum(ranges[beams], d_view), d_view)
+        ms = geo.inverse_transform_point(sp, m)
+        slack = pose_sigma[0] + np.hypot(ms[:, 0], ms[:, 1]) * pose_sigma[1]
+        t_near, t_far, crosses = self._depths(sp, m, lam, th, angles[beams], label)
+        # only beams that cross the region's rectangle are evidence about it; with pose
+        # error, seeing through needs a beam well inside the (shifted) rectangle
+        if np.any(slack > 0):
+            core = self._depths(sp, m, lam, th, angles[beams], label, -slack)[2]
+        else:
+            core = crosses
+        margin = cfg.occlusion_margin + slack[label]
+        hid = crosses & (view < t_near - margin)
+        thr = crosses & core & (view > t_far + margin)
+        on = crosses & ~hid & ~thr
+        norm = np.maximum(np.bincount(label, weights=crosses.astype(float), minlength=L), 1.0)
         hidden = np.bincount(label, weights=hid.astype(float), minlength=L) / norm
         on_frac = np.bincount(label, weights=on.astype(float), minlength=L) / norm
+        n_thr = np.bincount(label, weights=thr.astype(float), minlength=L)
+        through = np.where(n_thr >= cfg.min_beams, n_thr / norm, 0.0)
         on_cluster = none.copy()
         n_cl = len(sr.regions)
-        if n_cl and np.any(on):
-            votes = np.bincount(label[on] * n_cl + hit[on], minlength=L * n_cl).reshape(L, n_cl)
+        on_c = on & (hit >= 0)
+        if n_cl and np.any(on_c):
+            votes = np.bincount(label[on_c] * n_cl + hit[on_c],
+                                minlength=L * n_cl).reshape(L, n_cl)
             on_cluster = np.where(votes.max(1) > 0, votes.argmax(1), -1).astype(np.intp)
         out_span = ~in_span
-        hidden[out_span] = 0.0
-        on_frac[out_span] = 0.0
+        for arr in (hidden, on_frac, through):
+            arr[out_span] = 0.0
         on_cluster[out_span] = -1
-        return Visibility(in_fov, hidden, on_frac, on_cluster)
+        return Visibility(in_fov, hidden, on_frac, through, on_cluster)
 
     def _depths(self, sp: Array, m: Array, lam: Array, th: Array, beam_angles: Array,
-                label: NDArray[np.intp]) -> tuple[Array, Array]:
+                label: NDArray[np.intp], grow: Array | float = 0.0
+                ) -> tuple[Array, Array, NDArray[np.bool_]]:
         """Where each beam (angle in the sensor frame, for region ``label``) enters and
-        leaves the rectangle of half-sides ``extent_sigmas * lambda`` around the region's
-        mean (m); beams that miss the rectangle get the range of the major axis."""
+        leaves the rectangle of half-sides ``extent_sigmas * lambda + grow`` (``grow``
+        ``(L,)`` m, negative to shrink) around the region's mean (m, slab method), and
+        whether it crosses the rectangle at all."""
         cfg = self.config
-        half = cfg.extent_sigmas * floored(lam, cfg.gate.lambda_floor)
+        half = cfg.extent_sigmas * floored(lam, cfg.gate.lambda_floor) \
+            + np.reshape(grow, (-1, 1))
+        gone = np.any(half <= 0, axis=1)  # shrunk away: no beam crosses
         ms = geo.inverse_transform_point(sp, m)
         ths = th - sp[2]
         c, s = np.cos(ths), np.sin(ths)
@@ -537,17 +614,8 @@ class RegionMap:
         hi_y = np.where(par_y, np.where(inside_y, np.inf, -np.inf), np.maximum(ty1, ty2))
         t_in = np.maximum(np.maximum(lo_x, lo_y), 0.0)
         t_out = np.minimum(hi_x, hi_y)
-        miss = ~(t_out >= t_in)
-        # fallback: range of the major axis along the beam, clipped around the mean
-        rm = np.hypot(ms[:, 0], ms[:, 1])[label]
-        nx, ny = -s[label], c[label]
-        num = nx * ms[label, 0] + ny * ms[label, 1]
-        den = nx * np.cos(beam_angles) + ny * np.sin(beam_angles)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t_ax = np.where(np.abs(den) > 1e-9, num / den, rm)
-        t_ax = np.where(t_ax > 0, t_ax, rm)
-        t_ax = np.clip(t_ax, np.maximum(rm - half[label, 0], 0.0), rm + half[label, 0])
-        return np.where(miss, t_ax, t_in), np.where(miss, t_ax, t_out)
+        crosses = (t_out >= t_in) & ~gone[label]
+        return t_in, np.where(crosses, t_out, t_in), crosses
 
     def update(
         self,
@@ -565,7 +633,8 @@ class RegionMap:
             step: step number for the change log (default: a counter of updates).
             pose_cov: ``(3, 3)`` covariance of ``pose``, widening conditions (1) and (2)
                 (section 3.4); ``None`` uses the configured Delta L_max and Delta p_max.
-            max_range: the scanner's maximum range (m), limiting the field of view.
+            max_range: the scanner's maximum range (m), limiting the field of view
+                (default: the scan's own ``max_range``).
 
         Returns:
             The change records of this scan (also appended to :attr:`changes`).
@@ -579,8 +648,12 @@ class RegionMap:
         sp = geo.compose(pose, scan.sensor)
         p_c = sp[:2]
         records: list[ChangeRecord] = []
+        if max_range is None and np.isfinite(getattr(scan, "max_range", np.inf)):
+            max_range = float(scan.max_range)
+        d_view = cfg.d_c if max_range is None else min(cfg.d_c, float(max_range))
+        scan = within_range(scan, d_view)  # d_c is the detection limit
 
-        # Step 1: clustered regions R_i of this scan (sensor frame, then world frame)
+        # Step 1: clustered regions R_i of this scan within d_c (sensor, then world frame)
         sr = scan_regions(scan, cfg.extraction)
         cl = sr.regions.transformed(sp)
         N = len(cl)
@@ -595,7 +668,7 @@ class RegionMap:
         a = association(self._mean[local], self._lam[local], self._theta[local],
                         cl.mean, cl.lam, cl.theta, cfg.gate, d_l, d_p)
         assoc = a.associated
-        vis = self.visibility(scan, sr, sp, local, max_range)
+        vis = self.visibility(scan, sr, sp, local, max_range, self._pose_sigma(pose_cov))
         chosen = np.full(N, -1, dtype=np.intp)
         removed: list[int] = []
         if L and N:
@@ -618,16 +691,20 @@ class RegionMap:
         # Step 4: delete regions in the field of view that no clustered region explains
         taken = np.zeros(N, dtype=bool)
         if L:
-            gone = (~assoc.any(axis=1)) & vis.in_fov & (vis.hidden < cfg.hidden_fraction)
-            again = gone & (vis.on_cluster >= 0) & (vis.on >= cfg.reobserved_fraction)
-            if not cfg.replace_reobserved:
-                again[:] = False
-            for k in np.flatnonzero(again):  # re-observed with a changed shape
+            lone = (~assoc.any(axis=1)) & vis.in_fov
+            if cfg.deletion is DeletionRule.PAPER:
+                gone = lone & (vis.hidden < cfg.hidden_fraction)
+                again = np.zeros(L, dtype=bool)
+            else:
+                gone = lone & (vis.through >= cfg.through_fraction)
+                again = lone & ~gone & (vis.on >= cfg.reobserved_fraction) \
+                    & (vis.on_cluster >= 0)
+            for k in np.flatnonzero(again):  # seen again with a changed shape
                 kk = int(local[k])
                 rid = int(self._id[kk])
                 i = int(vis.on_cluster[k])
                 if not assoc[:, i].any() and not taken[i]:
-                    # replace, as for (3.ii)
+                    # replaced, as for (3.ii)
                     taken[i] = True
                     chosen[i] = rid
                     self._seen[kk] += 1
@@ -639,7 +716,7 @@ class RegionMap:
                                                 _pt(self._mean[kk]), merged_into=int(chosen[i])))
                     removed.append(kk)
                 # else: on a clustered region held by another region: keep
-            plain = local[gone & ~again]
+            plain = local[gone]
             records.extend(ChangeRecord(step, ChangeKind.DELETED, rid, (x, y))
                            for rid, (x, y) in zip(self._id[plain].tolist(),
                                                   self._mean[plain].tolist(), strict=True))

@@ -20,6 +20,7 @@ from features.region import (
     angle_intervals,
     association,
     axis_angle_difference,
+    classify_pair,
     lambda_d,
     merge_shapes,
     principal_axes,
@@ -34,7 +35,7 @@ from sensors.extract.regions import (
     regions_of_clusters,
     scan_regions,
 )
-from sensors.regionmap import ChangeKind, RegionMap, RegionMapConfig
+from sensors.regionmap import ChangeKind, DeletionRule, RegionMap, RegionMapConfig
 from tests.region_scenes import LADAR_ANGLES, box, cast, scan_of, segment_region
 
 GATE = RegionGateConfig()
@@ -290,7 +291,8 @@ def _fig9(**cfg):
 
 @pytest.mark.parametrize("literal", [True, False])
 def test_field_of_view_deletion_on_fig9(literal):
-    rm, ids, before, rec = _fig9(replace_reobserved=not literal)
+    rule = DeletionRule.PAPER if literal else DeletionRule.SEEN_THROUGH
+    rm, ids, before, rec = _fig9(deletion=rule)
     deleted = {r.region_id for r in rec if r.kind is ChangeKind.DELETED}
     assert deleted == {ids["M3"], ids["M4"]}
     for name in ("M1", "M2", "M7", "M5"):
@@ -336,7 +338,8 @@ def test_partly_hidden_region_uses_hidden_fraction():
     fully covered) deletes it; a hidden fraction of 0.5 keeps it."""
     world = [((2.0, 0.0), (2.0, 0.5))]
     for frac, kept in ((1.0, False), (0.4, True)):
-        rm = RegionMap(RegionMapConfig(d_c=5.0, hidden_fraction=frac))
+        rm = RegionMap(RegionMapConfig(d_c=5.0, hidden_fraction=frac,
+                                       deletion=DeletionRule.PAPER))
         m, lam, th = segment_region((4.0, 0.0), (4.0, 2.0))
         rid = int(rm.insert(m, lam, th, 50)[0])
         scan = scan_of(np.zeros(3), world)
@@ -491,11 +494,12 @@ def test_map_json_roundtrip_and_weighting():
 def test_reobserved_region_with_changed_shape(literal):
     """A region whose obstacle is seen again but fails condition (1) (its stored axis is
     off by 6 degrees, beyond sigma_theta + Delta L_max = 4 degrees): the paper's step 4
-    deletes it and step 5 creates a new one; with ``replace_reobserved`` it is replaced in
-    place and logged as resized."""
+    deletes it and step 5 creates a new one; with the ``seen_through`` rule it is replaced
+    in place and logged as resized."""
     wall = [((2.0, -1.0), (2.0, 1.0))]
     m, lam, th = segment_region(*wall[0])
-    rm = RegionMap(RegionMapConfig(replace_reobserved=not literal))
+    rule = DeletionRule.PAPER if literal else DeletionRule.SEEN_THROUGH
+    rm = RegionMap(RegionMapConfig(deletion=rule))
     rid = int(rm.insert(m, lam, th + np.deg2rad(6), 50)[0])
     rec = rm.update(scan_of(np.zeros(3), wall), np.zeros(3))
     if literal:
@@ -503,3 +507,54 @@ def test_reobserved_region_with_changed_shape(literal):
     else:
         assert [r.kind for r in rec] == [ChangeKind.RESIZED] and rm.ids.tolist() == [rid]
         assert axis_angle_difference(rm.region(rid).theta, th) < 0.01
+
+
+def test_scalar_pair_classification_matches_the_vectorized_conditions():
+    rng = np.random.default_rng(12)
+    L, N = 30, 40
+    mk = rng.uniform(-1, 1, (L, 2))
+    lk = np.sort(rng.uniform(0.0, 0.6, (L, 2)), axis=1)[:, ::-1]
+    tk = rng.uniform(-np.pi, np.pi, L)
+    # clustered regions near the obstacle regions so that every case occurs
+    mi = mk[rng.integers(L, size=N)] + rng.normal(0, 0.3, (N, 2))
+    li = np.sort(rng.uniform(0.0, 0.6, (N, 2)), axis=1)[:, ::-1]
+    ti = tk[rng.integers(L, size=N)] + rng.normal(0, 0.05, N)
+    for gate in (GATE, RegionGateConfig(lambda_th=0.2, delta_p_max=0.0)):
+        a = association(mk, lk, tk, mi, li, ti, gate)
+        assert len(set(a.case.ravel().tolist())) == 4
+        for k in range(L):
+            for i in range(N):
+                got = classify_pair(tuple(mk[k]), tuple(lk[k]), tk[k], tuple(mi[i]),
+                                    tuple(li[i]), ti[i], gate)
+                assert got == a.case[k, i]
+
+
+def test_view_ends_on_returns_of_small_clusters():
+    """A region whose obstacle now returns fewer than n_l points: the beams end on it, so
+    by default it is not seen through and stays; by the paper's field of view (clustered
+    regions only) the view passes it and it is deleted."""
+    wall_behind = [((5.0, -3.0), (5.0, 3.0))]
+    post = [((3.0, -0.02), (3.0, 0.02))]  # 4 cm: about 1 return at 3 m
+    m, lam, th = segment_region((3.0, -0.2), (3.0, 0.2))
+    for rule, any_return, kept in ((DeletionRule.SEEN_THROUGH, True, True),
+                                   (DeletionRule.PAPER, False, False)):
+        rm = RegionMap(RegionMapConfig(deletion=rule, view_ends_on_any_return=any_return))
+        rid = int(rm.insert(m, [0.02, 0.01], th, 5)[0])
+        rm.update(scan_of(np.zeros(3), wall_behind + post), np.zeros(3))
+        assert (rid in rm.ids) is kept
+
+
+def test_pose_uncertainty_keeps_a_shifted_region():
+    """A box drawn 0.2 m beside where the scan shows it (a pose error): seen from a known
+    pose the region's place is empty and it is deleted; with the pose covariance of an
+    uncertain estimate (section 3.4) the beams through it prove nothing and it stays."""
+    world = [((6.0, -3.0), (6.0, 3.0))] + box(3.0, 0.2, 0.3, 0.3)
+    m, lam, th = segment_region((2.85, -0.15), (2.85, 0.15))
+    outcomes = {}
+    for cov in (None, np.diag([0.07**2, 0.07**2, 0.0])):
+        rm = RegionMap(RegionMapConfig(d_c=7.0))
+        rid = int(rm.insert(m, lam, th, 20)[0])
+        rec = rm.update(scan_of(np.zeros(3), world), np.zeros(3), pose_cov=cov)
+        outcomes[cov is None] = any(r.region_id == rid and r.kind is ChangeKind.DELETED
+                                    for r in rec)
+    assert outcomes == {True: True, False: False}

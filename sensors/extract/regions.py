@@ -18,7 +18,8 @@ in the sensor frame with the covariance of that mean.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -65,7 +66,8 @@ class RegionNoiseConfig:
     ``R`` positive definite for single points.
 
     Attributes:
-        sigma_range: range noise of one return (m).
+        sigma_range: range noise of one return (m), used when the scan does not carry its
+            scanner's noise model (:attr:`sensors.laser.Scan.noise`).
         sigma_bearing: bearing noise of one return (rad).
         shape_fraction: fraction of the region's spread taken as uncertainty of its mean.
         min_sigma: floor (m) on the standard deviation of the mean.
@@ -233,6 +235,14 @@ class ScanRegions:
     beam_of_point: NDArray[np.intp]
 
 
+def within_range(scan: Scan, max_range: float) -> Scan:
+    """``scan`` with its maximum range lowered to ``max_range`` (m), so returns beyond it
+    are masked: the detection limit of the active circle (paper 000, sections 3.2-3.3)."""
+    if max_range >= scan.max_range:
+        return scan
+    return replace(scan, max_range=float(max_range))  # Scan masks returns beyond it
+
+
 def scan_regions(scan: Scan, config: RegionExtractionConfig) -> ScanRegions:
     """Clustered regions of ``scan`` in the sensor frame (paper 000, sections 2.1-2.2)."""
     pts = scan.points("sensor")
@@ -257,7 +267,8 @@ def mean_covariances(scan: Scan, sr: ScanRegions, noise: RegionNoiseConfig) -> A
     a = scan.angles[beams]
     r = scan.ranges[beams]
     c, s = np.cos(a), np.sin(a)
-    vr = noise.sigma_range**2
+    # the scan's own range noise when it carries one, else the configured sigma
+    vr = (scan.noise.std(r) ** 2) if scan.noise is not None else noise.sigma_range**2
     vb = (r * noise.sigma_bearing) ** 2
     # point covariance: vr u u^T + vb u_perp u_perp^T, u = (c, s)
     cols = np.stack([vr * c * c + vb * s * s, vr * s * s + vb * c * c, (vr - vb) * c * s], -1)
@@ -278,7 +289,8 @@ def region_measurements(
     """:attr:`~cmlkernel.types.MeasurementKind.REGION` measurements of the clustered
     regions of ``scan``: ``z`` the mean in the sensor frame (m), ``R`` its covariance
     (:func:`mean_covariances`), ``attrs`` the shape in the sensor frame (``lam`` (2,) m,
-    ``theta`` rad, ``n``, ``cov`` (2, 2) m^2).
+    ``theta`` rad, ``n``, ``cov`` (2, 2) m^2) and the scanner's view (``max_range`` m,
+    ``fov`` rad) for the association's view pre-filter.
 
     Args:
         scan: the sweep.
@@ -289,11 +301,13 @@ def region_measurements(
     sr = sr if sr is not None else scan_regions(scan, config)
     reg = sr.regions
     covs = mean_covariances(scan, sr, noise)
+    max_range = float(scan.max_range) if np.isfinite(scan.max_range) else math.inf
+    fov = float(scan.angles.max() - scan.angles.min()) if len(scan) > 1 else 0.0
     out = []
     for i in range(len(reg)):
         out.append(Measurement(
             MeasurementKind.REGION, reg.mean[i], covs[i], time=scan.time, sensor=scan.sensor,
             attrs={"lam": reg.lam[i].copy(), "theta": float(reg.theta[i]), "n": int(reg.n[i]),
-                   "cov": reg.cov[i].copy()},
+                   "cov": reg.cov[i].copy(), "max_range": max_range, "fov": fov},
             sensor_id=scan.sensor_id))
     return out
