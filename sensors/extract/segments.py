@@ -32,6 +32,7 @@ Each segment becomes a ``Measurement(kind=LINE, z=(rho, theta), R, attrs={"endpo
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -288,6 +289,15 @@ def _sym2_inverse(a: Array, b: Array, d: Array) -> tuple[Array, Array, Array, Ar
     return d / safe, -b / safe, a / safe, det
 
 
+@functools.lru_cache(maxsize=8)
+def _chi2_table(p: float, size: int) -> Array:
+    """Chi-square ``p`` quantiles for ``0..size-1`` degrees of freedom (0 read as 1),
+    shared by extractors of the same ``p`` (read-only)."""
+    t = chi2.ppf(p, np.maximum(np.arange(size), 1))
+    t.setflags(write=False)
+    return t
+
+
 # ---- the extractor ----------------------------------------------------------------------
 
 
@@ -466,9 +476,10 @@ class SegmentExtractor:
         freedom, from a table grown on demand."""
         need = int(np.max(dof, initial=1)) + 1
         if self._chi2_table.size < need:
-            size = max(need, 2 * self._chi2_table.size, 1024)
-            self._chi2_table = chi2.ppf(self.config.split_residual_p,
-                                        np.maximum(np.arange(size), 1))
+            size = 1024
+            while size < need:
+                size *= 2
+            self._chi2_table = _chi2_table(self.config.split_residual_p, size)
         return self._chi2_table[np.maximum(dof, 1)]
 
     # ---- 3. merge ----------------------------------------------------------------------
