@@ -16,6 +16,12 @@ LINE = MeasurementKind.LINE
 FT = LineFeature()
 
 
+def _invert(s, m):
+    init = FT.invert(s, m)
+    assert init is not None
+    return init
+
+
 def _meas(z, endpoints=None, R=None):
     attrs = {} if endpoints is None else {"endpoints": np.asarray(endpoints, float)}
     return Measurement(LINE, np.asarray(z, float), np.eye(2) * 1e-4 if R is None else R,
@@ -113,16 +119,16 @@ def test_broadcasting():
 def test_invert_round_trip_and_jacobians(sensor):
     s = np.array(sensor)
     z = np.array([1.5, -2.5])
-    init = FT.invert(s, _meas(z))
+    init = _invert(s, _meas(z))
     assert init.x[0] >= 0
-    np.testing.assert_allclose(FT.innovation(FT.measure(s, init.x, LINE).z, z, LINE), 0,
-                               atol=1e-12)
+    np.testing.assert_allclose(FT.innovation(FT.measure(s, init.x, LINE).z, z, LINE),
+                               np.zeros(2), atol=1e-12)
 
     def g_s(ss):
-        return FT.invert(ss, _meas(z)).x
+        return _invert(ss, _meas(z)).x
 
     def g_z(zz):
-        return FT.invert(s, _meas(zz)).x
+        return _invert(s, _meas(zz)).x
 
     np.testing.assert_allclose(init.G_poses[0], numeric_jacobian(g_s, s, angle_out=(1,)),
                                atol=1e-6)
@@ -141,7 +147,7 @@ def test_world_line_covariance_is_honest():
     nees = []
     for _ in range(2000):
         m = _meas(z0 + L @ rng.standard_normal(2), R=R)
-        init = FT.invert(s, m)
+        init = _invert(s, m)
         P = init.noise_covariance([m])
         e = np.array([init.x[0] - x_true[0], geo.wrap_angle(init.x[1] - x_true[1])])
         nees.append(e @ np.linalg.solve(P, e))

@@ -161,6 +161,7 @@ def test_noise_dropouts_and_labels():
     assert abs(z.mean()) < 0.05 and z.std() == pytest.approx(1.0, abs=0.05)
     # beyond 5.6 m the URG returns nothing
     far = ~np.isfinite(exact.true_ranges)
+    assert exact.scan.valid is not None
     assert far.any() and not exact.scan.valid[far].any()
     # labels name the edges hit: those of the room or a box
     hit = exact.labels[exact.labels >= 0]
