@@ -9,6 +9,8 @@ creation) is timed on a copy of that map, so every timed cycle starts from the s
 radii: ``d_c = 6 m`` (a realistic local map) and ``d_c = 30 m`` (all 300 regions in the
 local map: the worst case). Scanners: the IBEO LADAR of the paper (271 beams at 1 deg) and
 an URG-04LX-like 682-beam sweep. The paper reports 200 ms per cycle on its 1999 hardware.
+Wall-clock medians and p90 are reported with the thread's CPU time, which a shared,
+loaded machine distorts much less.
 
 Run: ``.venv/bin/python benchmarks/bench_regions.py``
 """
@@ -97,19 +99,20 @@ def main() -> None:
                     [p[3] for p in params])
         print(f"map: {len(base)} regions from {segs.shape[0]} world segments")
         print(f"{'scanner':<16} {'d_c':>5} {'local':>6} {'clusters':>8} {'median ms':>10} "
-              f"{'p90 ms':>7}")
+              f"{'p90 ms':>7} {'cpu median ms':>13}")
         for name, angles in scanners.items():
             for d_c in (6.0, 30.0):
                 cfg = RegionMapConfig(d_c=d_c)
-                times, local, clusters = [], [], []
+                times, cpu, local, clusters = [], [], [], []
                 for k in range(args.scans):
                     x = -6.5 + 13.0 * k / max(args.scans - 1, 1)
                     pose = np.array([x, 0.1 * np.sin(k / 5), 0.05 * np.cos(k / 7)])
                     scan = Scan(0.2 * k, angles, cast(pose, segs, angles, 30.0, rng))
                     rm = copy.deepcopy(base)
                     rm.config = cfg
-                    t0 = time.perf_counter()
+                    t0, c0 = time.perf_counter(), time.thread_time()
                     rm.update(scan, pose, step=10_000 + k)
+                    cpu.append(time.thread_time() - c0)
                     times.append(time.perf_counter() - t0)
                     assert rm.last is not None
                     local.append(rm.last.local_ids.size)
@@ -117,7 +120,8 @@ def main() -> None:
                 med = statistics.median(times) * 1e3
                 p90 = float(np.percentile(times, 90)) * 1e3
                 print(f"{name:<16} {d_c:>5.0f} {statistics.median(local):>6.0f} "
-                      f"{statistics.median(clusters):>8.0f} {med:>10.2f} {p90:>7.2f}")
+                      f"{statistics.median(clusters):>8.0f} {med:>10.2f} {p90:>7.2f} "
+                      f"{statistics.median(cpu) * 1e3:>13.2f}")
 
 
 if __name__ == "__main__":

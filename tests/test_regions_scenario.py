@@ -61,19 +61,11 @@ def test_no_static_region_is_deleted_while_in_view_and_visible(lab_run):
     assert 1 <= len(plain) == audit.deletions <= 5
 
 
-def test_twice_the_speed_detects_the_same_changes():
+def test_smaller_d_th_and_n_l_give_more_regions():
+    """Figs. 18-19: the first pass (at twice the speed) mapped with small, the paper's and
+    large D_th / n_l."""
     sc = load_region_scenario(FAST)
-    assert sc.trajectory.speed == pytest.approx(2 * load_region_scenario(LAB).trajectory.speed)
-    audit = DeletionAudit()
-    run = run_regions(sc, on_scan=audit)
-    _check_changes(run)
-    assert audit.false == []
-
-
-def test_smaller_d_th_and_n_l_give_more_regions(lab_run):
-    """Figs. 18-19: the first pass mapped with small, the paper's and large D_th / n_l."""
-    sc, _, _ = lab_run
-    (change_step,) = {s for s, _ in lab_run[1].world_changes}
+    change_step = min(c.step for c in sc.world.changes)
     counts = {}
     for d_th, n_l in ((0.10, 2), (0.20, 5), (0.35, 10)):
         s = dataclasses.replace(sc, regions=dataclasses.replace(sc.regions, d_th=d_th, n_l=n_l),
@@ -90,7 +82,11 @@ def test_region_map_shapes_are_finite_and_ordered(lab_run):
         assert g.lam[0] >= g.lam[1] >= 0 and -np.pi / 2 <= g.theta < np.pi / 2
 
 
-def test_cml_regions_command_writes_its_outputs(tmp_path, capsys):
+def test_twice_the_speed_through_the_command_line(tmp_path, capsys):
+    """``cml regions`` on the lab run at twice the speed: the same changes are detected,
+    no region is deleted while present and visible, and the outputs are complete."""
+    assert load_region_scenario(FAST).trajectory.speed == pytest.approx(
+        2 * load_region_scenario(LAB).trajectory.speed)
     out = tmp_path / "fast"
     assert main(["regions", str(FAST), "--out", str(out)]) == 0
     assert "NOT detected" not in capsys.readouterr().out
@@ -110,6 +106,7 @@ def test_cml_regions_command_writes_its_outputs(tmp_path, capsys):
             assert r["lambda"][0] >= 0.2
     summary = json.loads((out / "summary.json").read_text())
     assert summary["n_regions"] == len(regions)
+    assert {c["id"] for c in summary["change_detection"]} == {"C5", "C6", "box5", "door"}
     assert all(c["detected"] for c in summary["change_detection"])
     assert summary["deletions_of_present_visible_regions"] == 0
     assert (out / "regions.png").stat().st_size > 10_000
