@@ -133,6 +133,7 @@ class SmoothingConfig:
         max_fraction_outside: the EKF agrees with the smoother when its final pose is
             inside the smoother's ellipse and at most this share of its features are
             outside theirs.
+        marginal_chunk: keys per joint-marginal computation (:func:`block_marginals`).
     """
 
     poses: PoseSelection = PoseSelection.KEYFRAMES
@@ -148,6 +149,7 @@ class SmoothingConfig:
     probability: float = 0.99
     residual_test: bool = True
     max_fraction_outside: float = 0.05
+    marginal_chunk: int = 128
 
     def __post_init__(self) -> None:
         self.poses = PoseSelection(self.poses)
@@ -157,6 +159,7 @@ class SmoothingConfig:
         require(self.psd_tolerance >= 0, "psd_tolerance", "must be >= 0")
         require(self.max_iterations >= 1, "max_iterations", "must be >= 1")
         require(self.relinearize_skip >= 1, "relinearize_skip", "must be >= 1")
+        require(self.marginal_chunk >= 1, "marginal_chunk", "must be >= 1")
         require(0 < self.probability < 1, "probability", "must be in (0, 1)")
         require(0 <= self.max_fraction_outside <= 1, "max_fraction_outside",
                 "must be in [0, 1]")
@@ -300,6 +303,15 @@ def tangent_to_world(theta: float) -> Array:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def _matrix(v: Any, n: int, what: str) -> Array:
+    a = np.asarray(v, dtype=float)
+    if a.shape != (n, n):
+        raise ShapeError(f"{what} must be {n}x{n}, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise NonFiniteError(f"{what} holds non-finite values")
+    return a
+
+
 def _vector(v: Any, n: int, what: str) -> Array:
     a = np.asarray(v, dtype=float)
     if a.shape != (n,):
@@ -382,7 +394,8 @@ def build_problem(
         needed.add(record.steps[-1].step)
 
     # pass 2: poses and odometry
-    poses = [GraphPose(0, 0, 0.0, prior_mean, 0.5 * (raw_cov0 + raw_cov0.T), None)]
+    poses = [GraphPose(0, 0, 0.0, prior_mean, _matrix(raw_cov0, 3, f"{where}: initial covariance"),
+                       None)]
     odometry: list[OdometryFactor] = []
     step_pose: dict[int, int] = {0: 0}
     acc: tuple[Array, Array] | None = None
@@ -400,7 +413,7 @@ def build_problem(
             if s.robot is None or s.robot_cov is None:
                 raise DataFormatError(f"step {s.step}: no robot estimate recorded", where)
             ekf = _vector(s.robot, 3, f"{what}: robot estimate")
-            ekf_cov = np.asarray(s.robot_cov, dtype=float)
+            ekf_cov = _matrix(s.robot_cov, 3, f"{what}: robot covariance")
             truth = None if s.truth is None else _vector(s.truth, 3, f"{what}: true pose")
             cov, reg = regularize_covariance(acc[1], 3, f"{what}: odometry covariance",
                                              floor, tol, rel)
@@ -415,7 +428,7 @@ def build_problem(
             step_pose[s.step] = idx
             if s.robot is not None and s.robot_cov is not None:
                 poses[idx].ekf = _vector(s.robot, 3, f"{what}: robot estimate")
-                poses[idx].ekf_cov = np.asarray(s.robot_cov, dtype=float)
+                poses[idx].ekf_cov = _matrix(s.robot_cov, 3, f"{what}: robot covariance")
 
     # pass 3: landmarks and measurement factors
     landmarks: dict[int, Landmark] = {}
@@ -478,9 +491,7 @@ def build_problem(
                                   where)
         ft = get_feature_type(lm.ftype)
         lm.ekf = _vector(f.x, ft.dim, f"{what}: state")
-        lm.ekf_cov = np.asarray(f.cov, dtype=float)
-        if lm.ekf_cov.shape != (ft.dim, ft.dim):
-            raise ShapeError(f"{what}: covariance must be {ft.dim}x{ft.dim}")
+        lm.ekf_cov = _matrix(f.cov, ft.dim, f"{what}: covariance")
         if f.label is not None:
             lm.label = f.label
     lm_truth = {int(k): np.asarray(v, dtype=float) for k, v in record.landmarks_true.items()}
@@ -633,18 +644,19 @@ def _batches(problem: SmoothingProblem) -> list[_Batch]:
 
 
 def build_graph(
-    problem: SmoothingProblem, use_ekf_map: bool = True
+    problem: SmoothingProblem, use_ekf_map: bool = True, batches: list[_Batch] | None = None
 ) -> tuple[Any, Any, list[FactorGroup]]:
     """The whole ``NonlinearFactorGraph`` and initial ``Values`` of ``problem``, and the
     group of each factor (by factor index).
 
     Poses start at the EKF's estimates; features at the EKF's final map when
-    ``use_ekf_map`` and the record holds it, else at their initial estimates.
+    ``use_ekf_map`` and the record holds it, else at their initial estimates. ``batches``
+    (the factors grouped by step) are built when not given.
     """
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     groups: list[FactorGroup] = []
-    for b in _batches(problem):
+    for b in batches if batches is not None else _batches(problem):
         for f, grp in b.factors:
             graph.add(f)
             groups.append(grp)
@@ -699,8 +711,8 @@ class IncrementalSolution:
     factorization: str = "cholesky"
 
 
-def solve_isam2(problem: SmoothingProblem, config: SmoothingConfig | None = None
-                ) -> IncrementalSolution:
+def solve_isam2(problem: SmoothingProblem, config: SmoothingConfig | None = None,
+                batches: list[_Batch] | None = None) -> IncrementalSolution:
     """Incremental iSAM2 fed step by step, in record order.
 
     At each step with new factors, iSAM2 gets them with the new poses (initialized at the
@@ -710,7 +722,7 @@ def solve_isam2(problem: SmoothingProblem, config: SmoothingConfig | None = None
     is repeated with QR (slower, better conditioned), reported in ``factorization``.
     """
     cfg = config or SmoothingConfig()
-    batches = [b for b in _batches(problem) if b.factors]
+    batches = [b for b in (batches if batches is not None else _batches(problem)) if b.factors]
     try:
         return _run_isam2(problem, batches, cfg, "CHOLESKY")
     except RuntimeError as e:
@@ -789,9 +801,36 @@ class ResidualTest:
         return bool(self.dof <= 0 or self.bounds[0] <= self.per_dof <= self.bounds[1])
 
 
+def block_marginals(marginals: Any, keys: Sequence[int], chunk: int = 128) -> dict[int, Array]:
+    """Marginal covariance of each key, from joint marginals over chunks of ``chunk`` keys
+    (one ``jointMarginalCovariance`` per chunk is much cheaper than one
+    ``marginalCovariance`` per key on a SLAM Bayes tree)."""
+    out: dict[int, Array] = {}
+    for s0 in range(0, len(keys), chunk):
+        part = list(keys[s0:s0 + chunk])
+        jm = marginals.jointMarginalCovariance(gtsam.KeyVector(part))
+        for k in part:
+            out[k] = np.asarray(jm.at(k, k))
+    return out
+
+
+def pair_marginals(marginals: Any, keys: Sequence[int], chunk: int = 128
+                   ) -> dict[tuple[int, int], Array]:
+    """Joint marginal covariance of each pair of consecutive ``keys`` ``(k_i, k_i+1)``, from
+    joint marginals over overlapping chunks of ``chunk + 1`` keys."""
+    out: dict[tuple[int, int], Array] = {}
+    for s0 in range(0, len(keys) - 1, chunk):
+        part = list(keys[s0:s0 + chunk + 1])
+        jm = marginals.jointMarginalCovariance(gtsam.KeyVector(part))
+        for a, b in zip(part[:-1], part[1:], strict=True):
+            out[(a, b)] = np.block([[np.asarray(jm.at(a, a)), np.asarray(jm.at(a, b))],
+                                    [np.asarray(jm.at(b, a)), np.asarray(jm.at(b, b))]])
+    return out
+
+
 def residual_tests(
     graph: Any, groups: Sequence[FactorGroup], values: Any, marginals: Any, n_unknowns: int,
-    probability: float = 0.99,
+    probability: float = 0.99, joints: dict[tuple[int, int], Array] | None = None,
 ) -> dict[FactorGroup, ResidualTest]:
     """Per-group residual chi-square tests at ``values`` (see :class:`ResidualTest`).
 
@@ -806,7 +845,10 @@ def residual_tests(
         marginals: ``gtsam.Marginals`` at the solution.
         n_unknowns: number of scalar unknowns of the graph.
         probability: mass of the two-sided bounds.
+        joints: precomputed joint marginals of key pairs (:func:`pair_marginals`); other
+            pairs are computed here.
     """
+    joints = joints or {}
     chi = {g: 0.0 for g in FactorGroup}
     dims = {g: 0 for g in FactorGroup}
     lev_motion = 0.0
@@ -820,6 +862,8 @@ def residual_tests(
         keys = list(f.keys())
         if len(keys) == 1:
             S = np.asarray(marginals.marginalCovariance(keys[0]))
+        elif (keys[0], keys[1]) in joints and len(keys) == 2:
+            S = joints[(keys[0], keys[1])]
         else:
             jm = marginals.jointMarginalCovariance(gtsam.KeyVector(keys))
             S = np.block([[np.asarray(jm.at(a, b)) for b in keys] for a in keys])
@@ -904,7 +948,8 @@ def cross_check(
     cfg = config or SmoothingConfig()
     t_start = time.perf_counter()
     problem = build_problem(record, cfg, source)
-    graph, initial, groups = build_graph(problem)
+    batches = _batches(problem)
+    graph, initial, groups = build_graph(problem, batches=batches)
     build_s = time.perf_counter() - t_start
     batch = solve_batch(graph, initial, cfg)
     t0 = time.perf_counter()
@@ -915,19 +960,21 @@ def cross_check(
     final_cov_local = np.asarray(marg.marginalCovariance(X(P[-1].index)))
     T = tangent_to_world(smoother[-1, 2])
     final_cov = T @ final_cov_local @ T.T
+    lm_cov = block_marginals(marg, [L(fid) for fid in problem.landmarks], cfg.marginal_chunk)
     landmarks: dict[int, tuple[Array, Array]] = {}
     for fid, lm in problem.landmarks.items():
         x = np.asarray(batch.values.atVector(L(fid)), dtype=float).copy()
         get_feature_type(lm.ftype).wrap_state(x)
-        landmarks[fid] = (x, np.asarray(marg.marginalCovariance(L(fid))))
+        landmarks[fid] = (x, lm_cov[L(fid)])
     marginals_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     tests = None
     if cfg.residual_test:
         n = 3 * len(P) + sum(get_feature_type(lm.ftype).dim for lm in problem.landmarks.values())
-        tests = residual_tests(graph, groups, batch.values, marg, n, cfg.probability)
+        joints = pair_marginals(marg, [X(p.index) for p in P], cfg.marginal_chunk)
+        tests = residual_tests(graph, groups, batch.values, marg, n, cfg.probability, joints)
     residual_s = time.perf_counter() - t0
-    inc = solve_isam2(problem, cfg) if cfg.isam2 else None
+    inc = solve_isam2(problem, cfg, batches) if cfg.isam2 else None
     isam_poses = None if inc is None else _poses_of(problem, inc.values)
 
     ekf = np.stack([p.ekf for p in P])

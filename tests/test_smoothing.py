@@ -268,6 +268,28 @@ def test_keyframes_and_every_step_agree(small_runs):
     np.testing.assert_allclose(every.final_cov, key.final_cov, rtol=0.05, atol=1e-8)
 
 
+def test_chunked_marginals_equal_gtsam_per_key_marginals(small_runs):
+    from cmlkernel.smoothing import block_marginals, build_graph, pair_marginals, solve_batch
+
+    _, check = small_runs["consistent"]
+    pb = check.problem
+    graph, values, _ = build_graph(pb)
+    sol = solve_batch(graph, values)
+    marg = gtsam.Marginals(graph, sol.values)
+    keys = [pb.landmark_key(f) for f in pb.landmarks]
+    blocks = block_marginals(marg, keys, chunk=4)
+    for k in keys:
+        np.testing.assert_allclose(blocks[k], marg.marginalCovariance(k), rtol=1e-9, atol=1e-14)
+    pk = [pb.pose_key(p.index) for p in pb.poses[:30]]
+    pairs = pair_marginals(marg, pk, chunk=7)
+    assert len(pairs) == len(pk) - 1
+    for (a, b), S in pairs.items():
+        jm = marg.jointMarginalCovariance(gtsam.KeyVector([a, b]))
+        np.testing.assert_allclose(S[:3, 3:], jm.at(a, b), rtol=1e-9, atol=1e-14)
+        np.testing.assert_allclose(S[3:, 3:], marg.marginalCovariance(b), rtol=1e-9,
+                                   atol=1e-14)
+
+
 def test_record_round_trip_gives_the_same_check(small_runs, tmp_path):
     res, check = small_runs["consistent"]
     path = tmp_path / "record.jsonl"
@@ -304,6 +326,29 @@ def test_outputs_and_g2o_export(small_runs, tmp_path):
     p = sol.atPose2(last)
     d = geo.pose_difference(np.array([p.x(), p.y(), p.theta()]), check.smoother_poses[-1])
     assert np.sqrt(d @ np.linalg.solve(check.final_cov, d)) < 0.2
+
+
+def test_delayed_bearing_only_run_cross_checks():
+    """Delayed mapping: features initialized from several past poses (trajectory states)
+    and bearing-only measurements (custom factors) enter the graph at the right poses."""
+    pytest.importorskip("cmlkernel.delayed")
+    d = copy.deepcopy(SMALL)
+    d["filter"]["initialization"] = "delayed"
+    d["sensors"] = [{"type": "bearing_only", "max_range": 12.0, "fov_deg": 180, "rate_hz": 5,
+                     "sigma_bearing_deg": 1.0}]
+    res = simulate(scenario_from_mapping(d))
+    rec = res.cml.record
+    assert any(len(set(i.steps)) > 1 for s in rec.steps for i in s.inits)
+    check = cross_check(rec, SmoothingConfig(isam2=False))
+    f = check.figures
+    assert all(mf.measurement.kind == MeasurementKind.BEARING
+               for mf in check.problem.measurements)
+    n_pairings = sum(len(s.pairings) for s in rec.steps)  # association + delayed batch
+    n_init = sum(len(i.measurements) for s in rec.steps for i in s.inits)
+    assert n_pairings > res.association.true_pairings
+    assert f["measurement_factors"] == n_pairings + n_init
+    assert f["smoother_ate_rmse_m"] <= f["ekf_ate_rmse_m"]
+    assert f["ekf_agrees_with_smoother"] and f["noise_model_consistent"]
 
 
 # ---- factors -------------------------------------------------------------------------------
