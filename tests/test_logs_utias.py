@@ -50,7 +50,18 @@ def test_fixture_stream():
     ]
     assert sum(v.dt for v in vel) == pytest.approx(2.0)
     assert vel[2].omega == 0.2 and vel[2].v == 0.1
-    np.testing.assert_allclose(vel[0].cov, VelocityNoise().covariance(0.1, 0.0))
+    m0 = dets[0].measurements[0]
+    cfg = UtiasConfig()
+    np.testing.assert_allclose(
+        m0.R, np.diag([(cfg.sigma_range + cfg.range_fraction * 1.975) ** 2, cfg.sigma_bearing**2])
+    )
+    np.testing.assert_allclose(vel[0].cov, VelocityNoise().covariance(0.1, 0.0, 0.25))
+    # the random-walk model: the increment covariance of a split interval adds up to the
+    # whole interval's (to first order in dt)
+    n = VelocityNoise()
+    np.testing.assert_allclose(
+        n.covariance(0.1, 0.2, 0.5) * 0.5**2, 2 * n.covariance(0.1, 0.2, 0.25) * 0.25**2
+    )
 
 
 def test_velocity_noise_is_positive_definite_at_rest():

@@ -615,41 +615,87 @@ def gps_figures(res: RunResult) -> dict[str, Any]:
     return out
 
 
+def truth_alignment(res: RunResult) -> Array:
+    """The rigid transform ``(3,)`` that best maps the estimated positions onto the
+    reference ones at the reference times (least squares, no scale)."""
+    if res.truth_times.size < 3:
+        return np.zeros(3)
+    pose, _ = align_rigid(res.truth_est[:, :2], res.truth_poses[:, :2])
+    return pose
+
+
 def truth_figures(res: RunResult) -> dict[str, Any]:
-    """ATE (in the common frame, no alignment) and robot NEES against reference poses."""
+    """ATE and robot NEES against reference poses.
+
+    ``ate_rmse_m`` is the position RMSE after the best rigid alignment of the estimated
+    trajectory onto the reference (the usual ATE); ``ate_rmse_unaligned_m`` the same in the
+    common frame (the run starts at the reference pose). NEES is in the common frame.
+    """
     if res.truth_times.size == 0:
         return {}
     nees = res.truth_nees[np.isfinite(res.truth_nees)]
     d = geo.pose_difference(res.truth_est, res.truth_poses)
+    al = geo.transform_point(truth_alignment(res), res.truth_est[:, :2])
     return {
-        "ate_rmse_m": ate_rmse(res.truth_est, res.truth_poses),
+        "ate_rmse_m": ate_rmse(al, res.truth_poses),
+        "ate_rmse_unaligned_m": ate_rmse(res.truth_est, res.truth_poses),
         "heading_rmse_deg": float(np.rad2deg(np.sqrt(np.mean(d[:, 2] ** 2)))),
         "robot_nees_mean": float(np.mean(nees)) if nees.size else None,
+        "robot_nees_median": float(np.median(nees)) if nees.size else None,
         "n_truth_poses": int(res.truth_times.size),
     }
 
 
-def association_figures(res: RunResult) -> dict[str, Any]:
-    """False association rate of pairings whose measurement and feature carry labels."""
+def association_figures(
+    res: RunResult, truth: dict[int, Array] | None = None, cluster_radius: float = 0.4
+) -> dict[str, Any]:
+    """False association rate of pairings whose measurement and feature carry labels.
+
+    With the landmark positions ``truth``, also the rate counting a pairing with a
+    landmark less than ``cluster_radius`` from the measured one as right
+    (``false_association_rate_clusters``): MRCLAM's landmarks stand in groups 0.18-0.36 m
+    apart, less than the camera's range noise at 4-7 m.
+    """
     scored = [(a, b) for a, b in res.pairings if a is not None and b is not None]
     if not scored:
         return {}
     false = sum(1 for a, b in scored if a != b)
-    return {"false_association_rate": false / len(scored), "n_scored_pairings": len(scored)}
+    out: dict[str, Any] = {
+        "false_association_rate": false / len(scored),
+        "n_scored_pairings": len(scored),
+    }
+    if truth:
+        far = sum(
+            1
+            for a, b in scored
+            if a != b
+            and (
+                a not in truth
+                or b not in truth
+                or float(np.hypot(*(truth[a] - truth[b]))) >= cluster_radius
+            )
+        )
+        out["false_association_rate_clusters"] = far / len(scored)
+    return out
 
 
 def landmark_figures(res: RunResult, truth: dict[int, Array]) -> dict[str, Any]:
     """Position errors of mapped features against surveyed landmarks (by the label the
-    feature was created with)."""
-    errs = []
+    feature was created with), after the trajectory's rigid alignment
+    (``landmark_error_median_m``) and in the common frame (``..._unaligned_m``)."""
+    align = truth_alignment(res)
+    errs, raw = [], []
     for f in res.cml.map():
         if f.label is not None and f.label in truth:
-            errs.append(float(np.hypot(*(f.position[:2] - truth[f.label]))))
+            p = f.position[:2]
+            raw.append(float(np.hypot(*(p - truth[f.label]))))
+            errs.append(float(np.hypot(*(geo.transform_point(align, p) - truth[f.label]))))
     if not errs:
         return {}
     return {
         "landmark_error_median_m": float(np.median(errs)),
         "landmark_error_max_m": float(np.max(errs)),
+        "landmark_error_median_unaligned_m": float(np.median(raw)),
         "n_landmarks_true": len(truth),
         "n_landmarks_mapped_distinct": len({f.label for f in res.cml.map() if f.label is not None}),
     }
@@ -766,7 +812,7 @@ def execute(
             | {"robot": args.robot}
             | truth_figures(res)
             | landmark_figures(res, lm)
-            | association_figures(res)
+            | association_figures(res, lm)
         )
         extras["landmarks"] = np.array(list(lm.values()))
     elif dataset in (Dataset.CARMEN, Dataset.URG):

@@ -66,10 +66,14 @@ SUBDIR = "utias_mrclam/MRCLAM_Dataset6"
 
 @dataclass(frozen=True)
 class VelocityNoise:
-    """Noise of commanded unicycle speeds.
+    """Noise of commanded unicycle speeds, as a random walk of the pose.
 
     ``sigma_v = v_floor + v_fraction |v|`` and ``sigma_omega = omega_floor +
-    omega_fraction |omega| + omega_per_v |v|``; the two are uncorrelated.
+    omega_fraction |omega| + omega_per_v |v|`` are the standard deviations of the speeds
+    averaged over ``tau`` seconds; the speeds held over an interval ``dt`` then have
+    covariance ``diag(sigma_v^2, sigma_omega^2) tau / dt``, so the increment's covariance
+    grows linearly with time and does not depend on how often the log samples the speeds.
+    The two are uncorrelated.
 
     Attributes:
         v_floor: speed standard deviation at rest (m/s).
@@ -77,6 +81,7 @@ class VelocityNoise:
         omega_floor: turn-rate standard deviation at rest (rad/s).
         omega_fraction: extra turn-rate standard deviation per unit turn rate.
         omega_per_v: extra turn-rate standard deviation per unit speed (rad/m).
+        tau: averaging time of those standard deviations (s).
     """
 
     v_floor: float = 0.02
@@ -84,19 +89,24 @@ class VelocityNoise:
     omega_floor: float = 0.05
     omega_fraction: float = 0.1
     omega_per_v: float = 0.2
+    tau: float = 1.0
 
     def __post_init__(self) -> None:
+        if not self.tau > 0:
+            raise ConfigError(f"must be > 0, got {self.tau}", "tau")
         for k in ("v_floor", "v_fraction", "omega_floor", "omega_fraction", "omega_per_v"):
             if not getattr(self, k) >= 0:
                 raise ConfigError(f"must be >= 0, got {getattr(self, k)}", k)
         if not (self.v_floor > 0 and self.omega_floor > 0):
             raise ConfigError("floors must be > 0 (positive definite covariance)", "v_floor")
 
-    def covariance(self, v: float, omega: float) -> Array:
-        """``2 x 2`` covariance of ``(v, omega)``."""
+    def covariance(self, v: float, omega: float, dt: float | None = None) -> Array:
+        """``2 x 2`` covariance of ``(v, omega)`` held over ``dt`` seconds (``None``:
+        averaged over ``tau``)."""
         sv = self.v_floor + self.v_fraction * abs(v)
         sw = self.omega_floor + self.omega_fraction * abs(omega) + self.omega_per_v * abs(v)
-        return np.array([[sv * sv, 0.0], [0.0, sw * sw]])
+        scale = 1.0 if dt is None else self.tau / dt
+        return np.array([[sv * sv * scale, 0.0], [0.0, sw * sw * scale]])
 
 
 @dataclass(frozen=True)
@@ -105,24 +115,46 @@ class UtiasConfig:
 
     Attributes:
         noise: odometry noise model.
-        sigma_range: landmark range standard deviation (m).
+        sigma_range: landmark range standard deviation at zero range (m).
+        range_fraction: extra range standard deviation per metre of range.
         sigma_bearing: landmark bearing standard deviation (rad).
+        max_range: landmark measurements beyond this range are dropped (``out_of_range``;
+            far ranges are the noisiest).
         max_truth_gap: longest Vicon gap (s) interpolated over.
         truth_period: emit Vicon poses at least this often (s) in addition to measurement
             times; ``0`` for measurement times only.
+        odometry_lag: the robot moves this long after a velocity command (s); each
+            odometry record is applied from ``t + odometry_lag``.
+        v_scale: factor applied to the commanded speed.
+        omega_scale: factor applied to the commanded turn rate.
         sensor_id: name given to the camera's detections.
+
+    The commanded speeds of MRCLAM are not exactly what the robots did: against Vicon
+    (dataset 6, all five robots) the motion follows the command by 0.15-0.2 s. The three
+    calibration fields
+    default to the raw log (0 s, 1, 1). (A least-squares fit of Vicon turn rates against
+    the commands suggests a scale of 0.8, but dead reckoning with it is far worse than
+    with 1: the fit is an artefact of the differentiated Vicon headings; the lag, 0.15 s,
+    does improve dead reckoning a little.)
     """
 
     noise: VelocityNoise = field(default_factory=VelocityNoise)
-    sigma_range: float = 0.15
-    sigma_bearing: float = float(np.deg2rad(2.0))
+    sigma_range: float = 0.05
+    range_fraction: float = 0.05
+    sigma_bearing: float = float(np.deg2rad(1.0))
+    max_range: float = float("inf")
     max_truth_gap: float = 0.5
     truth_period: float = 1.0
+    odometry_lag: float = 0.0
+    v_scale: float = 1.0
+    omega_scale: float = 1.0
     sensor_id: str = "camera"
 
     def __post_init__(self) -> None:
         if not (self.sigma_range > 0 and self.sigma_bearing > 0):
             raise ConfigError("measurement standard deviations must be > 0", "sigma_range")
+        if not self.range_fraction >= 0:
+            raise ConfigError(f"must be >= 0, got {self.range_fraction}", "range_fraction")
         if not self.max_truth_gap > 0:
             raise ConfigError(f"must be > 0, got {self.max_truth_gap}", "max_truth_gap")
 
@@ -256,12 +288,18 @@ class UtiasReader:
     # ------------------------------------------------------------------ raw streams
 
     def odometry_records(self) -> Iterator[tuple[float, float, float]]:
-        """``(t s, v m/s, omega rad/s)`` of the robot's odometry file."""
+        """``(t s, v m/s, omega rad/s)`` of the robot's odometry file (with the
+        configured lag and scales applied)."""
         src = self._source(self._file("Odometry"))
         clock = Clock(src)
+        cfg = self.config
         for lineno, v in src.records(lambda tk: floats(tk, 0, 3, "t v omega")):
             if clock.check(float(v[0]), lineno) is not None:
-                yield float(v[0]), float(v[1]), float(v[2])
+                yield (
+                    float(v[0]) + cfg.odometry_lag,
+                    cfg.v_scale * float(v[1]),
+                    cfg.omega_scale * float(v[2]),
+                )
 
     def truth_records(self) -> Iterator[tuple[float, Array]]:
         """``(t s, pose (3,))`` Vicon samples of the robot."""
@@ -277,8 +315,8 @@ class UtiasReader:
         cfg = self.config
         src = self._source(self._file("Measurement"))
         clock = Clock(src)
-        R = np.diag([cfg.sigma_range**2, cfg.sigma_bearing**2])
-        check_covariance(R, "utias R")
+        check_covariance(np.diag([cfg.sigma_range**2, cfg.sigma_bearing**2]), "utias R")
+        var_b = cfg.sigma_bearing**2
         sensor = np.zeros(3)
         current: list[Measurement] = []
         t_cur: float | None = None
@@ -297,6 +335,9 @@ class UtiasReader:
                 yield Detections(time=t_cur, measurements=tuple(current), sensor_id=cfg.sensor_id)
                 current = []
             t_cur = t
+            if r > cfg.max_range:
+                self.stats.add("out_of_range")
+                continue
             subject = self.barcodes.get(barcode)
             if subject is None:
                 self.stats.add(Reason.UNKNOWN_BARCODE)
@@ -311,7 +352,7 @@ class UtiasReader:
                     Measurement,
                     kind=MeasurementKind.RANGE_BEARING,
                     z=np.array([r, float(geo.wrap_angle(b))]),
-                    R=R,
+                    R=np.diag([(cfg.sigma_range + cfg.range_fraction * r) ** 2, var_b]),
                     time=t,
                     sensor=sensor,
                     attrs={"barcode": barcode},
@@ -368,8 +409,8 @@ class UtiasReader:
             prev = rec
             if rec[0] <= t0:
                 continue
-            cov = noise.covariance(v, w)
             for _, a, b in split_at(np.array([t0]), np.array([rec[0]]), cuts, pending):
+                cov = noise.covariance(v, w, b - a)
                 yield prevalidated(Velocity, v=v, omega=w, dt=b - a, cov=cov, time=b)
 
     def __iter__(self) -> Iterator[Event]:

@@ -7,8 +7,11 @@ reader:
     omega_floor: 0.05
     omega_fraction: 0.1
     omega_per_v: 0.2
-  sigma_range: 0.15
-  sigma_bearing: 0.035
+  # measurement noise measured against Vicon (robot 2, 3): range std about 0.07 m at
+  # 1-2 m growing to 0.25 m at 4-7 m, bearing std about 0.5 deg
+  sigma_range: 0.05         # m at zero range
+  range_fraction: 0.05      # m per m of range
+  sigma_bearing: 0.015      # rad
 filter:
   association: jcbb
   association_options:

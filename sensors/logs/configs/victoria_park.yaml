@@ -1,23 +1,23 @@
 # cml run --dataset victoria-park: default configuration.
 # reader: VictoriaParkConfig (car model, input noise, tree measurement noise);
-# filter: FilterConfig; run: RunOptions.
+# filter: FilterConfig; run: RunOptions. Figures of these settings: benchmarks/README.md.
 reader:
   noise:
-    sigma_speed: 0.5        # m/s
+    sigma_speed: 0.5        # m/s, held over one 25 ms input
     speed_fraction: 0.05
     sigma_steer: 0.0524     # rad (3 deg)
-  sigma_range: 0.5          # m
-  sigma_bearing: 0.0175     # rad (1 deg)
-  max_range: 75.0
+  sigma_range: 1.0          # m (generous: trunks are seen from every side)
+  sigma_bearing: 0.035      # rad (2 deg)
+  max_range: 40.0           # m; farther trees are dropped
 filter:
   association: jcbb
   association_options:
-    gate_probability: 0.99
+    gate_probability: 0.95
     new_feature_probability: 0.99999
     max_range: 80.0
     time_budget: 0.05
   initialization: immediate
 run:
-  provisional:
-    min_observations: 2
+  provisional:              # trees not seen 4 times within 3 s are removed again
+    min_observations: 4
     window: 3.0
