@@ -17,7 +17,7 @@ from sensors.regions_eval import DeletionAudit, change_detection
 from sensors.regions_run import RegionMode, load_region_scenario, run_regions
 from tests.conftest import REPO
 
-SCENARIOS = REPO / "benchmarks" / "scenarios"
+SCENARIOS = REPO / "benchmarks" / "scenarios" / "regions"
 LAB = SCENARIOS / "lab_quasi_static.yaml"
 FAST = SCENARIOS / "lab_quasi_static_fast.yaml"
 

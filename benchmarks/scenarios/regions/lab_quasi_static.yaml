@@ -5,7 +5,7 @@
 # 5 Hz); at step 666, when the first pass is complete, the world changes as in the
 # paper's second test: chairs C5 (next to C1 and P) and C6 are added, the small box 5 is
 # moved and the door is closed.
-# Run: cml regions benchmarks/scenarios/lab_quasi_static.yaml [--mode map|cml]
+# Run: cml regions benchmarks/scenarios/regions/lab_quasi_static.yaml [--mode map|cml]
 name: lab_quasi_static
 seed: 3
 world:
