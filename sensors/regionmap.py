@@ -35,7 +35,11 @@ switch):
   the angular range that nearer clustered regions do not hide; the default
   ``seen_through`` rule reads "in the field of view" as *short of the view distance*: a
   region is deleted only when the beams pass behind its place, and a region the view ends
-  on was seen again (replaced when its shape changed beyond conditions (1)-(2)).
+  on was seen again (replaced when its shape changed beyond conditions (1)-(2));
+* returns beyond ``d_c`` are ignored (the active circle is the detection limit), so no
+  region is created from a cluster whose own region lies outside the local map;
+* with a pose covariance (CML), the view test allows the region to sit ``3 sigma`` off
+  where it is drawn, as section 3.4 widens the matching conditions.
 """
 
 from __future__ import annotations
@@ -155,8 +159,9 @@ class RegionMapConfig:
         gate: thresholds of the association conditions (lambda_th, Delta L_max, Delta
             p_max, floors).
         weighting: the merge weights of a fixed region (paper: equal).
-        occlusion_margin: a beam hides a region when it ends on a clustered region more
-            than this (m) in front of the region's axis.
+        occlusion_margin: a beam ends on a region when it ends within this (m) of the
+            region's rectangle (``extent_sigmas * lambda``); nearer, the region is hidden on
+            that beam, farther, the beam sees through it.
         deletion: which regions step 4 deletes (:class:`DeletionRule`).
         hidden_fraction: with the ``paper`` rule, a region not re-observed is kept (behind
             nearer regions) when at least this fraction of the beams over its angle
@@ -178,7 +183,8 @@ class RegionMapConfig:
         absorb_duplicates: merge away a region completely covered by a clustered region
             that updated another one.
         pose_sigma_scale: with a pose covariance, Delta p_max and Delta L_max are at least
-            this many standard deviations of the position and heading (section 3.4).
+            this many standard deviations of the position and heading (section 3.4), and
+            the view test allows the same error.
         log_updates: also log ``updated`` records (one per fixed region and scan).
     """
 
