@@ -28,6 +28,16 @@ The graph (:class:`SmoothingProblem`):
   measurement model and Jacobians (lines, regions, mounted sensors, range- or
   bearing-only, user types).
 
+Verdicts (``smoothing.json``). ``final_pose_outside_99`` flags an EKF final pose outside
+the smoother's 99% ellipse; ``ekf_agrees_with_smoother`` also asks that at most 5% of the
+features be outside theirs. Since the smoother uses the noise the filter assumed, an
+under-stated noise misleads both alike and the estimates may still agree; the residual
+test (:func:`residual_tests`) catches it: the chi-square of the motion and of the
+measurement residuals at the solution, per degree of freedom left after fitting, is ~1
+for a correct noise model and ~9 for one whose standard deviations are 3x too small.
+``noise_model_consistent`` requires both inside their two-sided 99% bounds, and
+``consistent`` both verdicts.
+
 Coordinates. GTSAM perturbs a ``Pose2`` on the right, ``x (+) Exp(d)``, so covariances in
 its tangent space are body-frame; the filter's are world-frame ``(x, y, theta)``. An
 odometry covariance ``C`` of the increment ``u`` becomes ``A C A^T`` with ``A =
