@@ -85,6 +85,9 @@ class SegmentExtractorConfig:
         robust_iterations: reweighting iterations of the final fit.
         inlier_weight: robust weight above which a point counts as an inlier (for the
             endpoints and ``n_points``).
+        min_inlier_fraction: a segment whose final fit leaves more of its points out is
+            dropped: its points bend (a piece straddling a corner) and no single line
+            describes them.
         sigma_bearing: angular noise of the beams (rad), added to the point noise.
         sigma_floor: smallest noise along a line normal (m), for beams grazing a wall.
         noise: range noise used when a scan carries none.
@@ -106,10 +109,11 @@ class SegmentExtractorConfig:
     min_points: int = 5
     extend_sigmas: float = 3.0
     min_length: float = 0.2
-    max_sigma_theta: float = 0.1
+    max_sigma_theta: float = 0.05
     tukey_c: float = 4.685
     robust_iterations: int = 3
     inlier_weight: float = 0.5
+    min_inlier_fraction: float = 0.8
     sigma_bearing: float = 0.0
     sigma_floor: float = 0.002
     noise: RangeNoise = field(default_factory=RangeNoise)
@@ -134,6 +138,7 @@ class SegmentExtractorConfig:
             "tukey_c": self.tukey_c > 0,
             "robust_iterations": self.robust_iterations >= 1,
             "inlier_weight": 0 <= self.inlier_weight < 1,
+            "min_inlier_fraction": 0 <= self.min_inlier_fraction <= 1,
             "sigma_bearing": self.sigma_bearing >= 0,
             "sigma_floor": self.sigma_floor > 0,
             "grazing_cos": 0 < self.grazing_cos < 1,
@@ -634,6 +639,7 @@ class SegmentExtractor:
         n_in = np.add.reduceat(inl, offs, dtype=np.intp)
         good = (det > 0) & (c11 > 0) & (c11 * c22 - c12 * c12 > 0)
         good &= (c22 <= c.max_sigma_theta**2) & (n_in >= c.min_points)
+        good &= n_in >= c.min_inlier_fraction * cnt  # a bend (two walls) leaves many out
         # first and last inlier of each segment, and its endpoints
         pos = np.arange(ii.size)
         first = np.minimum.reduceat(np.where(inl, pos, ii.size), offs)
