@@ -21,9 +21,10 @@ of a known tag raises :class:`~cmlkernel.errors.DataFormatError` naming the file
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -260,15 +261,15 @@ def format_g2o(graph: G2oGraph, header: Iterable[str] = ()) -> str:
         lines.append(f"VERTEX_XY {i} {_num(p[0])} {_num(p[1])}")
     for i in sorted(graph.fixed):
         lines.append(f"FIX {i}")
-    for p in graph.priors:
-        lines.append(" ".join(["EDGE_PRIOR_SE2", str(p.i), *map(_num, p.measurement),
-                               *_upper(p.information)]))
+    for pr in graph.priors:
+        lines.append(" ".join(["EDGE_PRIOR_SE2", str(pr.i), *map(_num, pr.measurement),
+                               *_upper(pr.information)]))
     for e in graph.edges:
         lines.append(" ".join(["EDGE_SE2", str(e.i), str(e.j), *map(_num, e.measurement),
                                *_upper(e.information)]))
-    for e in graph.landmark_edges:
-        lines.append(" ".join(["EDGE_SE2_XY", str(e.i), str(e.j), *map(_num, e.measurement),
-                               *_upper(e.information)]))
+    for el in graph.landmark_edges:
+        lines.append(" ".join(["EDGE_SE2_XY", str(el.i), str(el.j), *map(_num, el.measurement),
+                               *_upper(el.information)]))
     return "\n".join(lines) + "\n"
 
 
@@ -308,15 +309,15 @@ def to_gtsam(graph: G2oGraph, fix_sigma: float = 1e-6) -> tuple[Any, Any]:
     for e in graph.edges:
         fg.add(gtsam.BetweenFactorPose2(e.i, e.j, gtsam.Pose2(*e.measurement),
                                         gtsam.noiseModel.Gaussian.Information(e.information)))
-    for p in graph.priors:
-        fg.add(gtsam.PriorFactorPose2(p.i, gtsam.Pose2(*p.measurement),
-                                      gtsam.noiseModel.Gaussian.Information(p.information)))
+    for pr in graph.priors:
+        fg.add(gtsam.PriorFactorPose2(pr.i, gtsam.Pose2(*pr.measurement),
+                                      gtsam.noiseModel.Gaussian.Information(pr.information)))
     fix_noise = gtsam.noiseModel.Isotropic.Sigma(3, fix_sigma)
     for i in sorted(graph.fixed):
         if i in graph.poses:
             fg.add(gtsam.PriorFactorPose2(i, gtsam.Pose2(*graph.poses[i]), fix_noise))
-    for e in graph.landmark_edges:
-        z = np.asarray(e.measurement, dtype=float)
+    for el in graph.landmark_edges:
+        z = np.asarray(el.measurement, dtype=float)
 
         def error(this: Any, v: Any, jac: Any, z: Array = z) -> Array:
             keys = this.keys()
@@ -329,8 +330,8 @@ def to_gtsam(graph: G2oGraph, fix_sigma: float = 1e-6) -> tuple[Any, Any]:
                 jac[1] = J_pt
             return local - z
 
-        fg.add(gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Information(e.information),
-                                  [e.i, e.j], error))
+        fg.add(gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Information(el.information),
+                                  [el.i, el.j], error))
     return fg, values
 
 

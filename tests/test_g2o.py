@@ -57,13 +57,14 @@ def assert_same_graph(a: G2oGraph, b: G2oGraph) -> None:
         np.testing.assert_array_equal(a.poses[k], b.poses[k])
     for k in a.points:
         np.testing.assert_array_equal(a.points[k], b.points[k])
-    for ea, eb in zip(a.edges + a.landmark_edges + a.priors, b.edges + b.landmark_edges + b.priors):
+    assert len(a.edges) == len(b.edges) and len(a.landmark_edges) == len(b.landmark_edges)
+    assert len(a.priors) == len(b.priors) and a.fixed == b.fixed
+    for ea, eb in zip(a.edges + a.landmark_edges + a.priors,
+                      b.edges + b.landmark_edges + b.priors, strict=True):
         assert type(ea) is type(eb)
         assert ea.i == eb.i and getattr(ea, "j", None) == getattr(eb, "j", None)
         np.testing.assert_array_equal(ea.measurement, eb.measurement)
         np.testing.assert_array_equal(ea.information, eb.information)
-    assert len(a.edges) == len(b.edges) and len(a.landmark_edges) == len(b.landmark_edges)
-    assert len(a.priors) == len(b.priors) and a.fixed == b.fixed
 
 
 def test_round_trip_is_exact(tmp_path):
@@ -106,12 +107,12 @@ def test_landmark_edge_jacobians_match_finite_differences():
         keys = list(f.keys())
         eps = 1e-6
         num = []
-        for key, dim in zip(keys, (3, 2)):
+        for key, dim in zip(keys, (3, 2), strict=False):
             for d in range(dim):
                 cols = []
                 for sgn in (1, -1):
                     delta = gtsam.VectorValues()
-                    for k2, dim2 in zip(keys, (3, 2)):
+                    for k2, dim2 in zip(keys, (3, 2), strict=False):
                         v = np.zeros(dim2)
                         if k2 == key:
                             v[d] = sgn * eps
