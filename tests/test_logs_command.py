@@ -201,3 +201,49 @@ def test_real_victoria_park_first_120_s(real_data, tmp_path):
     t, poses = read_tum(out / "trajectory.tum")
     assert t.size == s["steps"] and np.all(np.diff(t) >= 0)
     assert (out / "map.png").exists() and (out / "config.yaml").exists()
+
+
+def test_carmen_fixture_run_compares_with_the_corrected_poses(tmp_path):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("frontend:\n  kind: clusters\n  max_cluster_size: 10.0\n  min_points: 1\n")
+    out = tmp_path / "carmen"
+    assert (
+        main(
+            [
+                "run",
+                "--dataset",
+                "carmen",
+                str(FIX / "carmen" / "small.log"),
+                "--config",
+                str(cfg),
+                "--out",
+                str(out),
+                "--no-progress",
+                "--no-plot",
+            ]
+        )
+        == 0
+    )
+    s = json.loads((out / "summary.json").read_text())
+    assert s["reader"]["counts"]["odometry_reset"] == 1
+    # the run starts at the first corrected pose, so the first reference error is zero
+    assert s["reference_n_truth_poses"] == 2 and "reference_ate_rmse_m" in s
+    t, poses = read_tum(out / "trajectory.tum")
+    np.testing.assert_allclose(poses[0], [0.45, 0.02, 0.01], atol=1e-9)
+
+
+def test_segments_front_end_adds_the_line_floor():
+    from sensors.laser import Scan
+    from sensors.logs.command import ScanFrontEnd, ScanFrontEndConfig, scan_measurements
+
+    a = np.linspace(-1.2, 1.2, 200)
+    r = 2.0 / np.cos(a)  # a wall 2 m ahead
+    scan = Scan(0.0, a, r)
+    base = scan_measurements(scan, ScanFrontEndConfig(kind=ScanFrontEnd.SEGMENTS))
+    floored = scan_measurements(
+        scan,
+        ScanFrontEndConfig(kind=ScanFrontEnd.SEGMENTS, line_sigma_rho=0.03, line_sigma_theta=0.01),
+    )
+    assert len(base) == len(floored) == 1
+    np.testing.assert_allclose(base[0].z, [2.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(floored[0].R - base[0].R, np.diag([0.03**2, 0.01**2]))

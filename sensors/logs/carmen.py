@@ -34,6 +34,7 @@ so a scan keeps its own stamp; a sensor stamp earlier than the last event is rai
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -45,7 +46,7 @@ import numpy as np
 from cmlkernel import geometry as geo
 from cmlkernel.errors import ConfigError
 from cmlkernel.types import GroundTruth, Odometry
-from sensors.laser import Scan
+from sensors.laser import RangeNoise, Scan
 from sensors.logs.common import (
     Array,
     BadLine,
@@ -85,6 +86,8 @@ class CarmenConfig:
             the corrected logs: they hold the output of a laser SLAM system).
         reset_on_zero_time: an ``ODOM`` with time stamp 0 re-bases the odometry.
         sonar_max_range: sonar ranges at or beyond this are no-echo (m).
+        range_noise: range noise of the lasers, attached to every scan for the feature
+            extractors (the logs round ranges to 1 cm; SICK LMS about 1 cm, check).
     """
 
     noise: IncrementNoise = field(default_factory=IncrementNoise)
@@ -94,6 +97,7 @@ class CarmenConfig:
     laser_pose_is_truth: bool = True
     reset_on_zero_time: bool = True
     sonar_max_range: float = 10.7
+    range_noise: RangeNoise = field(default_factory=lambda: RangeNoise(sigma=0.02))
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "timestamp", TimeStamp(self.timestamp))
@@ -196,6 +200,7 @@ class CarmenReader:
             valid=r < self._laser_max(front),
             sensor=sensor,
             sensor_id="front" if front else "rear",
+            noise=self.config.range_noise,
         )
         return t, scan, pose
 
@@ -224,6 +229,7 @@ class CarmenReader:
             valid=r < limit,
             sensor=geo.relative(robot, laser),
             sensor_id="robotlaser1",
+            noise=self.config.range_noise,
         )
         return t, scan, robot.copy()
 
@@ -310,15 +316,7 @@ class CarmenReader:
                     yield from flush(t)
                     tt = stamp(t)
                     if tt != t:
-                        scan = prevalidated(
-                            Scan,
-                            time=tt,
-                            angles=scan.angles,
-                            ranges=scan.ranges,
-                            valid=scan.valid,
-                            sensor=scan.sensor,
-                            sensor_id=scan.sensor_id,
-                        )
+                        scan = dataclasses.replace(scan, time=tt)
                     if cfg.laser_pose_is_truth:
                         yield GroundTruth(time=tt, pose=pose)
                     yield scan

@@ -19,12 +19,14 @@ configuration), ``trajectory.tum`` (the estimated robot pose after every step),
 the jumping fixes; ``ate_vs_gps_all_m`` with them), ``ate_rmse_m``, ``robot_nees_mean``,
 ``landmark_error_median_m`` and ``false_association_rate`` (UTIAS, against Vicon and the
 landmark survey), ``rpe_trans_m`` and ``rpe_rot_deg`` (CARMEN, against the log's corrected
-poses over scan pairs 1 to 10 s apart).
+poses over scan pairs 1 to 10 s apart; ``reference_ate_rmse_m`` etc. the global error
+against the same poses).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -112,6 +114,9 @@ class ScanFrontEndConfig:
         sigma_range: range standard deviation of a cluster centre (m).
         sigma_bearing: bearing standard deviation of a cluster centre (rad).
         min_segment_length: shortest segment kept (m).
+        line_sigma_rho: added in quadrature to each segment's rho standard deviation (m):
+            real walls are not the straight lines the extractor's covariance assumes.
+        line_sigma_theta: the same for theta (rad).
     """
 
     kind: ScanFrontEnd = ScanFrontEnd.SEGMENTS
@@ -121,6 +126,8 @@ class ScanFrontEndConfig:
     sigma_range: float = 0.05
     sigma_bearing: float = float(np.deg2rad(1.0))
     min_segment_length: float = 0.5
+    line_sigma_rho: float = 0.0
+    line_sigma_theta: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -287,6 +294,12 @@ class ProvisionalInitializer:
         #: labels of the removed features (to score pairings made before their removal)
         self.removed_labels: dict[int, int | None] = {}
 
+    def __getattr__(self, name: str) -> Any:
+        # the base initializer's flags and reports (``buffers_ambiguous``, ``summary``)
+        if name == "base":
+            raise AttributeError(name)
+        return getattr(self.base, name)
+
     def initialize(
         self, cml: Cml, measurements: Sequence[Measurement], indices: Sequence[int]
     ) -> list[int]:
@@ -338,6 +351,9 @@ def scan_measurements(scan: Scan, cfg: ScanFrontEndConfig) -> list[Measurement]:
         from sensors.extract.segments import extract_segments
 
         ms = [m for m in extract_segments(scan) if _segment_length(m) >= cfg.min_segment_length]
+        if cfg.line_sigma_rho > 0 or cfg.line_sigma_theta > 0:
+            extra = np.diag([cfg.line_sigma_rho**2, cfg.line_sigma_theta**2])
+            ms = [dataclasses.replace(m, R=m.R + extra) for m in ms]
         return ms
     return cluster_points(scan, cfg)
 
@@ -443,7 +459,9 @@ def run_events(
     Returns:
         The :class:`RunResult`.
     """
-    init = ProvisionalInitializer(options.provisional)
+    from cmlkernel.pipeline import make_initializer
+
+    init = ProvisionalInitializer(options.provisional, make_initializer(filter_config))
     cml: Cml | None = None
     acc = MotionAccumulator()
     times: list[float] = []
@@ -832,9 +850,21 @@ def execute(
                 return None
             return None
 
-        res = run_events(reader.events(), cfg.filter, cfg.run, of, progress=progress)
+        res = run_events(
+            reader.events(),
+            cfg.filter,
+            cfg.run,
+            of,
+            progress=progress,
+            start_from_truth=dataset is Dataset.CARMEN and cfg.reader.laser_pose_is_truth,
+        )
         res.reader_stats = reader.stats.as_dict()
-        summary = base_summary(dataset, res) | {"file": str(args.file)} | rpe_figures(res)
+        summary = (
+            base_summary(dataset, res)
+            | {"file": str(args.file)}
+            | rpe_figures(res)
+            | {f"reference_{k}": v for k, v in truth_figures(res).items()}
+        )
     else:  # pragma: no cover - argparse restricts the choices
         raise ConfigError(f"unknown dataset {dataset}", "dataset")
     return summary, res, extras

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +30,7 @@ import numpy as np
 from cmlkernel import geometry as geo
 from cmlkernel.errors import ConfigError
 from cmlkernel.types import Odometry
-from sensors.laser import Scan
+from sensors.laser import RangeNoise, Scan
 from sensors.logs.common import (
     Array,
     BadLine,
@@ -60,6 +60,8 @@ class UrgConfig:
         first_range_token: index of the first range in a line.
         min_range: ranges below this are error codes or no return (m).
         max_range: ranges above this are invalid (m).
+        range_noise: range noise attached to every scan (URG-04LX: about 10 mm below 1 m,
+            1 % beyond; check).
     """
 
     wheel_radius: float = 0.077
@@ -75,6 +77,7 @@ class UrgConfig:
     first_range_token: int = 24
     min_range: float = 0.02
     max_range: float = 5.6
+    range_noise: RangeNoise = field(default_factory=lambda: RangeNoise(sigma=0.01, relative=0.01))
 
     def __post_init__(self) -> None:
         for k in ("wheel_radius", "half_axle", "ticks_per_turn", "steps_per_turn", "n_beams"):
@@ -175,4 +178,5 @@ class UrgReader:
                 valid=(r >= cfg.min_range) & (r <= cfg.max_range),
                 sensor=sensor,
                 sensor_id="urg",
+                noise=cfg.range_noise,
             )

@@ -7,6 +7,8 @@ reader:
     rot_per_rad: 0.05
 frontend:
   kind: segments
+  line_sigma_rho: 0.03      # m, wall roughness beyond the beams' noise
+  line_sigma_theta: 0.0175  # rad (1 deg)
 filter:
   association: jcbb
   initialization: immediate
