@@ -261,6 +261,21 @@ def test_bad_config_values_name_their_key(key, value):
     assert err.value.key == key
 
 
+@pytest.mark.parametrize("p", [0.0, 1.0, 1.5])
+def test_scenario_with_bad_gate_probability_is_refused_at_load(tmp_path, p):
+    from sensors.sim.scenario import load_scenario
+
+    path = tmp_path / "bad.yaml"
+    path.write_text(
+        "trajectory: {circle: {radius: 3.0}}\n"
+        "sensors: [{type: range_bearing}]\n"
+        f"filter: {{association: jcbb, association_options: {{gate_probability: {p}}}}}\n")
+    with pytest.raises(ConfigError) as err:
+        load_scenario(path)
+    assert err.value.key == "filter.association_options.gate_probability"
+    assert str(path) in str(err.value) and "(0, 1)" in str(err.value)
+
+
 def test_unknown_config_key_is_refused():
     with pytest.raises(ConfigError, match="unknown key") as err:
         AssociationConfig.from_mapping({"gate": 0.9}, prefix="filter.association")

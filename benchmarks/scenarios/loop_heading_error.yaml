@@ -1,8 +1,9 @@
 # Data-association scenario (c): the loop of scenario (a) driven with a noisier turn rate,
-# so the loop closes with a large accumulated heading error (5-11 deg, 2-4 sigma of the
-# filter's heading uncertainty, over seeds 1-10): the predicted returns of the first
-# landmarks are rotated about the robot by the same error, which shifts far returns onto
-# their mates. JCBB must pair none wrongly.
+# so the loop closes with a large accumulated heading error: over seeds 1-10 it peaks at
+# 4.3-8.0 deg (filter sigma 2.4-2.8 deg) in the 8 s before the first landmarks are seen
+# again, against 2.5-5.3 deg in scenario (a). The predicted returns of the first landmarks
+# are rotated about the robot by that error, which shifts far returns onto their mates.
+# JCBB must pair none wrongly.
 # Landmarks: 24 clusters, one every 5 m of path along a 40 m x 20 m rectangular loop,
 # alternately left and right of it (3-5 m off), in the cycle pair, pair, triple (56
 # landmarks); cluster mates are 0.45 m apart (pairs at random orientations, triples
