@@ -66,6 +66,37 @@ def _one(dataset: Dataset, out: Path, max_time: float | None, **kw: Any) -> dict
     return summary
 
 
+def time_readers(data: Path) -> None:
+    """Stream every reader over its whole log; print events and CPU seconds (median of 3)."""
+    import statistics
+    import time
+
+    from sensors.logs.carmen import CarmenReader
+    from sensors.logs.sonar_uci import UciSonarReader
+    from sensors.logs.urg import UrgReader
+    from sensors.logs.utias import UtiasReader
+    from sensors.logs.victoria_park import VictoriaParkReader
+
+    makers = [
+        ("victoria_park", lambda: VictoriaParkReader(data)),
+        ("utias robot 2", lambda: UtiasReader(2, data)),
+        ("carmen intel", lambda: CarmenReader(data / "carmen" / "intel-corrected.log.gz")),
+        ("carmen fr079", lambda: CarmenReader(data / "carmen" / "freiburg-079-corrected.log.gz")),
+        ("urg exp1", lambda: UrgReader(data / "urg04lx" / "exp1.dat")),
+        ("sonar uci", lambda: UciSonarReader(data_dir=data)),
+    ]
+    print("| reader | events | cpu s (median of 3) | events/s |")
+    print("|---|---|---|---|")
+    for name, make in makers:
+        times, n = [], 0
+        for _ in range(3):
+            t0 = time.process_time()
+            n = sum(1 for _ in make().events())
+            times.append(time.process_time() - t0)
+        med = statistics.median(times)
+        print(f"| {name} | {n} | {med:.2f} | {n / med:,.0f} |", flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--only", nargs="*", default=[d.value for d in Dataset])
@@ -73,10 +104,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-time", type=float, default=None)
     p.add_argument("--robots", type=int, nargs="*", default=[1, 2, 3, 4, 5])
     p.add_argument("--carmen-frontend", default=None, help="segments or clusters")
+    p.add_argument("--readers", action="store_true", help="time the readers alone and stop")
     a = p.parse_args(argv)
     from sensors.logs.common import resolve_data_dir
 
     data = resolve_data_dir()
+    if a.readers:
+        time_readers(data)
+        return 0
     runs: list[tuple[str, Dataset, dict[str, Any]]] = []
     if "victoria-park" in a.only:
         runs.append(("victoria-park", Dataset.VICTORIA_PARK, {}))

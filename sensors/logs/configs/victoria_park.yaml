@@ -6,16 +6,19 @@ reader:
     sigma_speed: 0.5        # m/s, held over one 25 ms input
     speed_fraction: 0.05
     sigma_steer: 0.0524     # rad (3 deg)
-  sigma_range: 1.0          # m (generous: trunks are seen from every side)
-  sigma_bearing: 0.035      # rad (2 deg)
-  max_range: 40.0           # m; farther trees are dropped
+  # tree noise: chosen on whole runs (smaller values map more spurious trees and follow
+  # GPS worse; 3 m / 5.7 deg breaks the run); see benchmarks/README.md
+  sigma_range: 2.0          # m
+  sigma_bearing: 0.07       # rad (4 deg)
+  max_range: 50.0           # m; farther trees are dropped
 filter:
   association: jcbb
   association_options:
     gate_probability: 0.95
     new_feature_probability: 0.99999
     max_range: 80.0
-    time_budget: 0.05
+    node_budget: 3000
+    time_budget: 1.0        # s: the node budget binds, so runs do not depend on load
   initialization: immediate
 run:
   provisional:              # trees not seen 4 times within 3 s are removed again
