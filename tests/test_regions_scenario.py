@@ -10,21 +10,27 @@ import json
 
 import numpy as np
 import pytest
+import yaml
 
 from cmlkernel.cli import main
-from sensors.regionmap import ChangeKind
+from cmlkernel.config import save_yaml
+from cmlkernel.errors import ConfigError
+from sensors.regionmap import ChangeKind, RegionMapConfig
+from sensors.regions_config import RegionsConfig
 from sensors.regions_eval import DeletionAudit, change_detection
-from sensors.regions_run import RegionMode, load_region_scenario, run_regions
+from sensors.regions_run import RegionMode, run_regions
+from sensors.sim.run import simulate
+from sensors.sim.scenario import load_scenario, scenario_from_mapping
 from tests.conftest import REPO
 
-SCENARIOS = REPO / "benchmarks" / "scenarios" / "regions"
+SCENARIOS = REPO / "benchmarks" / "scenarios"
 LAB = SCENARIOS / "lab_quasi_static.yaml"
 FAST = SCENARIOS / "lab_quasi_static_fast.yaml"
 
 
 @pytest.fixture(scope="module")
 def lab_run():
-    sc = load_region_scenario(LAB)
+    sc = load_scenario(LAB)
     audit = DeletionAudit()
     return sc, run_regions(sc, RegionMode.MAP, on_scan=audit), audit
 
@@ -64,7 +70,7 @@ def test_no_static_region_is_deleted_while_in_view_and_visible(lab_run):
 def test_smaller_d_th_and_n_l_give_more_regions():
     """Figs. 18-19: the first pass (at twice the speed) mapped with small, the paper's and
     large D_th / n_l."""
-    sc = load_region_scenario(FAST)
+    sc = load_scenario(FAST)
     change_step = min(c.step for c in sc.world.changes)
     counts = {}
     for d_th, n_l in ((0.10, 2), (0.20, 5), (0.35, 10)):
@@ -85,8 +91,8 @@ def test_region_map_shapes_are_finite_and_ordered(lab_run):
 def test_twice_the_speed_through_the_command_line(tmp_path, capsys):
     """``cml regions`` on the lab run at twice the speed: the same changes are detected,
     no region is deleted while present and visible, and the outputs are complete."""
-    assert load_region_scenario(FAST).trajectory.speed == pytest.approx(
-        2 * load_region_scenario(LAB).trajectory.speed)
+    assert load_scenario(FAST).trajectory.speed == pytest.approx(
+        2 * load_scenario(LAB).trajectory.speed)
     out = tmp_path / "fast"
     assert main(["regions", str(FAST), "--out", str(out)]) == 0
     assert "NOT detected" not in capsys.readouterr().out
@@ -123,7 +129,7 @@ def test_bad_scenario_key_is_refused(tmp_path, capsys):
 def test_region_features_localize_the_robot_in_cml():
     """The first pass at twice the speed with region means as EKF landmarks: the estimate
     beats dead reckoning and the region map built along it still sees no false deletion."""
-    sc = load_region_scenario(FAST)
+    sc = load_scenario(FAST)
     sc = dataclasses.replace(sc, trajectory=dataclasses.replace(sc.trajectory, max_steps=340),
                              robot=dataclasses.replace(sc.robot, sigma_omega_deg=3.0))
     audit = DeletionAudit()
@@ -133,3 +139,48 @@ def test_region_features_localize_the_robot_in_cml():
     assert s["ate_rmse_m"] < 0.15
     assert s["ate_rmse_m"] < 0.6 * s["ate_rmse_odometry_m"]
     assert audit.false == []
+
+
+def test_region_parameters_are_part_of_the_one_scenario_schema(tmp_path):
+    """The ``regions`` key validates with the scenario (errors name its path), survives the
+    resolved ``scenario.yaml`` and is optional."""
+    data = yaml.safe_load(LAB.read_text())
+    sc = scenario_from_mapping(data)
+    assert isinstance(sc.regions, RegionsConfig) and isinstance(sc.regions, RegionMapConfig)
+    assert sc.regions.noise.shape_fraction == 0.5 and sc.regions.mode is RegionMode.MAP
+    for patch, key in (({"n_l": 0}, "regions.n_l"),
+                       ({"landmarks": {"max_lambda1": 0.0}}, "regions.landmarks.max_lambda1"),
+                       ({"gate": {"lambda_th": -1.0}}, "regions.gate.lambda_th"),
+                       ({"mode": "slam"}, "regions.mode"), ({"laser": {}}, "regions.laser")):
+        bad = {**data, "regions": {**data["regions"], **patch}}
+        with pytest.raises(ConfigError) as e:
+            scenario_from_mapping(bad)
+        assert e.value.key == key
+    save_yaml(sc, tmp_path / "resolved.yaml")
+    assert load_scenario(tmp_path / "resolved.yaml").regions == sc.regions
+    assert scenario_from_mapping({k: v for k, v in data.items() if k != "regions"}).regions \
+        is None
+
+
+def test_a_scenario_without_a_laser_is_refused(tmp_path, capsys):
+    data = yaml.safe_load(LAB.read_text())
+    data["sensors"] = [{"type": "range_bearing", "max_range": 8.0}]
+    with pytest.raises(ConfigError) as e:
+        run_regions(scenario_from_mapping(data))
+    assert e.value.key == "sensors" and "laser" in e.value.message
+    bad = tmp_path / "no_laser.yaml"
+    bad.write_text(yaml.safe_dump(data))
+    out = tmp_path / "o"
+    assert main(["regions", str(bad), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "no_laser.yaml" in err and "sensors" in err and "laser" in err
+    assert not out.exists()
+
+
+def test_the_lab_runs_in_the_line_simulator():
+    """``cml simulate`` runs the lab too: the LADAR's segments become line features."""
+    res = simulate(load_scenario(FAST), max_steps=60, record=False)
+    s = res.summary()
+    assert s["steps"] == 60 and res.features
+    assert {f.ftype for f in res.features} == {"line"}
+    assert s["ate_rmse_m"] < 0.1

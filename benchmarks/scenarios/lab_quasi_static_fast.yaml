@@ -5,7 +5,8 @@
 # 5 Hz); at step 349, when the first pass is complete, the world changes as in the
 # paper's second test: chairs C5 (next to C1 and P) and C6 are added, the small box 5 is
 # moved and the door is closed.
-# Run: cml regions benchmarks/scenarios/regions/lab_quasi_static_fast.yaml [--mode map|cml]
+# Run: cml regions benchmarks/scenarios/lab_quasi_static_fast.yaml [--mode map|cml] (the region map;
+# cml simulate maps the LADAR's line segments instead)
 name: lab_quasi_static_fast
 seed: 3
 world:
@@ -48,10 +49,14 @@ trajectory:
   turn_gain: 1.5
   max_turn_deg: 40.0
 robot: {sigma_v: 0.02, sigma_omega_deg: 1.0}
-laser: {model: ladar, rate_hz: 5, sigma_range: 0.02, max_range: 8.0}
-regions: {d_th: 0.2, n_l: 5, d_c: 6.0}
-noise: {shape_fraction: 0.5}
-landmarks: {max_lambda1: 0.25, min_points: 5}
-draw: {circle_below: 0.2, length_scale: 1.0}
+sensors:
+- {type: laser, model: ladar, rate_hz: 5, sigma_range: 0.02, max_range: 8.0}
 filter: {association: nn}
-mode: map
+regions:
+  d_th: 0.2
+  n_l: 5
+  d_c: 6.0
+  noise: {shape_fraction: 0.5}
+  landmarks: {max_lambda1: 0.25, min_points: 5}
+  draw: {circle_below: 0.2, length_scale: 1.0}
+  mode: map

@@ -14,6 +14,7 @@ Example::
     sensors: [{type: range_bearing, max_range: 30.0, fov_deg: 180, rate_hz: 5,
                sigma_range: 0.1, sigma_bearing_deg: 1.0, clutter: 0.0}]
     filter: {linearization: standard, association: known}
+    regions: {d_th: 0.2, n_l: 5, d_c: 6.0}   # optional: cml regions (needs a laser sensor)
 """
 
 from __future__ import annotations
@@ -22,9 +23,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+import numpy as np
+
 from cmlkernel.config import from_mapping, load, require
 from cmlkernel.errors import ConfigError
 from cmlkernel.pipeline import FilterConfig
+from cmlkernel.types import Velocity
+from sensors.regions_config import RegionsConfig
 from sensors.sim import laser_sensor  # noqa: F401  (registers sensor type "laser")
 from sensors.sim.sensors import SensorConfig
 from sensors.sim.trajectory import TrajectoryConfig
@@ -47,6 +52,17 @@ class RobotConfig:
                 f"must be >= 0, got {self.sigma_omega_deg}")
         require(self.filter_noise_scale > 0, "filter_noise_scale", "must be > 0")
 
+    def odometry(self, v: float, omega: float, dt: float, time: float,
+                 rng: np.random.Generator) -> Velocity:
+        """The measured controls of one step: the true speed ``v`` (m/s) and turn rate
+        ``omega`` (rad/s) plus Gaussian noise of std ``sigma_v`` and ``sigma_omega_deg``
+        (two standard normals drawn from ``rng``), with the covariance the filter assumes
+        (``filter_noise_scale`` times the stds) over ``dt`` (s), at ``time`` (s)."""
+        sig = np.array([self.sigma_v, np.deg2rad(self.sigma_omega_deg)])
+        n = rng.standard_normal(2) * sig
+        Q = np.diag((sig * self.filter_noise_scale) ** 2)
+        return Velocity(v + n[0], omega + n[1], dt, Q, time=time)
+
 
 @dataclass
 class Scenario:
@@ -61,6 +77,8 @@ class Scenario:
     filter: FilterConfig = field(default_factory=FilterConfig)
     #: sensors' measurement noise as the filter assumes it, as a factor of the true std
     measurement_noise_scale: float = 1.0
+    #: obstacle-region map of ``cml regions`` (:mod:`sensors.regions_config`); optional
+    regions: RegionsConfig | None = None
 
     def __post_init__(self) -> None:
         require(len(self.sensors) > 0, "sensors", "at least one sensor is needed")
