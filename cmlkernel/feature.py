@@ -144,11 +144,33 @@ class FeatureType(ABC):
         """Cheap geometric test before Mahalanobis gating (segment overlap, region tests)."""
         return True
 
+    def pregate_batch(
+        self,
+        X: Array,
+        extents: Sequence[Any],
+        measurements: Sequence[Measurement],
+        sensor_poses: Array,
+    ) -> NDArray[np.bool_]:
+        """:meth:`pregate` of ``m`` measurements against ``f`` features of this type at once:
+        states ``X`` ``(f, dim)`` (world frame) with their ``extents`` ``(f)``, measurement
+        ``i`` taken from the world sensor pose ``sensor_poses[i]`` (``(m, 3)``). Returns the
+        ``(m, f)`` bool mask of the pairs that pass. Association calls it once per group of
+        measurements; the default loops over :meth:`pregate`, a type may vectorize it."""
+        f = len(extents)
+        X = np.asarray(X, dtype=float).reshape(f, -1)
+        sps = np.asarray(sensor_poses, dtype=float).reshape(len(measurements), 3)
+        out = np.ones((len(measurements), f), dtype=bool)
+        for a, (m, sp) in enumerate(zip(measurements, sps, strict=True)):
+            for b in range(f):
+                out[a, b] = bool(self.pregate(X[b], extents[b], m, sp))
+        return out
+
     def pregates(self, measurement: Measurement) -> bool:
         """Whether :meth:`pregate` may refuse pairs with ``measurement``; association skips
         the per-pair test when it cannot. Default: whenever the type overrides
-        :meth:`pregate`."""
-        return type(self).pregate is not FeatureType.pregate
+        :meth:`pregate` or :meth:`pregate_batch`."""
+        return (type(self).pregate is not FeatureType.pregate
+                or type(self).pregate_batch is not FeatureType.pregate_batch)
 
     def in_view(
         self, sensor_pose: Array, x: Array, max_range: float, fov: float, margin: float = 0.0

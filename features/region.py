@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import math
 import weakref
-from collections.abc import Hashable
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
 from enum import Enum, IntEnum, unique
 from typing import Any, ClassVar
@@ -423,8 +423,9 @@ def classify_pair(
     gate: RegionGateConfig, delta_l_max: float | None = None,
     delta_p_max: float | None = None,
 ) -> RegionCase:
-    """:func:`association` for one pair, in scalar arithmetic (the EKF pre-gate calls it
-    once per measurement-feature pair, where array overhead would dominate).
+    """:func:`association` for one pair, in scalar arithmetic (:meth:`RegionFeature.pregate`
+    tests one pair, where array overhead would dominate; association in the EKF tests all
+    pairs at once with :meth:`RegionFeature.pregate_batch`).
 
     Args:
         m_k, lam_k, theta_k: the obstacle region (m, m, rad), world frame.
@@ -612,6 +613,36 @@ class RegionFeature(FeatureType):
         if extent is None:
             return True
         return self.classify(x, extent, measurement, sensor_pose) is not RegionCase.NONE
+
+    def pregate_batch(
+        self,
+        X: Array,
+        extents: Sequence[Any],
+        measurements: Sequence[Measurement],
+        sensor_poses: Array,
+    ) -> NDArray[np.bool_]:
+        """:meth:`pregate` of ``m`` measurements against ``f`` regions at once: conditions
+        (1)-(3) of section 3.3 by :func:`association` over every pair, the regions' means
+        ``X`` ``(f, 2)`` (m, world frame) with their shapes ``extents`` ``(f)``
+        (:class:`RegionShape`, or ``None``, which passes), measurement ``i`` taken from the
+        world sensor pose ``sensor_poses[i]`` (``(m, 3)``). Returns ``(m, f)`` bool; rows
+        of measurements of another kind are all ``False``."""
+        f, n = len(extents), len(measurements)
+        X = np.asarray(X, dtype=float).reshape(f, 2)
+        sps = np.asarray(sensor_poses, dtype=float).reshape(n, 3)
+        rows = [a for a, m in enumerate(measurements) if m.kind == _REGION]
+        out = np.zeros((n, f), dtype=bool)
+        out[rows] = True
+        cols = [j for j, e in enumerate(extents) if e is not None]
+        if not rows or not cols:
+            return out
+        shapes = [self.measured_shape(measurements[a], sps[a]) for a in rows]
+        case = association(X[cols], np.array([extents[j].lam for j in cols], dtype=float),
+                           np.array([extents[j].theta for j in cols], dtype=float),
+                           np.array([s[0] for s in shapes]), np.array([s[1] for s in shapes]),
+                           np.array([s[2] for s in shapes]), self.gate).case  # (cols, rows)
+        out[np.ix_(rows, cols)] = (case != RegionCase.NONE).T
+        return out
 
     def in_view(
         self, sensor_pose: Array, x: Array, max_range: float, fov: float, margin: float = 0.0

@@ -9,9 +9,13 @@ import numpy as np
 import pytest
 
 from cmlkernel import geometry as geo
+from cmlkernel.association.base import ChiSquareTable
+from cmlkernel.association.compatibility import individual_compatibility
+from cmlkernel.ekf import Ekf
 from cmlkernel.errors import ConfigError
-from cmlkernel.feature import get_feature_type
-from cmlkernel.types import MeasurementKind
+from cmlkernel.feature import FeatureType, get_feature_type
+from cmlkernel.state import EntityKind, State
+from cmlkernel.types import Measurement, MeasurementKind
 from features.region import (
     MergeWeighting,
     RegionCase,
@@ -558,3 +562,66 @@ def test_pose_uncertainty_keeps_a_shifted_region():
         outcomes[cov is None] = any(r.region_id == rid and r.kind is ChangeKind.DELETED
                                     for r in rec)
     assert outcomes == {True: True, False: False}
+
+
+def _region_pairs(seed: int):
+    """Regions around a sensor and region measurements near them (every case occurs):
+    means ``(f, 2)``, shapes (some unknown), measurements and the world sensor pose."""
+    rng = np.random.default_rng(seed)
+    sp = np.array([0.4, -0.3, 0.6])
+    f = 40
+    X = sp[:2] + rng.uniform(-3, 3, (f, 2))
+    lam = np.sort(rng.uniform(0.0, 0.5, (f, 2)), axis=1)[:, ::-1]
+    th = rng.uniform(-np.pi / 2, np.pi / 2, f)
+    extents = [None if j % 9 == 0 else RegionShape((float(lam[j, 0]), float(lam[j, 1])),
+                                                   float(th[j]), 10) for j in range(f)]
+    ms = []
+    for j in rng.integers(f, size=25):
+        mw = X[j] + rng.normal(0, 0.1, 2)
+        z = geo.inverse_transform_point(sp, mw)
+        li = np.sort(np.abs(lam[j] + rng.normal(0, 0.05, 2)))[::-1]
+        ms.append(Measurement(MeasurementKind.REGION, z, np.eye(2) * 1e-4,
+                              attrs={"lam": li, "theta": float(th[j] - sp[2]
+                                                                + rng.normal(0, 0.05)),
+                                     "n": 8}))
+    return X, extents, ms, sp
+
+
+def test_batched_pregate_equals_the_pairwise_pregate():
+    ft = get_feature_type("region")
+    X, extents, ms, sp = _region_pairs(5)
+    other = Measurement(MeasurementKind.RANGE_BEARING, np.array([1.0, 0.0]), np.eye(2) * 0.01)
+    ms = [*ms[:3], other, *ms[3:]]
+    # each measurement from its own sensor pose (a turning robot, or several sensors)
+    sps = sp + np.outer(np.arange(len(ms)), [0.01, -0.02, 0.005])
+    pair = np.array([[ft.pregate(x, e, m, s) for x, e in zip(X, extents, strict=True)]
+                     for m, s in zip(ms, sps, strict=True)])
+    np.testing.assert_array_equal(ft.pregate_batch(X, extents, ms, sps), pair)
+    # the contract's default (a loop over pregate) gives the same
+    np.testing.assert_array_equal(FeatureType.pregate_batch(ft, X, extents, ms, sps), pair)
+    known = [e is not None for e in extents]
+    assert set(pair[:, known].ravel().tolist()) == {True, False}
+    assert pair[:, ~np.array(known)][[a for a in range(len(ms)) if a != 3]].all()
+    assert not pair[3].any()
+    assert ft.pregate_batch(X[:0], [], ms, sps).shape == (len(ms), 0)
+    assert ft.pregate_batch(X, extents, [], sps[:0]).shape == (0, len(X))
+
+
+def test_association_refuses_exactly_the_pairs_the_pregate_refuses(monkeypatch):
+    ft = get_feature_type("region")
+    X, extents, ms, sp = _region_pairs(6)
+    st = State(sp.copy(), np.diag([1e-4, 1e-4, 1e-5]))
+    # loose means: the Mahalanobis gate alone passes many pairs
+    for x, e in zip(X, extents, strict=True):
+        st.add(EntityKind.FEATURE, x, {}, np.eye(2) * 4.0, ftype="region", extent=e)
+    ekf = Ekf(st)
+    feats = st.features()
+    compat = individual_compatibility(ekf, ms, feats, ChiSquareTable(0.99))
+    refused = np.array([[not ft.pregate(x, e, m, sp)
+                         for x, e in zip(X, extents, strict=True)] for m in ms])
+    assert refused.any() and (~refused).any()
+    assert np.all(np.isinf(compat.d2[refused])) and np.all(np.isfinite(compat.d2[~refused]))
+    # the contract's default loop gives the same distances
+    monkeypatch.setattr(type(ft), "pregate_batch", FeatureType.pregate_batch)
+    again = individual_compatibility(ekf, ms, feats, ChiSquareTable(0.99))
+    np.testing.assert_array_equal(again.d2, compat.d2)

@@ -133,7 +133,8 @@ def _view_limits(m: Measurement, config: AssociationConfig) -> tuple[float, floa
 
 
 def _overrides_pregate(ft: FeatureType) -> bool:
-    return type(ft).pregate is not FeatureType.pregate
+    return (type(ft).pregate is not FeatureType.pregate
+            or type(ft).pregate_batch is not FeatureType.pregate_batch)
 
 
 def candidate_features(
@@ -253,14 +254,13 @@ def individual_compatibility(
             sol = np.linalg.solve(S, nu[..., None])[..., 0]
             dist = np.einsum("abk,abk->ab", nu, sol)
             if _overrides_pregate(ft):
-                sp = geo.compose(robot, sensor)
-                for a, i in enumerate(rows_l):
-                    if not ft.pregates(measurements[i]):
-                        continue
-                    for b, j in enumerate(cols_l):
-                        e = features[j]
-                        if not ft.pregate(state.x(e.id), e.extent, measurements[i], sp):
-                            dist[a, b] = np.inf
+                pg = [a for a, i in enumerate(rows_l) if ft.pregates(measurements[i])]
+                if pg:
+                    sp = np.broadcast_to(geo.compose(robot, sensor), (len(pg), 3))
+                    ok = np.asarray(ft.pregate_batch(X, [e.extent for e in ents],
+                                                     [measurements[rows_l[a]] for a in pg],
+                                                     sp), dtype=bool)
+                    dist[pg] = np.where(ok, dist[pg], np.inf)
             # each (measurement, feature) pair belongs to exactly one group
             d2[np.ix_(rows, cols)] = dist
             bi = len(blocks)

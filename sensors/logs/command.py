@@ -479,7 +479,7 @@ def run_events(
     t_end = 0.0
     t_shown = 0.0
     last_step = -math.inf
-    bar = _progress_bar(progress)
+    bar = _progress_bar(progress, options.max_time)
     wall0 = time.perf_counter()
     cpu0 = time.process_time()
 
@@ -589,12 +589,13 @@ def _nees(e: Array, P: Array) -> float:
     return float(e @ cho_solve(c, e))
 
 
-def _progress_bar(enabled: bool) -> Any:
+def _progress_bar(enabled: bool, total: float | None = None) -> Any:
+    """A progress bar in seconds of log (``total`` when the run is cut short)."""
     if not enabled:
         return None
     from tqdm import tqdm
 
-    return tqdm(unit="s", desc="log time", leave=False)
+    return tqdm(total=None if total is None else int(total), unit="s", desc="log time", leave=False)
 
 
 # ----------------------------------------------------------------------------- summaries
