@@ -57,7 +57,7 @@ from cmlkernel.types import (
 )
 from sensors.laser import Scan
 from sensors.logs.carmen import CarmenConfig, CarmenReader
-from sensors.logs.common import Event, PositionFix, SonarReturns, resolve_data_dir
+from sensors.logs.common import Event, PositionFix, resolve_data_dir
 from sensors.logs.urg import UrgConfig, UrgReader
 from sensors.logs.utias import UtiasConfig, UtiasReader
 from sensors.logs.victoria_park import VictoriaParkConfig, VictoriaParkReader
@@ -845,11 +845,8 @@ def execute(
         fe = cfg.frontend
 
         def of(ev: Event) -> Sequence[Measurement] | None:
-            if isinstance(ev, Scan):
-                return scan_measurements(ev, fe)
-            if isinstance(ev, (Detections, SonarReturns)):
-                return None
-            return None
+            # laser scans only; sonar readings of CARMEN logs are not used by these runs
+            return scan_measurements(ev, fe) if isinstance(ev, Scan) else None
 
         res = run_events(
             reader.events(),
