@@ -22,7 +22,7 @@ from cmlkernel.errors import CovarianceError
 from cmlkernel.metrics import ate_rmse, heading_rmse
 from cmlkernel.pipeline import Cml, MappedFeature, StepReport, StepTruth
 from cmlkernel.state import Entity
-from cmlkernel.types import Measurement, Velocity
+from cmlkernel.types import Measurement
 from sensors.sim.scenario import Scenario
 from sensors.sim.trajectory import Trajectory, generate
 from sensors.sim.world import World
@@ -165,9 +165,6 @@ def simulate(
     sensor_rngs = [np.random.default_rng(s) for s in sensor_ss]
     periods = [max(1, int(round(1.0 / (c.rate_hz * dt)))) for c in scenario.sensors]
     motion_rng = np.random.default_rng(motion_ss)
-    rc = scenario.robot
-    sig = np.array([rc.sigma_v, np.deg2rad(rc.sigma_omega_deg)])
-    Q = np.diag((sig * rc.filter_noise_scale) ** 2)
     r_scale2 = scenario.measurement_noise_scale**2
 
     cml = Cml(scenario.filter, traj.poses[0], record=record)
@@ -188,8 +185,7 @@ def simulate(
     for k in range(K):
         t = (k + 1) * dt
         v, w = traj.controls[k]
-        n = motion_rng.standard_normal(2) * sig
-        motion = Velocity(v + n[0], w + n[1], dt, Q, time=t)
+        motion = scenario.robot.odometry(v, w, dt, t, motion_rng)
         meas: list[Measurement] = []
         for s, per, rng in zip(sensors, periods, sensor_rngs):
             if (k + 1) % per == 0:
