@@ -3,8 +3,12 @@
 # 0.5-5 m of the path, range-bearing sensor of 5 m range observing at every step.
 # The landmark layout is ours (20 angles 18 deg apart with jitter, alternately inside and
 # outside the circle, distances to the path uniform in 0.5-5 m, generator seed 2008); the
-# noise levels are ours too, chosen of the order used in those studies: odometry speed std
-# 2 % of v, turn-rate std 2 deg/s; range std 0.1 m, bearing std 1 deg.
+# noise levels are ours too: odometry speed std 2 % of v, turn-rate std 1 deg/s per 1 s
+# step; range std 0.1 m, bearing std 3 deg. They keep the errors inside the region where
+# the EKF's linearization holds, so the ideal EKF (Jacobians at the truth) is consistent and
+# validates the harness: with a turn-rate std of 2 deg/s, 10-20 s of dead reckoning between
+# landmark fixes already bend the position error out of Gaussian (ANEES 4-5 without
+# landmarks after 20 steps) and even the ideal EKF ends optimistic (benchmarks/README.md).
 name: huang_circle
 seed: 2008
 world:
@@ -18,8 +22,8 @@ trajectory:
   loops: 10
   dt: 1.0
   max_steps: 2500
-robot: {sigma_v: 0.005, sigma_omega_deg: 2.0}
+robot: {sigma_v: 0.005, sigma_omega_deg: 1.0}
 sensors:
   - {type: range_bearing, max_range: 5.0, fov_deg: 360, rate_hz: 1.0,
-     sigma_range: 0.1, sigma_bearing_deg: 1.0, clutter: 0.0}
+     sigma_range: 0.1, sigma_bearing_deg: 3.0, clutter: 0.0}
 filter: {linearization: standard, association: known}

@@ -32,7 +32,7 @@ import numpy as np
 from cmlkernel.errors import ConfigError
 from cmlkernel.montecarlo import SweepConfig, SweepInterrupted, sweep_statistics
 from cmlkernel.outputs import atomic_write, write_json
-from sensors.sim.nees_command import markdown_table, run_scenario_sweep
+from sensors.sim.nees_command import markdown_table, plain_log_axis, run_scenario_sweep
 from sensors.sim.scenario import Scenario, load_scenario
 
 VARIANT = "standard"
@@ -201,7 +201,7 @@ def plot_anees_grid(path: Path, curves: dict[str, dict[str, Any]],
         ax.plot(t, st["anees_robot"], lw=0.7)
         ax.plot(t, st["lo_robot"], "k--", lw=0.7)
         ax.plot(t, st["hi_robot"], "k--", lw=0.7)
-        ax.set_yscale("log")
+        plain_log_axis(ax)
         ax.set_title(f"{name} ({100 * st['summary'].get('robot_inside', math.nan):.0f}% in)",
                      fontsize=9)
         ax.grid(True, alpha=0.3)

@@ -335,6 +335,18 @@ def _time_axis(n: int, dt: float) -> Array:
     return np.arange(n) * dt
 
 
+def plain_log_axis(ax: Any) -> None:
+    """Log y axis labelled with plain numbers (1, 2, 3, 5, 10, ...)."""
+    from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
+
+    ax.set_yscale("log")
+    ax.yaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 3.0, 5.0)))
+    fmt = ScalarFormatter()
+    fmt.set_scientific(False)
+    ax.yaxis.set_major_formatter(fmt)
+    ax.yaxis.set_minor_formatter(NullFormatter())
+
+
 def plot_nees(path: Path, stats: dict[str, Any], dt: float, title: str) -> None:
     """ANEES (robot 3 dof, position 2 dof, landmark 2 dof) over time, one line per variant,
     with the two-sided chi-square bounds (dashed) of the run count."""
@@ -359,7 +371,7 @@ def plot_nees(path: Path, stats: dict[str, Any], dt: float, title: str) -> None:
                 ax.plot(t, s[f"lo_{q}"], "k--", lw=0.8, label="95% bounds")
                 ax.plot(t, s[f"hi_{q}"], "k--", lw=0.8)
                 bounds_drawn = True
-        ax.set_yscale("log")
+        plain_log_axis(ax)
         ax.set_ylabel(label)
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8, loc="upper left")
@@ -367,7 +379,7 @@ def plot_nees(path: Path, stats: dict[str, Any], dt: float, title: str) -> None:
     runs = next(iter(stats.values()))["summary"].get("runs", 0)
     fig.suptitle(f"{title}: ANEES over {runs} runs")
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    fig.savefig(path, dpi=72)
     plt.close(fig)
 
 
@@ -397,7 +409,7 @@ def plot_errors(path: Path, stats: dict[str, Any], dt: float, title: str) -> Non
     axes[0].legend(fontsize=8, ncol=2, loc="upper left")
     fig.suptitle(f"{title}: RMS errors (solid) and the filter's mean 2-sigma (dashed)")
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    fig.savefig(path, dpi=72)
     plt.close(fig)
 
 
