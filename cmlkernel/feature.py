@@ -129,6 +129,17 @@ class FeatureType(ABC):
         to the generic least-squares initializer of :mod:`cmlkernel.delayed`."""
         return None
 
+    def invert_multi_solutions(
+        self, sensor_poses: Array, measurements: Sequence[Measurement]
+    ) -> Sequence[Initialization]:
+        """Every solution of the multi-view inverse model at world sensor poses ``(k, 3)``
+        (two range-only circles meet twice; delayed mapping picks one with the other
+        buffered measurements). An empty result defers to least squares; a
+        :class:`cmlkernel.multiview.Solutions` may carry the reason there is none. The
+        default wraps :meth:`invert_multi`."""
+        init = self.invert_multi(sensor_poses, measurements)
+        return [] if init is None else [init]
+
     # ---- non-stochastic attributes -----------------------------------------------------
     def new_extent(self, x: Array, measurement: Measurement, sensor_pose: Array) -> Any:
         """Extent of a feature created from ``measurement`` (segment endpoints, shape)."""

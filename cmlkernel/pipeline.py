@@ -20,6 +20,7 @@ from cmlkernel import association
 from cmlkernel import geometry as geo
 from cmlkernel.association import AssociationConfig
 from cmlkernel.config import require
+from cmlkernel.delayed import DelayedConfig
 from cmlkernel.ekf import Ekf, Linearization, UpdateResult, motion_increment
 from cmlkernel.feature import FeatureType, Initialization, feature_type_for, get_feature_type
 from cmlkernel.record import (
@@ -57,6 +58,7 @@ class FilterConfig:
             the first registered type that explains the kind).
         initial_sigma_xy: std of the initial robot position (m).
         initial_sigma_theta_deg: std of the initial heading (deg).
+        delayed: delayed-mapping options (:class:`~cmlkernel.delayed.DelayedConfig`).
     """
 
     linearization: Linearization = Linearization.STANDARD
@@ -67,12 +69,15 @@ class FilterConfig:
     feature_types: dict[str, str] = field(default_factory=dict)
     initial_sigma_xy: float = 0.0
     initial_sigma_theta_deg: float = 0.0
+    delayed: DelayedConfig = field(default_factory=DelayedConfig)
 
     def __post_init__(self) -> None:
         require(self.association in ("known", "nn", "scnn", "jcbb"), "association",
                 f"must be one of known, nn, scnn, jcbb; got {self.association!r}")
         require(self.initial_sigma_xy >= 0, "initial_sigma_xy", "must be >= 0")
         require(self.initial_sigma_theta_deg >= 0, "initial_sigma_theta_deg", "must be >= 0")
+        require(self.initialization != InitializationMode.DELAYED or self.delayed.window >= 1,
+                "delayed.window", "must be >= 1 with initialization: delayed")
 
     def initial_cov(self) -> Array:
         s = self.initial_sigma_xy
@@ -171,6 +176,8 @@ class Cml:
         t.lap("update")
         # 4. initialize: new features from measurements that paired with nothing
         unpaired = [i for i in hyp.unpaired if i not in hyp.gated]
+        if getattr(self.initializer, "buffers_ambiguous", False):  # delayed: keep them too
+            unpaired = list(hyp.unpaired)
         new = self.initializer.initialize(self, measurements, unpaired)
         t.lap("initialize")
         # 5. prune: release what nobody needs any more (trajectory states, ...)
@@ -181,9 +188,15 @@ class Cml:
                           tuple(new), result, hyp, t.laps)
 
     # ---- stages ----------------------------------------------------------------------
-    def update(self, pairings: Sequence[Pairing]) -> UpdateResult:
-        """Joint EKF update with ``pairings``, then each paired feature's extent."""
-        result = self.ekf.update(pairings)
+    def update(
+        self,
+        pairings: Sequence[Pairing],
+        ekf_update: Callable[[Sequence[Pairing]], UpdateResult] | None = None,
+    ) -> UpdateResult:
+        """Joint EKF update with ``pairings``, then each paired feature's extent.
+        ``ekf_update`` replaces the plain ``Ekf.update`` (the iterated batch update of
+        delayed mapping, :func:`cmlkernel.delayed.iterated_update`)."""
+        result = (ekf_update or self.ekf.update)(pairings)
         s = self.state
         for p in pairings:
             ent = s.entity(p.feature_id)

@@ -11,12 +11,14 @@ beam, so :meth:`PointFeature.pregate` refuses points outside it (paper 001 secti
 
 from __future__ import annotations
 
-from typing import Any, ClassVar, Hashable
+from collections.abc import Hashable, Sequence
+from typing import Any, ClassVar
 
 import numpy as np
 
 from cmlkernel import geometry as geo
 from cmlkernel.feature import Array, FeatureType, Initialization, Prediction, register_feature
+from cmlkernel.multiview import Solutions, two_circle_intersection, two_ray_intersection
 from cmlkernel.types import Measurement, MeasurementKind
 
 _RB = MeasurementKind.RANGE_BEARING
@@ -81,6 +83,26 @@ class PointFeature(FeatureType):
         G_s = np.array([[1.0, 0.0, -r * s], [0.0, 1.0, r * c]])
         G_z = np.array([[c, -r * s], [s, r * c]])
         return Initialization(x, (G_s,), (G_z,))
+
+    def invert_multi_solutions(
+        self, sensor_poses: Array, measurements: Sequence[Measurement]
+    ) -> Sequence[Initialization]:
+        """Two range-only returns: both circle intersections; two bearings: the ray
+        intersection (paper 001, section 4, equation 11). Other combinations have no closed
+        form here and defer to least squares (empty list)."""
+        kinds = {m.kind for m in measurements}
+        if len(measurements) == 2 and kinds == {_R}:
+            return two_circle_intersection(sensor_poses, [m.z[0] for m in measurements])
+        if len(measurements) == 2 and kinds == {_B}:
+            return two_ray_intersection(sensor_poses, [m.z[0] for m in measurements])
+        return Solutions()
+
+    def invert_multi(
+        self, sensor_poses: Array, measurements: Sequence[Measurement]
+    ) -> Initialization | None:
+        """The multi-view solution when it is unique (two rays), else ``None``."""
+        sols = self.invert_multi_solutions(sensor_poses, measurements)
+        return sols[0] if len(sols) == 1 else None
 
     def pregate(self, x: Array, extent: Any, measurement: Measurement, sensor_pose: Array) -> bool:
         """For a sonar return (RANGE with ``attrs["beam_width"]``): whether the point's

@@ -50,6 +50,17 @@ def _true_point(world: World, label: int) -> Array | None:
 TRUE_FEATURES["point"] = _true_point
 
 
+def initializer_summary(cml: Cml) -> dict[str, Any]:
+    """Delayed-mapping figures of a run for ``summary.json``: ``trajectory_states_max`` and
+    ``features_initialized_delayed`` (0 with immediate initialization), and whatever else
+    the initializer's ``summary()`` reports."""
+    out: dict[str, Any] = {"trajectory_states_max": 0, "features_initialized_delayed": 0}
+    fn = getattr(cml.initializer, "summary", None)
+    if callable(fn):
+        out.update(fn())
+    return out
+
+
 @dataclass
 class AssociationCounts:
     """Association outcomes scored against simulation labels."""
@@ -217,7 +228,8 @@ def simulate(
         cml.record.meta = {"scenario": scenario.name, "seed": scenario.seed}
         cml.finish_record()
     return SimulationResult(scenario, world, traj, np.arange(K + 1) * dt, est, cov, nees,
-                            step_ms, cml.map(), counts, nis_log, cml if keep_cml else None)
+                            step_ms, cml.map(), counts, nis_log, cml if keep_cml else None,
+                            extra=initializer_summary(cml))
 
 
 def _progress(total: int, enabled: bool, desc: str) -> Any:
