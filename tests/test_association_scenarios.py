@@ -69,12 +69,6 @@ def test_clutter_jcbb_false_pairings_at_most_a_fifth_of_nn(clutter_totals):
     assert nn["false"] > 0 and jcbb["false"] <= nn["false"] / 5, clutter_totals
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "with the current delayed initialization the filter is overconfident at the loop "
-    "closure of scenario (b) (robot NEES about 6.6 against 2.7 in (a)), old landmarks are "
-    "mapped a second time and their duplicates confuse later scans (10 seeds: 50 false "
-    "pairings in 7280); with immediate initialization clutter becomes features that later "
-    "clutter pairs with (0.8%)"))
 def test_clutter_jcbb_false_pairings_under_a_thousandth(clutter_totals):
     jcbb = clutter_totals["jcbb"]
     assert jcbb["false"] < 0.001 * (jcbb["true"] + jcbb["false"]), clutter_totals

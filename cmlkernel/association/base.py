@@ -69,7 +69,11 @@ class AssociationConfig:
             a scan stays under 60 ms.
         fallback: what JCBB returns when a budget is hit. Default ``best``.
         view_margin: metres added to the sensor range (and as an angular margin at the
-            feature's distance) by the field-of-view pre-filter. Default 1 m.
+            feature's distance) by the field-of-view pre-filter. Default 0.5 m, about three
+            times the median predicted position sigma of a return (0.18 m) in the
+            ambiguity scenarios: a wider margin lets a return near the edge of the view
+            (clutter) pair with a feature just outside it that cannot have produced it,
+            which broke a loop closure of scenario (b) with 1 m.
         max_range: sensor range in metres when a measurement's ``attrs`` carry no
             ``max_range``. Default infinite (no range pre-filter).
         fov: sensor field of view in radians when a measurement's ``attrs`` carry no
@@ -83,7 +87,7 @@ class AssociationConfig:
     node_budget: int = 3000
     time_budget: float = 0.04
     fallback: FallbackPolicy = FallbackPolicy.BEST
-    view_margin: float = 1.0
+    view_margin: float = 0.5
     max_range: float = math.inf
     fov: float = 2.0 * math.pi
     unique_features: bool = True
