@@ -15,7 +15,7 @@ the worst call, all in CPU time of the benchmark thread, and the median wall tim
 stress cases (two and three times the motion noise, ``m = 40``) whose trees are large, to
 show the default budgets bound every scan.
 
-Run: ``.venv/bin/python benchmarks/bench_jcbb.py`` (about a minute).
+Run: ``.venv/bin/python benchmarks/bench_jcbb.py`` (under a minute).
 """
 
 from __future__ import annotations
