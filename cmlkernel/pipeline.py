@@ -209,7 +209,8 @@ class Cml:
             rec = self._step_record
             for p in pairings:
                 rec.pairings.append(RecordedPairing(RecordedMeasurement.of(p.measurement),
-                                                    p.feature_id, p.pose_id))
+                                                    p.feature_id, p.pose_id,
+                                                    s.entity(p.feature_id).label))
                 if p.pose_id is not None:
                     rec.pose_steps[p.pose_id] = s.entity(p.pose_id).created
         return result
