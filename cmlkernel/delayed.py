@@ -128,13 +128,15 @@ class DelayedConfig:
         ls_max_evaluations: residual evaluations allowed to the least-squares
             initializer. Default 50.
         batch_iterations: linearizations of the batch update (iterated EKF,
-            :func:`iterated_update`; 1 = the plain EKF update). Default 3.
+            :func:`iterated_update`; 1 = the plain EKF update; the first linearization
+            is at the refined estimate of the new feature). Default 2.
         refine_iterations: robust Gauss-Newton steps refining a new feature's
             linearization point for the support tests and the batch update (0: none).
             Default 5.
-        retry_spacing: after a label group failed the support tests (ambiguous, too few
-            consistent, ill conditioned as a whole), it is evaluated again only once the
-            robot has moved this far (m). Default 1 m.
+        retry_spacing: a label group refused for its geometry (ill conditioned, short
+            baseline, ambiguous, no intersection, ...) is evaluated again only once the
+            robot has moved this far (m): new views add information only with motion.
+            Default 1 m.
     """
 
     window: int = 40
@@ -149,7 +151,7 @@ class DelayedConfig:
     partner_states: int = 2
     grouping: Grouping = Grouping.AUTO
     ls_max_evaluations: int = 50
-    batch_iterations: int = 3
+    batch_iterations: int = 2
     refine_iterations: int = 5
     retry_spacing: float = 1.0
 
@@ -323,8 +325,7 @@ class _Support:
     measurements taken close to it look inconsistent when linearized there. So the
     feature's linearization point ``x_lin`` is first refined by a few robust (Huber)
     Gauss-Newton steps on the initializing measurements and the individually compatible
-    members (twice: the second time with the members compatible at the first refined
-    point), with the poses at their estimates; the tests then use the innovation of an
+    members, with the poses at their estimates; the tests then use the innovation of an
     iterated EKF linearized at ``x_lin``: ``z - h(x_lin) - H_f (x_f - x_lin)``.
 
     Args:
@@ -349,15 +350,10 @@ class _Support:
         self._linearize(self.x_lin)
         gate = np.array([chi2(b.measurement.dim) for b in self.members])
         passing = [k for k in range(len(self.members)) if self.d2[k] <= gate[k]]
-        if refine > 0:
-            for _ in range(2):  # refine on the compatible members, re-gate, once more
-                self.x_lin, _, _ = self.fit([self.members[k] for k in passing] + list(subset),
-                                         refine)
-                self._linearize(self.x_lin)
-                again = [k for k in range(len(self.members)) if self.d2[k] <= gate[k]]
-                if again == passing:
-                    break
-                passing = again
+        if refine > 0:  # refine on the compatible members, then test at the new point
+            self.x_lin, _, _ = self.fit([self.members[k] for k in passing] + list(subset),
+                                     refine)
+            self._linearize(self.x_lin)
         order = [int(k) for k in np.argsort(self.d2, kind="stable")]
         self.passing = [k for k in order if self.d2[k] <= gate[k]]
         self.accepted_rows = self._greedy(self.passing)
@@ -607,8 +603,8 @@ class DelayedInitializer:
             if out.feature_id is not None:
                 new.append(out.feature_id)
                 self._retry.pop(key, None)
-            elif key is not None and out.tested:
-                # the support tests failed: retry once the robot has moved on
+            elif key is not None and out.reason is not Refusal.TOO_FEW:
+                # refused for its geometry: retry once the robot has moved on
                 self._retry[key] = cml.state.robot[:2].copy()
         self._track_sizes()
         return new
@@ -863,8 +859,9 @@ class DelayedInitializer:
                     reasons[Refusal.SHORT_BASELINE] += 1
                     continue
             sols, method = self._solve(cml, ft, sub, x0)
-            if not sols and method == "none":  # no closed form: least squares over all
-                sub = tuple(members)
+            if method == "none":  # no closed form: least squares over the given subset,
+                if subsets is None:  # or over every member by default
+                    sub = tuple(members)
                 sols, method = self._solve(cml, ft, sub, x0, least_squares=True)
             if not sols:
                 reasons[getattr(sols, "reason", None) or Refusal.NO_INITIAL_GUESS] += 1
@@ -902,8 +899,7 @@ class DelayedInitializer:
             sols = multi_view_solutions(ft, poses, ms)
             if len(sols) or sols.reason is not None:
                 return sols, "closed_form"
-            if x0 is None:
-                return Solutions(), "none"
+            return Solutions(), "none"
         guesses = [np.asarray(x0, dtype=float)] if x0 is not None else self._guesses(cml, ft, sub)
         if not guesses:
             return Solutions(reason=Refusal.NO_INITIAL_GUESS), "least_squares"
