@@ -1,16 +1,19 @@
 """Monte Carlo throughput: runs per minute with 1 and 2 local worker processes.
 
-Runs the same sweep (Huang et al.'s circle, ``standard`` linearization, ``--runs`` runs of
-``--max-steps`` steps) with each worker count into a fresh temporary store, ``--repeats``
-times, and reports the median runs per minute (wall time including the start of the
-worker processes) and the speed-up. BLAS is pinned to one thread per worker.
+Runs the same sweep (Huang et al.'s circle, ``standard`` linearization, ``--runs`` whole
+runs of 2500 steps unless ``--max-steps``) with each worker count into a fresh temporary
+store, ``--repeats`` times, and reports the median runs per minute (wall time, including
+the start of the worker processes: a few seconds each, which short runs do not amortize)
+and the speed-up. One worker runs in the calling process, as ``cml nees --workers 1``
+does. BLAS is pinned to one thread per worker.
 
-    .venv/bin/python benchmarks/bench_montecarlo.py [--runs 8] [--max-steps 500]
+    .venv/bin/python benchmarks/bench_montecarlo.py [--runs 8] [--repeats 2]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import tempfile
 from pathlib import Path
@@ -29,8 +32,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", type=Path, default=HERE / "scenarios" / "huang_circle.yaml")
     ap.add_argument("--runs", type=int, default=8)
-    ap.add_argument("--max-steps", type=int, default=500)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--max-steps", type=int, default=None)
+    ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--workers", default="1,2")
     args = ap.parse_args()
     sc = load_scenario(args.scenario)
@@ -38,6 +41,7 @@ def main() -> None:
     with threadpool_limits(1):
         for rep in range(args.repeats):
             for k in (int(w) for w in args.workers.split(",")):
+                load = os.getloadavg()[0]
                 with tempfile.TemporaryDirectory() as tmp:
                     res = run_scenario_sweep(sc, ["standard"], args.runs, Path(tmp),
                                              SweepConfig(workers=k, progress=False),
@@ -45,10 +49,11 @@ def main() -> None:
                 assert res.computed == args.runs and not res.failures()
                 rates.setdefault(k, []).append(res.runs_per_minute())
                 print(f"repeat {rep}: {k} worker(s): {res.runs_per_minute():.1f} runs/min "
-                      f"({res.wall_s:.1f} s)", flush=True)
+                      f"({res.wall_s:.1f} s, load average before {load:.1f})", flush=True)
     med = {k: statistics.median(v) for k, v in rates.items()}
     base = med.get(1)
-    print(f"\n{sc.name}: {args.runs} runs x {args.max_steps} steps, median of {args.repeats}")
+    steps = args.max_steps or "all"
+    print(f"\n{sc.name}: {args.runs} runs x {steps} steps, median of {args.repeats}")
     for k, r in med.items():
         speed = f", speed-up {r / base:.2f}x" if base and k != 1 else ""
         print(f"  {k} worker(s): {r:.1f} runs/min{speed}")
