@@ -26,7 +26,6 @@ returns the per-run arrays described in :data:`RUN_ARRAYS`.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import math
@@ -37,6 +36,7 @@ import signal
 import time
 import traceback
 import uuid
+import zipfile
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -180,7 +180,7 @@ class ResultStore:
             try:
                 with np.load(p, allow_pickle=False) as z:
                     values = {k: z[k] for k in z.files}
-            except (OSError, ValueError, EOFError) as e:
+            except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:
                 log.warning("ignoring unreadable run file %s (%s)", p, e)
                 return None
             meta = values.pop("__meta__", None)
@@ -222,12 +222,6 @@ def _atomic_write_text(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.part")
     tmp.write_text(text)
     os.replace(tmp, path)
-
-
-def fingerprint_digest(data: Any) -> str:
-    """A short stable hash of plain data (for naming a sweep)."""
-    text = json.dumps(data, sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 # ---- executing runs --------------------------------------------------------------------------
@@ -650,7 +644,6 @@ __all__ = [
     "anees_bounds_for_counts",
     "derive_seeds",
     "execute_task",
-    "fingerprint_digest",
     "make_tasks",
     "run_sweep",
     "sweep_statistics",

@@ -205,6 +205,13 @@ def test_interrupted_pool_sweep_resumes_without_recomputing(tmp_path):
                          SweepConfig(progress=False))
     for a, b in zip(res.outcomes, straight.outcomes, strict=True):
         np.testing.assert_array_equal(a.values["robot_nees"], b.values["robot_nees"])
+    # a damaged run file is recomputed, the others are not
+    ResultStore(tmp_path / "runs", fp).path(tasks[4]).write_bytes(b"not a zip file")
+    again = run_sweep(SlowSquare(log2), tasks, ResultStore(tmp_path / "runs", fp),
+                      SweepConfig(progress=False))
+    assert again.computed == 1 and again.reused == 9
+    np.testing.assert_array_equal(again.outcomes[4].values["robot_nees"],
+                                  straight.outcomes[4].values["robot_nees"])
     with pytest.raises(ConfigError):  # another sweep's folder is refused
         ResultStore(tmp_path / "runs", {"what": "something else"})
 
