@@ -86,41 +86,86 @@ class SonarRingModel:
 
 @dataclass(frozen=True, eq=False)
 class SonarRing:
-    """One firing of a ring: ranges ``(n,)`` (m), validity ``(n,)``, transducer poses on the
-    robot ``(n, 3)`` and the beam width (rad)."""
+    """One firing of a ring (or set) of sonar transducers: the one sonar event type of the
+    simulator and the log readers.
+
+    Attributes:
+        time: time stamp (s).
+        ranges: ranges ``(n,)`` (m); entries where ``valid`` is False are meaningless.
+        valid: usable returns ``(n,)`` (no-echo, maximum and out-of-range readings are not).
+        sensors: transducer poses on the robot ``(n, 3)`` (x m, y m, heading rad), or None
+            when a log does not give them (the ring model's layout is used then).
+        beam_width: full opening angle of a transducer (rad), ``nan`` when unknown (the
+            ring model's is used then).
+        sensor_id: name of the ring.
+        labels: the simulated origin of each return (world label) or None.
+    """
 
     time: float
     ranges: Array
     valid: NDArray[np.bool_]
-    sensors: Array
-    beam_width: float
+    sensors: Array | None = None
+    beam_width: float = float("nan")
     sensor_id: str = "sonar"
     labels: tuple[int | None, ...] | None = field(default=None)
 
     def __post_init__(self) -> None:
         r = np.asarray(self.ranges, dtype=float)
         v = np.asarray(self.valid, dtype=bool)
-        s = np.asarray(self.sensors, dtype=float)
-        if r.ndim != 1 or v.shape != r.shape or s.shape != (r.size, 3):
-            raise ShapeError(f"sonar ring at t={self.time}: ranges {r.shape}, valid {v.shape} "
-                             f"and sensor poses {s.shape} do not match")
+        if r.ndim != 1 or v.shape != r.shape:
+            raise ShapeError(f"sonar ring at t={self.time}: ranges {r.shape} and valid "
+                             f"{v.shape} must be equal 1-D shapes")
+        if self.sensors is not None:
+            s = np.asarray(self.sensors, dtype=float)
+            if s.shape != (r.size, 3):
+                raise ShapeError(f"sonar ring at t={self.time}: ranges {r.shape}, valid "
+                                 f"{v.shape} and sensor poses {s.shape} do not match")
+            object.__setattr__(self, "sensors", s)
+        if self.labels is not None and len(self.labels) != r.size:
+            raise ShapeError(f"sonar ring at t={self.time}: {len(self.labels)} labels for "
+                             f"{r.size} readings")
         object.__setattr__(self, "ranges", r)
-        object.__setattr__(self, "valid", v & np.isfinite(r))
-        object.__setattr__(self, "sensors", s)
+        with np.errstate(invalid="ignore"):
+            object.__setattr__(self, "valid", v & np.isfinite(r) & (r > 0))
 
-    def measurements(self, model: SonarRingModel) -> list[Measurement]:
-        """The valid returns as range-only measurements (``attrs``: beam width, transducer
-        index; ``label``: the simulated origin, when known)."""
-        out = []
-        idx = np.flatnonzero(self.valid)
+    def __len__(self) -> int:
+        return int(self.ranges.size)
+
+    def measurements(self, model: SonarRingModel, beam_margin: float = 0.0) -> list[Measurement]:
+        """The valid returns as range-only measurements.
+
+        Args:
+            model: the ring (range noise; transducer poses and beam width when the ring
+                carries none; returns at or beyond its ``max_range`` or below its
+                ``min_range`` are no returns).
+            beam_margin: margin (rad) each side of the beam within which a feature may
+                have answered (the features' beam pre-gates read it).
+
+        Returns:
+            One ``MeasurementKind.RANGE`` measurement per valid return, sensor pose = the
+            transducer's pose on the robot; ``attrs``: ``beam_width`` (rad), ``beam_margin``
+            (rad), ``fov`` (beam plus margins, for the association's view pre-filter),
+            ``transducer`` index and ``max_range`` (m); ``label``: the simulated origin,
+            when known.
+        """
+        poses = model.poses() if self.sensors is None else self.sensors
+        if poses.shape[0] != self.ranges.size:
+            raise ShapeError(f"sonar ring at t={self.time}: {self.ranges.size} readings for "
+                             f"{poses.shape[0]} transducers")
+        width = model.beam_width if not np.isfinite(self.beam_width) else float(self.beam_width)
+        with np.errstate(invalid="ignore"):
+            ok = self.valid & (self.ranges >= model.min_range) & (self.ranges < model.max_range)
+        idx = np.flatnonzero(ok)
         sig = model.sigma(self.ranges[idx])
+        attrs = {"beam_width": width, "beam_margin": float(beam_margin),
+                 "fov": width + 2.0 * float(beam_margin), "max_range": model.max_range}
+        out = []
         for k, i in enumerate(idx):
             lab = None if self.labels is None else self.labels[i]
             out.append(Measurement(MeasurementKind.RANGE, [self.ranges[i]], [[sig[k] ** 2]],
-                                   time=self.time, sensor=self.sensors[i], label=lab,
+                                   time=self.time, sensor=poses[i], label=lab,
                                    sensor_id=self.sensor_id,
-                                   attrs={"beam_width": self.beam_width, "transducer": int(i),
-                                          "max_range": model.max_range}))
+                                   attrs={**attrs, "transducer": int(i)}))
         return out
 
 

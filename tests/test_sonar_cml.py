@@ -95,3 +95,173 @@ def test_point_pregate_keys_on_the_beam_width():
     assert not ft.pregates(plain)
     rb = Measurement(MeasurementKind.RANGE_BEARING, [2.2, 3.0], np.eye(2) * 1e-3)
     assert not ft.pregates(rb)
+
+
+# ---- association of a ring's returns: one group batched over the transducer poses --------
+def _ring_state():
+    from cmlkernel.ekf import Ekf
+    from cmlkernel.state import EntityKind, State
+
+    rng = np.random.default_rng(4)
+    st = State(np.array([1.0, 0.2, 0.3]), np.diag([0.02, 0.03, 0.01]) ** 2)
+    lines = [np.array([1.2, np.pi / 2]), np.array([1.3, -np.pi / 2]), np.array([6.0, 0.05])]
+    for x in lines:
+        st.add(EntityKind.FEATURE, x, {0: rng.normal(0, 0.3, (2, 3))}, np.diag([1e-4, 1e-4]),
+               ftype="line")
+    for p in ([2.0, 1.2], [3.5, -1.3], [0.2, 1.25]):
+        st.add(EntityKind.FEATURE, np.array(p, float), {0: rng.normal(0, 0.3, (2, 3))},
+               np.eye(2) * 4e-4, ftype="point")
+    return Ekf(st), rng
+
+
+def test_ring_compatibility_matches_pairwise_linearization():
+    """The returns of a ring (24 mountings) form one batched group; every finite distance
+    equals the one computed pair by pair through the EKF's linearization, and the
+    beam pre-gates remove the pairs outside the beams."""
+    from cmlkernel.association.base import ChiSquareTable
+    from cmlkernel.association.compatibility import individual_compatibility
+    from cmlkernel.types import Pairing
+    from sensors.sonar import SonarRingModel
+
+    ekf, rng = _ring_state()
+    model = SonarRingModel()
+    ring = model.reading(0.0, rng.uniform(0.4, 4.0, 24))
+    ms = ring.measurements(model, beam_margin=np.deg2rad(5))
+    feats = ekf.state.features()
+    comp = individual_compatibility(ekf, ms, feats, ChiSquareTable(0.99))
+    assert len(comp._blocks) == 2  # one group per feature type, not one per transducer
+    robot = ekf.state.robot
+    checked = refused = 0
+    for i, m in enumerate(ms):
+        sp = geo.compose(robot, m.sensor)
+        for j, e in enumerate(comp.features):
+            ft = get_feature_type(e.ftype)
+            if not ft.pregate(ekf.state.x(e.id), e.extent, m, sp):
+                assert np.isinf(comp.d2[i, j])
+                refused += 1
+                continue
+            lin = ekf.linearize([Pairing(m, e.id)])
+            _, S = ekf.innovation_covariance(lin)
+            d2 = float(lin.nu @ np.linalg.solve(S, lin.nu))
+            assert comp.d2[i, j] == pytest.approx(d2, rel=1e-9)
+            nu, Hr, Hf, Sij = comp.pair(i, j)
+            np.testing.assert_allclose(Sij, S, rtol=1e-9)
+            checked += 1
+    assert checked > 10 and refused > 10
+
+
+# ---- real rings: the UCI 24-transducer ring and CARMEN SONAR lines ------------------------
+FIX = __import__("pathlib").Path(__file__).parent / "fixtures" / "logs"
+
+
+def test_readers_produce_sonar_rings_and_measurements():
+    from sensors.logs.carmen import CarmenReader
+    from sensors.logs.sonar_uci import UciSonarConfig, UciSonarReader
+    from sensors.sonar import SonarRing, SonarRingModel
+
+    cfg = UciSonarConfig(n_sensors=4, rate=2.0)
+    ring = next(UciSonarReader(FIX / "sonar" / "ring4.csv", config=cfg).events())
+    assert isinstance(ring, SonarRing)
+    ms = ring.measurements(cfg.model())
+    # the 5.000 m reading is the no-echo maximum: three returns, on transducers 0, 1, 3
+    assert [m.attrs["transducer"] for m in ms] == [0, 1, 3]
+    np.testing.assert_allclose([m.z[0] for m in ms], [0.5, 0.6, 0.7])
+    np.testing.assert_allclose(ms[1].sensor, cfg.sensor_poses()[1])
+    assert all(m.attrs["beam_width"] == pytest.approx(np.deg2rad(30)) for m in ms)
+    # CARMEN: the SONAR line (cone 0.5 rad, offsets given; 11 m is beyond the maximum)
+    son = [e for e in CarmenReader(FIX / "carmen" / "small.log").events()
+           if isinstance(e, SonarRing)]
+    assert len(son) == 1 and son[0].beam_width == 0.5
+    model = SonarRingModel(count=2, beam_width_deg=10.0)
+    ms = son[0].measurements(model)
+    assert len(ms) == 1 and ms[0].z[0] == 1.5 and ms[0].attrs["beam_width"] == 0.5
+    np.testing.assert_allclose(ms[0].sensor, [0.1, 0.0, 0.0])
+    # a ring without transducer poses takes the model's layout and beam
+    bare = SonarRing(0.0, np.array([1.0, 2.0]), np.array([True, True]))
+    ms = bare.measurements(model)
+    np.testing.assert_allclose(ms[1].sensor, model.poses()[1])
+    assert ms[0].attrs["beam_width"] == pytest.approx(np.deg2rad(10.0))
+    with pytest.raises(__import__("cmlkernel").errors.ShapeError, match="3 readings"):
+        SonarRing(0.0, np.ones(3), np.ones(3, bool)).measurements(model)
+
+
+def test_readings_out_of_range_are_no_returns():
+    from sensors.sonar import SonarRing, SonarRingModel
+
+    model = SonarRingModel(count=6)
+    r = np.array([0.10, 0.15, 3.0, 10.7, 12.0, np.nan])
+    ring = model.reading(0.0, r)
+    ms = ring.measurements(model)
+    assert [m.attrs["transducer"] for m in ms] == [1, 2]
+    # a ring whose own validity is looser is still held to the model's limits
+    loose = SonarRing(0.0, r, np.isfinite(r))
+    assert [m.attrs["transducer"] for m in loose.measurements(model)] == [1, 2]
+    with pytest.raises(__import__("cmlkernel").errors.ShapeError, match="5 readings for 6"):
+        model.reading(0.0, r[:5])
+
+
+def test_uci_ring_geometry_and_ranges_on_real_returns(real_data):
+    """The SCITOS G5 ring followed a wall clockwise around a room (the wall on its left):
+    with the reader's clockwise layout the short returns of straight driving come from
+    the left-looking transducers, and the returns of the transducers facing that wall
+    agree with one straight wall at the ring's geometry. Readings at the 5 m maximum and
+    beyond are no returns; every measurement lies within the ring's range limits."""
+    from sensors.logs.sonar_uci import UciSonarReader
+
+    p = real_data / "sonar_ring_uci" / "sensor_readings_24.csv"
+    if not p.exists():
+        pytest.skip(f"UCI sonar data not found at {p}")
+    reader = UciSonarReader(p)
+    model = reader.config.model()
+    rows = list(reader.rows())
+    assert len(rows) == 5456
+    R = np.stack([ring.ranges for ring, _ in rows])
+    V = np.stack([ring.valid for ring, _ in rows])
+    # max-range readings (5.000 and the few beyond) are no returns, nothing else is lost
+    np.testing.assert_array_equal(V, R < 5.0)
+    assert 0.10 < 1.0 - V.mean() < 0.2
+    n_meas = sum(len(ring.measurements(model)) for ring, _ in rows[:500])
+    assert n_meas == int(V[:500].sum())
+    r_valid = R[V]
+    assert r_valid.min() >= model.min_range and r_valid.max() < model.max_range
+    # heading of each transducer in the robot frame (anticlockwise): left is +90 deg
+    head = np.rad2deg(model.poses()[:, 2])
+    fwd = np.array([lab == "Move-Forward" for _, lab in rows])
+    med = np.array([np.median(R[fwd & V[:, i], i]) for i in range(24)])
+    left = np.abs(head - 90) <= 30
+    right = np.abs(head + 90) <= 30
+    assert med[left].max() < 0.5 * med[right].min()
+    assert abs(head[np.argmin(med)] - 90) <= 30
+    # the three transducers whose beams hold the wall's normal (75, 90, 105 deg) see one
+    # straight wall: perpendicular distances from their ring positions agree
+    i75, i90, i105 = (int(np.argmin(np.abs(head - a))) for a in (75, 90, 105))
+    ok = fwd & V[:, i75] & V[:, i90] & V[:, i105]
+    P = model.poses()
+    d = R[ok][:, [i75, i90, i105]] + P[[i75, i90, i105], 1]  # wall distance from the centre
+    spread = d.max(axis=1) - d.min(axis=1)
+    assert np.median(spread) < 0.1 * np.median(d)
+
+
+# ---- the simulator fires the whole ring at once ----------------------------------------
+def test_ring_echoes_match_one_transducer_at_a_time():
+    from sensors.sim.geometry_world import GeometryWorld
+    from sensors.sim.sonar import SonarSimulator
+    from sensors.sonar import SonarRingModel
+
+    walls = [[[0, 1.2], [4, 1.2]], [[4, 1.2], [4, 1.5]], [[4, 1.5], [5, 1.5]],
+             [[5, 1.5], [5, 1.2]], [[5, 1.2], [9, 1.2]], [[0, -1.2], [9, -1.2]],
+             [[9, -1.2], [9, 1.2]]]
+    world = GeometryWorld.from_mapping(walls=walls, pillars=[[6.0, -0.6, 0.2]])
+    sim = SonarSimulator(SonarRingModel())
+    rng = np.random.default_rng(3)
+    answered = 0
+    for _ in range(40):
+        pose = np.array([rng.uniform(0.5, 8.5), rng.uniform(-0.8, 0.8), rng.uniform(-np.pi, np.pi)])
+        S = geo.compose(pose, sim.model.poses())
+        r, lab = sim.echoes(world, S)
+        for i, s in enumerate(S):
+            r1, lab1 = sim.echo(world, s)
+            assert lab[i] == lab1
+            assert (np.isinf(r1) and np.isinf(r[i])) or r[i] == pytest.approx(r1, abs=1e-9)
+            answered += np.isfinite(r1)
+    assert answered > 300

@@ -10,7 +10,9 @@ the innovation ``nu_ij = z_i - h_j(x)`` (angles wrapped),
 is inside the chi-square gate of ``dim z_i`` degrees of freedom. :func:`individual_compatibility`
 evaluates every pair at once: features are grouped by type and measurements by (kind,
 sensor mounting), each feature type's ``predict`` runs once over the stacked feature states
-``(f, dim)`` of a group, and the ``m x f`` distances come from one batched solve. Candidates
+``(f, dim)`` of a group, and the ``m x f`` distances come from one batched solve; a kind
+whose measurements come from many mountings (the transducers of a sonar ring) is one
+group whose prediction is batched over the measurements' sensor poses too. Candidates
 are first pre-filtered with the feature types' ``in_view`` test so that the cost does not
 grow with the whole map.
 
@@ -55,8 +57,9 @@ class _Block:
     """Innovations and Jacobians of one group: measurements ``rows`` of one kind and
     sensor mounting against features ``cols`` of one type.
 
-    ``nu`` ``(m_g, f_g, k)``, ``H_pose`` ``(f_g, k, 3)`` (robot pose, world frame),
-    ``H_feature`` ``(f_g, k, d)``, ``S`` ``(m_g, f_g, k, k)``.
+    ``nu`` ``(m_g, f_g, k)``, ``H_pose`` ``(s, f_g, k, 3)`` (robot pose, world frame),
+    ``H_feature`` ``(s, f_g, k, d)``, ``S`` ``(m_g, f_g, k, k)``; ``s`` is 1 when the rows
+    share one sensor mounting, else ``m_g`` (one Jacobian per row).
     """
 
     rows: NDArray[np.intp]
@@ -106,7 +109,8 @@ class Compatibility:
                 f"measurement {i} cannot be paired with feature {self.features[j].id}"
             ) from None
         blk = self._blocks[b]
-        return blk.nu[r, c], blk.H_pose[c], blk.H_feature[c], blk.S[r, c]
+        s = r if blk.H_pose.shape[0] > 1 else 0
+        return blk.nu[r, c], blk.H_pose[s, c], blk.H_feature[s, c], blk.S[r, c]
 
     def candidates(self, i: int) -> list[int]:
         """Candidate columns individually compatible with measurement ``i``, nearest first."""
@@ -183,6 +187,24 @@ def candidate_features(
     return [e for e in ents if e.id in keep]
 
 
+def _merge_mountings(
+    groups: dict[tuple[Hashable, int, bytes], list[int]], many: int = 4,
+) -> dict[tuple[Hashable, int, bytes], list[int]]:
+    """Merge the groups of one (kind, size) when it comes from at least ``many`` sensor
+    mountings (a sonar ring): one group, predicted with per-row sensor poses."""
+    by_kind: dict[tuple[Hashable, int], list[tuple[Hashable, int, bytes]]] = {}
+    for key in groups:
+        by_kind.setdefault(key[:2], []).append(key)
+    out: dict[tuple[Hashable, int, bytes], list[int]] = {}
+    for kk, keys in by_kind.items():
+        if len(keys) >= many:
+            out[(kk[0], kk[1], b"")] = sorted(i for key in keys for i in groups[key])
+        else:
+            for key in keys:
+                out[key] = groups[key]
+    return out
+
+
 def individual_compatibility(
     ekf: Ekf,
     measurements: Sequence[Measurement],
@@ -217,10 +239,12 @@ def individual_compatibility(
     robot = state.robot.copy()
     lin = jacobian_points(ekf, features)
     Prr = P[:3, :3]
-    # measurements grouped by (kind, size, sensor mounting)
+    # measurements grouped by (kind, size, sensor mounting); a kind seen from many
+    # mountings (a sonar ring) makes one group with per-row sensor poses
     mgroups: dict[tuple[Hashable, int, bytes], list[int]] = {}
     for i, mm in enumerate(measurements):
         mgroups.setdefault((mm.kind, mm.dim, mm.sensor.tobytes()), []).append(i)
+    mgroups = _merge_mountings(mgroups)
     # features grouped by type
     fgroups: dict[str, list[int]] = {}
     for j, e in enumerate(features):
@@ -238,28 +262,43 @@ def individual_compatibility(
             if kind not in ft.measurement_kinds:
                 continue
             rows = np.array(rows_l, dtype=np.intp)
-            sensor = measurements[rows_l[0]].sensor
-            est = ft.predict(robot, X, kind, sensor)
-            jac = est if lin is None else ft.predict(lin[0], lin[1][cols], kind, sensor)
-            Hr = np.broadcast_to(jac.H_pose, (len(cols), k, 3))
-            Hf = np.broadcast_to(jac.H_feature, (len(cols), k, dim))
-            HrP = Hr @ Prr + Hf @ np.swapaxes(Prf, 1, 2)  # (f_g, k, 3): H P_{:, r}
-            HfP = Hr @ Prf + Hf @ Pff  # (f_g, k, d): H P_{:, f}
-            S0 = HrP @ np.swapaxes(Hr, 1, 2) + HfP @ np.swapaxes(Hf, 1, 2)  # (f_g, k, k)
+            sensors = np.stack([measurements[i].sensor for i in rows_l])  # (m_g, 3)
+            shared = bool(np.all(sensors == sensors[0]))
+            if shared:
+                sensor = sensors[0]
+                est = ft.predict(robot, X, kind, sensor)
+                jac = est if lin is None else ft.predict(lin[0], lin[1][cols], kind, sensor)
+                Hr = np.broadcast_to(jac.H_pose, (len(cols), k, 3))[None]
+                Hf = np.broadcast_to(jac.H_feature, (len(cols), k, dim))[None]
+                sps = np.broadcast_to(geo.compose(robot, sensor), sensors.shape)
+            else:  # one sensor pose per row: (m_g, f_g, ...) predictions
+                sps, Ja, _ = geo.compose(robot, sensors, jacobians=True)
+                est = ft.measure(sps[:, None, :], X[None], kind)
+                if lin is None:
+                    jac = est
+                else:
+                    spl, Ja, _ = geo.compose(lin[0], sensors, jacobians=True)
+                    jac = ft.measure(spl[:, None, :], lin[1][cols][None], kind)
+                g = (len(rows_l), len(cols), k)
+                Hr = np.broadcast_to(jac.H_pose, g + (3,)) @ Ja[:, None]
+                Hf = np.broadcast_to(jac.H_feature, g + (dim,))
+            HrP = Hr @ Prr + Hf @ np.swapaxes(Prf, 1, 2)  # (s, f_g, k, 3): H P_{:, r}
+            HfP = Hr @ Prf + Hf @ Pff  # (s, f_g, k, d): H P_{:, f}
+            S0 = HrP @ np.swapaxes(Hr, -1, -2) + HfP @ np.swapaxes(Hf, -1, -2)  # (s, f_g, k, k)
             Z = np.stack([measurements[i].z for i in rows_l])  # (m_g, k)
             Rm = np.stack([measurements[i].R for i in rows_l])  # (m_g, k, k)
-            nu = ft.innovation(Z[:, None, :], np.asarray(est.z)[None, :, :], kind)
-            S = S0[None] + Rm[:, None]
+            z_hat = np.asarray(est.z)[None, :, :] if shared else np.asarray(est.z)
+            nu = ft.innovation(Z[:, None, :], z_hat, kind)
+            S = S0 + Rm[:, None]
             S = 0.5 * (S + np.swapaxes(S, -1, -2))
             sol = np.linalg.solve(S, nu[..., None])[..., 0]
             dist = np.einsum("abk,abk->ab", nu, sol)
             if _overrides_pregate(ft):
                 pg = [a for a, i in enumerate(rows_l) if ft.pregates(measurements[i])]
                 if pg:
-                    sp = np.broadcast_to(geo.compose(robot, sensor), (len(pg), 3))
                     ok = np.asarray(ft.pregate_batch(X, [e.extent for e in ents],
                                                      [measurements[rows_l[a]] for a in pg],
-                                                     sp), dtype=bool)
+                                                     sps[pg]), dtype=bool)
                     dist[pg] = np.where(ok, dist[pg], np.inf)
             # each (measurement, feature) pair belongs to exactly one group
             d2[np.ix_(rows, cols)] = dist

@@ -12,12 +12,22 @@ Peaks are taken greedily: the strongest cell (votes summed over a 3 x 3 neighbou
 peak split across cell borders is not lost) becomes a hypothesis, its returns withdraw all
 their votes, and the next peak is searched, until none reaches the threshold. Lines are
 kept with ``rho >= 0`` (``(rho, theta)`` and ``(-rho, theta + pi)`` are one line).
+
+Cost: the evaluation of a candidate cell (a fit to the returns voting near it, which
+then gathers every alive return it explains; a refit; the model selection) depends only
+on the returns still alive among those it involved, so both stages are cached across
+rounds and redone only when one of those returns was taken by a hypothesis. A candidate
+whose gathered returns cannot outnumber the best hypothesis of the round skips the
+second stage (its score is at most their number). The fits are Gauss-Newton steps with
+the 2 x 2 normal equations solved in closed form.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import Enum, unique
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -50,6 +60,13 @@ class HoughConfig:
         candidates: peaks of each table examined per extracted hypothesis.
         beam_margin_deg: margin added to each side of a beam when testing whether a
             fitted feature lies inside it (specular echoes come from the beam's edge too).
+        line_selection_margin: when a point explains as many of a line candidate's
+            returns, the line is kept only if the point's sum of squared normalized
+            residuals is larger by at least this much. A wall's returns (nearly constant
+            ranges along the path) fit no point, but the returns of a corner seen far
+            ahead over a short baseline fit a line through the beam edges almost as well
+            as the point: such returns wait for a better vantage point rather than make
+            a spurious wall. (A point candidate only needs a smaller sum than the line.)
     """
 
     rho_cell: float = 0.05
@@ -61,6 +78,7 @@ class HoughConfig:
     batch_positions: int = 20
     candidates: int = 4
     beam_margin_deg: float = 5.0
+    line_selection_margin: float = 9.0
 
     def __post_init__(self) -> None:
         require(self.rho_cell > 0, "rho_cell", "must be > 0")
@@ -70,6 +88,7 @@ class HoughConfig:
         require(self.point_votes >= 2, "point_votes", "must be >= 2")
         require(self.min_positions >= 1, "min_positions", "must be >= 1")
         require(self.batch_positions >= 2, "batch_positions", "must be >= 2")
+        require(self.line_selection_margin >= 0, "line_selection_margin", "must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -149,18 +168,23 @@ class _Table:
         return m[alive[m]]
 
 
+def _wrap(a: Array) -> Array:
+    """Angles wrapped to ``[-pi, pi)`` (cheap form for the fits)."""
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
 def _residuals(kind: HypothesisKind, x: Array, P: Array, r: Array, w: Array,
                sig: Array) -> tuple[Array, NDArray[np.bool_]]:
     """Normalized range residuals of returns under a line ``(rho, theta)`` or point
     ``(x, y)``, and whether the feature lies inside each return's beam."""
     if kind is HypothesisKind.LINE:
-        res = x[0] - P[:, 0] * np.cos(x[1]) - P[:, 1] * np.sin(x[1]) - r
-        ang = geo.wrap_angle(x[1] - P[:, 2])
+        res = x[0] - P[:, 0] * math.cos(x[1]) - P[:, 1] * math.sin(x[1]) - r
+        ang = _wrap(x[1] - P[:, 2])
     else:
-        d = x - P[:, :2]
-        res = np.hypot(d[:, 0], d[:, 1]) - r
-        ang = geo.wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - P[:, 2])
-    return res / sig, np.abs(ang) <= w / 2
+        dx, dy = x[0] - P[:, 0], x[1] - P[:, 1]
+        res = np.sqrt(dx * dx + dy * dy) - r
+        ang = _wrap(np.arctan2(dy, dx) - P[:, 2])
+    return res / sig, np.abs(ang) <= 0.5 * w
 
 
 def _fit(kind: HypothesisKind, x0: Array, P: Array, r: Array, w: Array, sig: Array,
@@ -168,22 +192,41 @@ def _fit(kind: HypothesisKind, x0: Array, P: Array, r: Array, w: Array, sig: Arr
     """Gauss-Newton fit of a line ``(rho, theta)`` or point ``(x, y)`` to returns; returns
     the parameters, the inliers (within 3 sigma, and the feature inside each beam) and
     the mean squared normalized residual of the inliers."""
-    x = np.array(x0, dtype=float)
+    x0_, x1_ = float(x0[0]), float(x0[1])
+    px, py = P[:, 0], P[:, 1]
+    iw2 = 1.0 / (sig * sig)
+    sum_w = float(iw2.sum())
     for _ in range(iterations):
         if kind is HypothesisKind.LINE:
-            c, s_ = np.cos(x[1]), np.sin(x[1])
-            res = x[0] - P[:, 0] * c - P[:, 1] * s_ - r
-            J = np.column_stack([np.ones_like(r), P[:, 0] * s_ - P[:, 1] * c])
+            c, s_ = math.cos(x1_), math.sin(x1_)
+            res = x0_ - px * c - py * s_ - r
+            j1 = px * s_ - py * c
+            wj1 = iw2 * j1
+            a = sum_w + 1e-9  # d res / d rho = 1
+            b = float(wj1.sum())
+            g0 = float(np.dot(iw2, res))
         else:
-            d = x - P[:, :2]
-            dist = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)
+            dx, dy = x0_ - px, x1_ - py
+            dist = np.maximum(np.sqrt(dx * dx + dy * dy), 1e-9)
             res = dist - r
-            J = d / dist[:, None]
-        Jw = J / sig[:, None]
-        step = np.linalg.solve(Jw.T @ Jw + 1e-9 * np.eye(2), Jw.T @ (res / sig))
-        x -= step
-        if np.max(np.abs(step)) < 1e-6:
+            wj0 = iw2 * dx / dist
+            j1 = dy / dist
+            wj1 = iw2 * j1
+            a = float(np.dot(wj0, dx / dist)) + 1e-9
+            b = float(np.dot(wj0, j1))
+            g0 = float(np.dot(wj0, res))
+        # normal equations (J^T W J + 1e-9 I) step = J^T W res, 2 x 2, in closed form
+        c2 = float(np.dot(wj1, j1)) + 1e-9
+        g1 = float(np.dot(wj1, res))
+        det = a * c2 - b * b
+        if not det > 0:
             break
+        s0, s1 = (c2 * g0 - b * g1) / det, (a * g1 - b * g0) / det
+        x0_ -= s0
+        x1_ -= s1
+        if max(abs(s0), abs(s1)) < 1e-6:
+            break
+    x = np.array([x0_, x1_])
     z, inside = _residuals(kind, x, P, r, w, sig)
     inl = (np.abs(z) < 3.0) & inside
     chi = float(np.mean(z[inl] ** 2)) if inl.any() else np.inf
@@ -205,7 +248,8 @@ def hough_group(
     Candidate peaks of both tables are refined by a least-squares fit of their model to
     the returns that voted for them; a candidate is kept only when its model explains its
     returns better than the other model does (returns from a corner also vote for the lines
-    through the corner), and its score is the number of returns it explains within 3 sigma
+    through the corner): more of them, or as many with a smaller sum of squared normalized
+    residuals (by ``line_selection_margin`` for a line); and its score is the number of returns it explains within 3 sigma
     with the feature inside each return's beam.
 
     Args:
@@ -257,40 +301,86 @@ def hough_group(
     other = {HypothesisKind.LINE: HypothesisKind.POINT, HypothesisKind.POINT: HypothesisKind.LINE}
     alive = np.ones(k, dtype=bool)
     out: list[HoughHypothesis] = []
+    # (kind, cell) -> (returns stage 1 involved, its result): valid while all are alive
+    gathered: dict[tuple[HypothesisKind, int], tuple[NDArray[np.intp], Any]] = {}
+    # (kind, cell) -> (the stage-1 result it was computed from, its result)
+    scored: dict[tuple[HypothesisKind, int], tuple[Any, Any]] = {}
+
+    def gather(kind: HypothesisKind, table: _Table, need: int, ci: int
+               ) -> tuple[NDArray[np.intp], tuple[Array, NDArray[np.intp]] | None]:
+        """Stage 1 of a candidate cell: a fit to the alive returns voting in its
+        neighbourhood, then every alive return that fit explains: ``(x, returns)``."""
+        mem = table.members(ci, alive)
+        if mem.size < need:
+            return mem, None
+        x, inl, chi = _fit(kind, centre(kind, table.cells[ci]), P[mem], r[mem], w_fit[mem],
+                           sig[mem])
+        if not inl.any():
+            return mem, None
+        # every alive return the fitted feature explains joins, then one refit
+        live = np.flatnonzero(alive)
+        z, inside = _residuals(kind, x, P[live], r[live], w_fit[live], sig[live])
+        first = mem
+        mem = live[(np.abs(z) < 3.0) & inside]
+        involved = np.union1d(first, mem)
+        if mem.size < need:
+            return involved, None
+        return involved, (x, mem)
+
+    def score(kind: HypothesisKind, need: int, x: Array, mem: NDArray[np.intp]
+              ) -> tuple[Array, int, NDArray[np.intp]] | None:
+        """Stage 2: refit to the gathered returns and model selection: ``(x, n_in,
+        members)`` or None."""
+        x, inl, chi = _fit(kind, x, P[mem], r[mem], w_fit[mem], sig[mem], iterations=3)
+        n_in = int(inl.sum())
+        if n_in < need or np.unique(pos[mem[inl]]).size < cfg.min_positions:
+            return None
+        # the other model on the same returns: keep this one only if it explains more
+        alt_start = (_line_through(x, P[mem]) if kind is HypothesisKind.POINT
+                     else _point_on(x, P[mem], r[mem]))
+        _, inl2, chi2 = _fit(other[kind], alt_start, P[mem], r[mem], w_fit[mem], sig[mem])
+        n_alt = int(inl2.sum())
+        margin = cfg.line_selection_margin if kind is HypothesisKind.LINE else 0.0
+        if n_alt > n_in or (n_alt == n_in and n_alt * chi2 < n_in * chi + margin):
+            return None
+        return x, n_in, mem[inl]
+
+    def cached(key: tuple[HypothesisKind, int], compute: Any) -> Any:
+        hit = gathered.get(key)
+        if hit is None or not alive[hit[0]].all():
+            hit = compute()
+            gathered[key] = hit
+        return hit[1]
+
     while alive.sum() >= min(cfg.line_votes, cfg.point_votes):
-        best = None
+        # stage 1 for the strongest cells of both tables, in table order
+        cands = []
         for kind, (table, need) in tables.items():
             counts = table.counts(alive)
             for ci in np.argsort(counts)[::-1][:cfg.candidates]:
                 if counts[ci] < need / 3:
                     break
-                mem = table.members(int(ci), alive)
-                if mem.size < need:
-                    continue
-                x, inl, chi = _fit(kind, centre(kind, table.cells[ci]), P[mem], r[mem], w_fit[mem],
-                                   sig[mem])
-                if not inl.any():
-                    continue
-                # every alive return the fitted feature explains joins, then one refit
-                live = np.flatnonzero(alive)
-                z, inside = _residuals(kind, x, P[live], r[live], w_fit[live], sig[live])
-                mem = live[(np.abs(z) < 3.0) & inside]
-                if mem.size < need:
-                    continue
-                x, inl, chi = _fit(kind, x, P[mem], r[mem], w_fit[mem], sig[mem], iterations=3)
-                n_in = int(inl.sum())
-                if n_in < need or np.unique(pos[mem[inl]]).size < cfg.min_positions:
-                    continue
-                if best is not None and n_in <= best[2]:
-                    continue
-                # the other model on the same returns: keep this one only if it explains more
-                x0 = x if kind is HypothesisKind.POINT else None
-                alt_start = (_line_through(x0, P[mem]) if x0 is not None
-                             else _point_on(x, P[mem], r[mem]))
-                _, inl2, chi2 = _fit(other[kind], alt_start, P[mem], r[mem], w_fit[mem], sig[mem])
-                if inl2.sum() > n_in or (inl2.sum() == n_in and chi2 < chi):
-                    continue
-                best = (kind, x, n_in, mem[inl])
+                key = (kind, int(ci))
+                g = cached(key, lambda: gather(kind, table, need, int(ci)))
+                if g is not None:
+                    cands.append((len(cands), kind, need, key, g))
+        # stage 2 by number of gathered returns: the score cannot exceed it; ties go to
+        # the earlier candidate (table order, then votes)
+        best = None
+        best_rank = (0, 0)
+        for order, kind, need, key, g in sorted(cands, key=lambda c: -c[4][1].size):
+            x0, mem0 = g
+            if best is not None and (mem0.size, -order) <= best_rank:
+                break
+            hit = scored.get(key)
+            if hit is None or hit[0] is not g:
+                hit = (g, score(kind, need, x0, mem0))
+                scored[key] = hit
+            res = hit[1]
+            if res is None or (best is not None and (res[1], -order) <= best_rank):
+                continue
+            best = (kind, res[0], res[1], res[2])
+            best_rank = (res[1], -order)
         if best is None:
             break
         kind, x, n_in, members = best

@@ -20,8 +20,10 @@ ending with ``ipc_timestamp ipc_hostname logger_timestamp``:
   rem1..remm laser_x laser_y laser_theta robot_x robot_y robot_theta tv rv
   forward_safety side_safety turn_axis`` -- a scan with its own angles; the sensor pose
   on the robot is ``(-)robot (+) laser``;
-* ``SONAR cone n r1..rn [x y theta] * n`` -- a
-  :class:`~sensors.logs.common.SonarReturns` with the transducer poses when given.
+* ``SONAR cone n r1..rn [x y theta] * n`` -- a :class:`~sensors.logs.common.SonarReturns`
+  (a :class:`~sensors.sonar.SonarRing`; beam width ``cone``) with the transducer poses
+  when given (else None: a ring model's layout applies); ranges of 0 or at or beyond
+  ``sonar_max_range`` are no returns.
 
 Other message types (``NEFF``, ``SYNC``, ``TRUEPOS``, raw lasers, ...) are ignored and
 counted (``ignored_message:TYPE``). Time stamps that go backwards (the Intel log's

@@ -5,7 +5,7 @@ Every reader in :mod:`sensors.logs` is a streaming generator of *events* in time
 * motion: :class:`cmlkernel.types.Odometry` (robot-frame increment) or
   :class:`cmlkernel.types.Velocity`;
 * observations: :class:`cmlkernel.types.Detections`, :class:`sensors.laser.Scan`,
-  :class:`SonarReturns`;
+  :class:`sensors.sonar.SonarRing` (also known here as :data:`SonarReturns`);
 * reference: :class:`cmlkernel.types.GroundTruth` (full pose) and :class:`PositionFix`
   (position only, e.g. GPS).
 
@@ -38,6 +38,7 @@ from numpy.typing import NDArray
 from cmlkernel.errors import CmlError, ConfigError, DataFormatError
 from cmlkernel.types import Detections, GroundTruth, Odometry, Velocity
 from sensors.laser import Scan
+from sensors.sonar import SonarRing
 
 Array = NDArray[np.float64]
 T = TypeVar("T")
@@ -50,45 +51,12 @@ DATA_ENV = "CML_DATA"
 
 
 @dataclass(frozen=True, eq=False)
-class SonarReturns:
-    """One reading of a ring (or set) of sonar transducers.
-
-    Attributes:
-        time: time stamp (s).
-        ranges: ranges ``(n,)`` (m); entries where ``valid`` is False are meaningless.
-        valid: mask ``(n,)`` of usable returns (a no-echo or maximum reading is invalid).
-        sensors: poses of the transducers on the robot ``(n, 3)`` (x m, y m, heading rad),
-            or ``None`` when the log does not give them.
-        beam_width: full opening angle of a transducer's cone (rad), ``nan`` if unknown.
-        sensor_id: name of the ring.
+class SonarReturns(SonarRing):
+    """The readers' sonar event: a :class:`sensors.sonar.SonarRing` (one firing of a ring
+    or set of transducers: time, ranges, validity, transducer poses or None, beam width or
+    ``nan``, sensor id), under the name the log readers have always used. It adds nothing:
+    everything that takes a ``SonarRing`` (the sonar front end, its measurements) takes it.
     """
-
-    time: float
-    ranges: Array
-    valid: NDArray[np.bool_]
-    sensors: Array | None = None
-    beam_width: float = float("nan")
-    sensor_id: str = "sonar"
-
-    def __post_init__(self) -> None:
-        r = np.asarray(self.ranges, dtype=float)
-        v = np.asarray(self.valid, dtype=bool)
-        if r.ndim != 1 or v.shape != r.shape:
-            raise DataFormatError(
-                f"sonar at t={self.time}: ranges {r.shape} and valid {v.shape} must be equal 1-D"
-            )
-        object.__setattr__(self, "ranges", r)
-        object.__setattr__(self, "valid", v & np.isfinite(r))
-        if self.sensors is not None:
-            s = np.asarray(self.sensors, dtype=float)
-            if s.shape != (r.size, 3):
-                raise DataFormatError(
-                    f"sonar at t={self.time}: sensor poses must be ({r.size}, 3), got {s.shape}"
-                )
-            object.__setattr__(self, "sensors", s)
-
-    def __len__(self) -> int:
-        return int(self.ranges.size)
 
 
 @dataclass(frozen=True, eq=False)

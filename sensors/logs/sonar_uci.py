@@ -8,8 +8,10 @@ steps (the data's own description), so transducer ``k`` (from 0) looks along
 ``-k * 2 pi / 24`` in the robot frame (anticlockwise angles), mounted on a circle of
 ``ring_radius`` around the robot centre. A reading at ``max_range`` is a no-echo.
 
-Yields :class:`~sensors.logs.common.SonarReturns`; the label of each row is available
-from :meth:`UciSonarReader.rows`.
+Yields :class:`~sensors.logs.common.SonarReturns` events -- :class:`~sensors.sonar.SonarRing`
+firings (readings at or beyond ``max_range``, or below ``min_range``, are no returns); the label of each row is available from
+:meth:`UciSonarReader.rows`, and :meth:`UciSonarConfig.model` gives the ring model that
+turns a reading into range measurements.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from sensors.logs.common import (
     dataset_path,
     floats,
 )
+from sensors.sonar import SonarRingModel
 
 #: Folder of the dataset inside the data folder.
 SUBDIR = "sonar_ring_uci"
@@ -47,7 +50,10 @@ class UciSonarConfig:
         ring_radius: radius of the circle the transducers sit on (m; the SCITOS G5 body
             is about 0.58 m across -- a default to check, not a published figure).
         max_range: a reading at or beyond this is a no-echo (m).
+        min_range: a reading below this is no return (m; the Polaroid-like default of
+            0.15 m is to check, the data's shortest reading is 0.34 m).
         beam_width: full opening angle of one transducer (rad).
+        sigma_range_frac: range noise as a fraction of the reading (a default to check).
     """
 
     n_sensors: int = 24
@@ -55,7 +61,9 @@ class UciSonarConfig:
     clockwise: bool = True
     ring_radius: float = 0.29
     max_range: float = 5.0
+    min_range: float = 0.15
     beam_width: float = float(np.deg2rad(30.0))
+    sigma_range_frac: float = 0.01
 
     def __post_init__(self) -> None:
         if self.n_sensors < 1 or not self.rate > 0:
@@ -67,6 +75,14 @@ class UciSonarConfig:
         h = (-1.0 if self.clockwise else 1.0) * k * (2 * np.pi / self.n_sensors)
         h = (h + np.pi) % (2 * np.pi) - np.pi
         return np.stack([self.ring_radius * np.cos(h), self.ring_radius * np.sin(h), h], -1)
+
+    def model(self) -> SonarRingModel:
+        """The ring as a :class:`~sensors.sonar.SonarRingModel` (layout, range limits,
+        noise), e.g. for :meth:`~sensors.sonar.SonarRing.measurements`."""
+        return SonarRingModel(count=self.n_sensors, radius=self.ring_radius,
+                              beam_width_deg=float(np.rad2deg(self.beam_width)),
+                              min_range=self.min_range, max_range=self.max_range,
+                              sigma_range_frac=self.sigma_range_frac, clockwise=self.clockwise)
 
 
 class UciSonarReader:
@@ -116,7 +132,7 @@ class UciSonarReader:
                 SonarReturns(
                     time=k / cfg.rate,
                     ranges=r,
-                    valid=(r > 0) & (r < cfg.max_range),
+                    valid=(r >= cfg.min_range) & (r < cfg.max_range),
                     sensors=poses,
                     beam_width=cfg.beam_width,
                     sensor_id="ring",

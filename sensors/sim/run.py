@@ -179,6 +179,10 @@ def simulate(
     r_scale2 = scenario.measurement_noise_scale**2
 
     cml = Cml(scenario.filter, traj.poses[0], record=record)
+    for s in sensors:  # front ends that take part in the filter (sonar grouping)
+        attach = getattr(s, "attach", None)
+        if callable(attach):
+            attach(cml)
 
     def true_feature(ent: Entity) -> Array | None:
         return true_feature_state(world, ent.ftype or "", ent.label)

@@ -31,6 +31,7 @@ from cmlkernel.pipeline import FilterConfig
 from cmlkernel.types import Velocity
 from sensors.regions_config import RegionsConfig
 from sensors.sim import laser_sensor  # noqa: F401  (registers sensor type "laser")
+from sensors.sim import sonar_sensor  # noqa: F401  (registers sensor type "sonar_ring")
 from sensors.sim.sensors import SensorConfig
 from sensors.sim.trajectory import TrajectoryConfig
 from sensors.sim.world import WorldConfig

@@ -1,0 +1,395 @@
+"""The sonar front end: ring firings -> range returns, and Hough grouping of the returns
+nobody explains into candidate features for delayed mapping (paper 001, sections 3-4).
+
+Sonar CML works as follows.
+
+1. Each firing of the ring (:class:`~sensors.sonar.SonarRing`) becomes one range-only
+   measurement per valid return (:meth:`SonarFrontEnd.measurements`), carrying the beam
+   width and a margin, so that the line and point features pre-gate it by the beam.
+2. The filter pairs returns with mapped features by joint compatibility (JCBB) and updates.
+3. The returns left unpaired are buffered by the delayed initializer
+   (:class:`cmlkernel.delayed.DelayedInitializer`) with the trajectory state (a copy of the
+   robot pose in the state) they were taken from.
+4. Every ``every`` new trajectory states this front end -- the initializer's candidate
+   source -- runs the Hough perceptual grouping (:func:`sensors.extract.hough.hough_group`)
+   over the buffered returns of the newest ``hough.batch_positions`` trajectory states,
+   with the transducer poses taken from the *current* estimates of those states. Each line
+   or point hypothesis, whose returns come from several trajectory states, becomes a
+   :class:`~cmlkernel.delayed.Candidate`: the feature type, the returns that voted, the
+   hypothesis as the starting state, and two initializing subsets -- three returns spread
+   along the feature, and all of them. The initializer keeps the better-conditioned
+   initialization that the most returns support, adds the feature with the cross-
+   covariances of every trajectory state used, batch-updates with the rest of the set
+   that passes the joint chi-square test, and releases the trajectory states no buffered
+   return refers to any more.
+
+A hypothesis is passed on only when its returns constrain it well, in physical terms: the
+feet of a line's returns span ``min_line_extent`` along the line, and a point's range
+Jacobian (the unit vectors from its transducers, whitened by the range noise) has a
+condition number of at most ``max_point_condition`` -- the paper's "well-conditioned"
+rule, for a state in metres. (The delayed initializer's own condition number of a line
+in ``(rho, theta)`` grows with the line's distance from the map origin, so sonar
+scenarios raise ``delayed.max_condition`` and rely on this screen.)
+
+Free space: the robot cannot drive through a wall nor over a corner. Each step, a line
+feature whose mapped extent (lengthened by the ring radius at each end) the robot's
+estimated path crossed since the last step, or a point feature within the ring radius
+of that path, is removed from the map (``prune_free_space``): such features come from
+returns that fit them by chance (a corner far ahead fits a line across the corridor).
+
+:meth:`SonarFrontEnd.attach` installs the front end in a pipeline whose initialization is
+delayed; it keeps the rings it turned into measurements (:attr:`SonarFrontEnd.rings`) for
+the plots of raw returns over the map (:mod:`sensors.sonar_outputs`).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cmlkernel import geometry as geo
+from cmlkernel.config import require
+from cmlkernel.errors import ConfigError
+from cmlkernel.feature import get_feature_type
+from cmlkernel.types import Measurement, MeasurementKind
+from sensors.extract.hough import HoughConfig, HoughHypothesis, HypothesisKind, hough_group
+from sensors.sonar import SonarRing, SonarRingModel
+
+if TYPE_CHECKING:
+    from cmlkernel.delayed import Candidate, DelayedInitializer
+    from cmlkernel.pipeline import Cml
+
+Array = NDArray[np.float64]
+
+log = logging.getLogger(__name__)
+log.addHandler(logging.NullHandler())
+
+#: feature type of each hypothesis kind
+FEATURE_OF = {HypothesisKind.LINE: "line", HypothesisKind.POINT: "point"}
+
+
+@dataclass(frozen=True)
+class SonarFrontEndConfig:
+    """Sonar front-end options (the scenario's ``frontend`` key of a ``sonar_ring``).
+
+    Attributes:
+        hough: the grouping parameters; ``hough.batch_positions`` is the number of newest
+            trajectory states whose buffered returns make one batch (about 20).
+        every: run the grouping once this many new trajectory states have been added
+            since the last run (batches overlap when it is below ``batch_positions``).
+        beam_margin_deg: margin (deg) each side of a beam within which a mapped feature
+            may have answered; the features' beam pre-gates read it from the returns.
+        min_line_extent: least spread (m) of the feet of a line hypothesis's returns
+            along the line.
+        max_point_condition: largest condition number (>= 1) of a point hypothesis's
+            whitened range Jacobian (10: the bearings to its transducers spread over
+            about 20 deg; returns taken moving straight towards a point do not fix it).
+        subset_size: returns in the spread initializing subset.
+        prune_free_space: remove features the robot's estimated path runs through.
+        keep_rings: keep the rings turned into measurements (for the plots).
+    """
+
+    hough: HoughConfig = field(default_factory=HoughConfig)
+    every: int = 5
+    beam_margin_deg: float = 5.0
+    min_line_extent: float = 0.4
+    max_point_condition: float = 10.0
+    subset_size: int = 3
+    prune_free_space: bool = True
+    keep_rings: bool = True
+
+    def __post_init__(self) -> None:
+        require(isinstance(self.every, int) and self.every >= 1, "every",
+                f"must be an integer >= 1, got {self.every!r}")
+        require(0 <= self.beam_margin_deg < 90, "beam_margin_deg",
+                f"must be in [0, 90), got {self.beam_margin_deg}")
+        require(self.min_line_extent >= 0, "min_line_extent", "must be >= 0 m")
+        require(self.max_point_condition >= 1, "max_point_condition", "must be >= 1")
+        require(isinstance(self.subset_size, int) and self.subset_size >= 2, "subset_size",
+                f"must be an integer >= 2, got {self.subset_size!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class RingRecord:
+    """The valid returns of one firing as the filter got them: the step they were taken
+    at, time (s), transducer indices ``(k,)``, ranges ``(k,)`` (m), transducer poses on
+    the robot ``(k, 3)``, beam width (rad) and simulated labels (or None)."""
+
+    step: int
+    time: float
+    transducers: NDArray[np.intp]
+    ranges: Array
+    mounts: Array
+    beam_width: float
+    labels: tuple[int | None, ...]
+
+
+@dataclass
+class SonarFrontEndStats:
+    """Counters of a run (``summary.json`` gets :meth:`SonarFrontEnd.summary`)."""
+
+    rings: int = 0
+    returns: int = 0
+    groupings: int = 0
+    grouped_returns: int = 0
+    hypotheses: Counter[str] = field(default_factory=Counter)
+    screened: Counter[str] = field(default_factory=Counter)
+    pruned: Counter[str] = field(default_factory=Counter)
+    grouping_ms: list[float] = field(default_factory=list)
+
+
+def _is_sonar(m: Measurement) -> bool:
+    return m.kind == MeasurementKind.RANGE and "beam_width" in (m.attrs or {})
+
+
+class SonarFrontEnd:
+    """Turns ring firings into range returns and groups unexplained returns (see module).
+
+    Args:
+        model: the ring (noise, range limits, and the layout of rings that carry none).
+        config: :class:`SonarFrontEndConfig`.
+        sensor_id: only buffered returns of this sensor are grouped (None: every sonar
+            return).
+    """
+
+    def __init__(self, model: SonarRingModel, config: SonarFrontEndConfig | None = None,
+                 sensor_id: str | None = None):
+        self.model = model
+        self.config = config or SonarFrontEndConfig()
+        self.sensor_id = sensor_id
+        self.rings: list[RingRecord] = []
+        self.stats = SonarFrontEndStats()
+        self._states_seen: set[int] = set()
+        self._new_states = 0
+        self._chained: Any = None
+        self._last_robot: Array | None = None
+
+    # ---- returns -----------------------------------------------------------------------
+    @property
+    def beam_margin(self) -> float:
+        """The beam margin (rad)."""
+        return float(np.deg2rad(self.config.beam_margin_deg))
+
+    def measurements(self, ring: SonarRing, step: int = 0) -> list[Measurement]:
+        """The valid returns of ``ring`` (taken at filter step ``step``) as range-only
+        measurements (:meth:`sensors.sonar.SonarRing.measurements` with this front end's
+        beam margin); the ring is kept for the plots."""
+        ms = ring.measurements(self.model, self.beam_margin)
+        self.stats.rings += 1
+        self.stats.returns += len(ms)
+        if self.config.keep_rings and ms:
+            idx = np.array([m.attrs["transducer"] for m in ms], dtype=np.intp)
+            self.rings.append(RingRecord(
+                int(step), float(ring.time), idx, np.array([m.z[0] for m in ms]),
+                np.stack([m.sensor for m in ms]), float(ms[0].attrs["beam_width"]),
+                tuple(m.label for m in ms)))
+        return ms
+
+    # ---- installation ------------------------------------------------------------------
+    def attach(self, cml: Cml) -> None:
+        """Install this front end as the candidate source of ``cml``'s delayed
+        initializer (chaining any source already there). With ``filter.delayed.grouping:
+        auto`` the initializer's own geometric grouping is turned off: sonar returns are
+        grouped here.
+
+        Raises:
+            ConfigError: the pipeline's initialization is not delayed.
+        """
+        from cmlkernel.delayed import DelayedInitializer, Grouping
+
+        init = cml.initializer
+        if not isinstance(init, DelayedInitializer):
+            raise ConfigError("sonar CML groups returns over several robot positions: it "
+                              "needs initialization: delayed", key="filter.initialization")
+        if init.candidate_source is not self:
+            self._chained = init.candidate_source
+            init.candidate_source = self
+        if init.config.grouping is Grouping.AUTO:
+            init.grouping = Grouping.EXTERNAL
+
+    # ---- candidate source --------------------------------------------------------------
+    def __call__(self, initializer: DelayedInitializer, cml: Cml,
+                 fresh: Sequence[int]) -> Iterator[Candidate]:
+        """Candidates for this step: the Hough hypotheses of the newest batch, when
+        ``every`` new trajectory states have been added since the last grouping."""
+        if self._chained is not None:
+            yield from self._chained(initializer, cml, fresh)
+        if self.config.prune_free_space:
+            self.prune_free_space(cml)
+        states = initializer.trajectory_states
+        for pid in states:
+            if pid not in self._states_seen:
+                self._states_seen.add(pid)
+                self._new_states += 1
+        self._states_seen.intersection_update(states)
+        if self._new_states < self.config.every:
+            return
+        self._new_states = 0
+        yield from self.candidates(initializer, cml, states[-self.config.hough.batch_positions:])
+
+    def candidates(self, initializer: DelayedInitializer, cml: Cml,
+                   pose_ids: Sequence[int]) -> list[Candidate]:
+        """Group the buffered sonar returns taken at the trajectory states ``pose_ids``
+        and turn the hypotheses that pass the geometric screen into candidates."""
+        import time
+
+        from cmlkernel.delayed import Candidate
+
+        t0 = time.perf_counter()
+        wanted = set(pose_ids)
+        batch = [b for b in initializer.buffer.values()
+                 if b.pose_id in wanted and _is_sonar(b.measurement)
+                 and (self.sensor_id is None or b.measurement.sensor_id == self.sensor_id)]
+        if len(batch) < min(self.config.hough.line_votes, self.config.hough.point_votes):
+            return []
+        state = cml.state
+        off = np.array([state.entity(b.pose_id).offset for b in batch])
+        poses = state.mean[off[:, None] + np.arange(3)]
+        mounts = np.stack([b.measurement.sensor for b in batch])
+        sp = geo.compose(poses, mounts)
+        r = np.array([b.measurement.z[0] for b in batch])
+        w = np.array([float(b.measurement.attrs["beam_width"]) for b in batch])
+        sig = np.sqrt(np.array([b.measurement.R[0, 0] for b in batch]))
+        pos = np.array([b.pose_id for b in batch])
+        hyps = hough_group(sp, r, w, pos, self.config.hough, sigma=sig)
+        out: list[Candidate] = []
+        for h in hyps:
+            kind = h.kind.value
+            self.stats.hypotheses[kind] += 1
+            reason = self._screen(h, sp, sig)
+            if reason is not None:
+                self.stats.screened[reason] += 1
+                continue
+            ids = tuple(batch[i].id for i in h.members)
+            spread = tuple(batch[i].id for i in self._spread_subset(h, sp))
+            out.append(Candidate(get_feature_type(FEATURE_OF[h.kind]), ids,
+                                 x0=np.asarray(h.params, dtype=float),
+                                 subsets=(spread, ids)))
+            self.stats.grouped_returns += len(ids)
+        self.stats.groupings += 1
+        self.stats.grouping_ms.append((time.perf_counter() - t0) * 1e3)
+        log.debug("sonar grouping over %d returns: %d hypotheses, %d candidates",
+                  len(batch), len(hyps), len(out))
+        return out
+
+    # ---- free space --------------------------------------------------------------------
+    def prune_free_space(self, cml: Cml) -> list[int]:
+        """Remove the features the robot's estimated path ran through since the last call
+        (see the module); returns their ids."""
+        robot = cml.state.robot.copy()
+        prev, self._last_robot = self._last_robot, robot
+        if prev is None:
+            return []
+        a, b = prev[:2], robot[:2]
+        rad = self.model.radius
+        gone = []
+        for e in cml.state.features():
+            x = cml.state.x(e.id)
+            if e.ftype == "line" and e.extent is not None:
+                p, q = np.asarray(e.extent, dtype=float)
+                d = q - p
+                n = float(np.hypot(d[0], d[1]))
+                u = d / n if n > 0 else np.array([-np.sin(x[1]), np.cos(x[1])])
+                if _segments_cross(a, b, p - rad * u, q + rad * u):
+                    gone.append((e.id, "line"))
+            elif e.ftype == "point" and _point_segment_distance(x[:2], a, b) < rad:
+                gone.append((e.id, "point"))
+        if gone:
+            cml.state.remove(*[fid for fid, _ in gone])
+            for _, kind in gone:
+                self.stats.pruned[kind] += 1
+            log.debug("free space: removed features %s", [fid for fid, _ in gone])
+        return [fid for fid, _ in gone]
+
+    # ---- screening ---------------------------------------------------------------------
+    def _screen(self, h: HoughHypothesis, sp: Array, sig: Array) -> str | None:
+        """Why a hypothesis is too poorly constrained to initialize (None: it is not)."""
+        P = sp[h.members]
+        if h.kind is HypothesisKind.LINE:
+            a = _along(h.params, P[:, :2])
+            if float(a.max() - a.min()) < self.config.min_line_extent:
+                return "line_extent"
+            return None
+        if point_condition(h.params, P[:, :2], sig[h.members]) > self.config.max_point_condition:
+            return "point_condition"
+        return None
+
+    def _spread_subset(self, h: HoughHypothesis, sp: Array) -> NDArray[np.intp]:
+        """Members (indices into the batch) spread along the feature: the extremes and
+        evenly spaced ones between, by position along a line or bearing from a point."""
+        P = sp[h.members]
+        key = (_along(h.params, P[:, :2]) if h.kind is HypothesisKind.LINE
+               else geo.wrap_angle(_bearings(h.params, P[:, :2]) - _mean_angle(
+                   _bearings(h.params, P[:, :2]))))
+        order = np.argsort(key, kind="stable")
+        n = min(self.config.subset_size, order.size)
+        picks = np.unique(np.round(np.linspace(0, order.size - 1, n)).astype(int))
+        return np.asarray(h.members)[order[picks]]
+
+    # ---- diagnostics -------------------------------------------------------------------
+    def summary(self) -> dict[str, Any]:
+        """Figures for ``summary.json``."""
+        s = self.stats
+        ms = np.asarray(s.grouping_ms)
+        return {
+            "sonar_rings": s.rings,
+            "sonar_returns": s.returns,
+            "sonar_groupings": s.groupings,
+            "sonar_grouped_returns": s.grouped_returns,
+            "sonar_hypotheses": dict(sorted(s.hypotheses.items())),
+            "sonar_screened": dict(sorted(s.screened.items())),
+            "sonar_pruned": dict(sorted(s.pruned.items())),
+            "sonar_grouping_ms_median": float(np.median(ms)) if ms.size else float("nan"),
+        }
+
+
+def _segments_cross(a: Array, b: Array, p: Array, q: Array) -> bool:
+    """Whether segments ``a``-``b`` and ``p``-``q`` (points ``(2,)``) intersect."""
+    def side(o: Array, s: Array, t: Array) -> float:
+        return float((s[0] - o[0]) * (t[1] - o[1]) - (s[1] - o[1]) * (t[0] - o[0]))
+
+    d1, d2 = side(p, q, a), side(p, q, b)
+    d3, d4 = side(a, b, p), side(a, b, q)
+    return d1 * d2 < 0 and d3 * d4 < 0
+
+
+def _point_segment_distance(x: Array, a: Array, b: Array) -> float:
+    """Distance (m) from point ``x`` to the segment ``a``-``b``."""
+    d = b - a
+    dd = float(d @ d)
+    t = 0.0 if dd == 0 else min(max(float((x - a) @ d) / dd, 0.0), 1.0)
+    e = x - (a + t * d)
+    return float(np.hypot(e[0], e[1]))
+
+
+def _along(line: Array, pts: Array) -> Array:
+    """Coordinates (m) of points ``(k, 2)`` along a line ``(rho, theta)``."""
+    return pts @ np.array([-np.sin(line[1]), np.cos(line[1])])
+
+
+def _bearings(point: Array, pts: Array) -> Array:
+    """Bearings (rad) from ``point`` to points ``(k, 2)``."""
+    d = pts - np.asarray(point, dtype=float)[:2]
+    return np.arctan2(d[:, 1], d[:, 0])
+
+
+def point_condition(point: Array, sensors: Array, sigma: Array) -> float:
+    """Condition number of the whitened range Jacobian of a point ``(2,)`` seen from
+    sensor positions ``(k, 2)`` with range stds ``(k,)`` (m): rows ``u_i / sigma_i``,
+    ``u_i`` the unit vector from sensor ``i`` to the point (``inf`` when singular)."""
+    d = np.asarray(point, dtype=float)[:2] - sensors
+    u = d / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)[:, None]
+    sv = np.linalg.svd(u / sigma[:, None], compute_uv=False)
+    return float(sv[0] / sv[-1]) if sv.size == 2 and sv[-1] > 1e-12 * sv[0] else float("inf")
+
+
+def _mean_angle(a: Array) -> float:
+    return float(np.arctan2(np.mean(np.sin(a)), np.mean(np.cos(a))))
+
+
