@@ -113,8 +113,7 @@ class DelayedConfig:
             from the newest one; measurements taken closer are not buffered (counted as
             ``thinned``). Default 0.25 m.
         max_buffered_per_candidate: most buffered measurements kept for one candidate
-            feature (a label group; the newest of a candidate set passed in), the oldest
-            dropped beyond. Default 30.
+            feature (a label group), the oldest dropped beyond. Default 30.
         batch_gate_probability: probability in (0, 1) of the chi-square gates of the batch
             update (joint test of buffered measurements against the new feature), of the
             duplicate test and of the least-squares residual test. Default 0.99.
@@ -221,12 +220,15 @@ class Candidate:
         x0: optional starting state ``(dim,)`` for least squares (a Hough cell centre).
         subsets: optional initializing subsets (tuples of buffered ids) to evaluate
             instead of the default enumeration.
+        strict: the subsets are unvouched guesses (see
+            :meth:`DelayedInitializer.initialize_from_candidates`).
     """
 
     feature_type: FeatureType | str
     buffered_ids: tuple[int, ...]
     x0: Array | None = None
     subsets: tuple[tuple[int, ...], ...] | None = None
+    strict: bool = False
 
 
 #: ``source(initializer, cml, fresh_ids) -> candidates``: called each step after the new
@@ -498,17 +500,48 @@ class _Support:
         S = H @ C @ H.T + R
         return nu, 0.5 * (S + S.T), starts
 
-    def condition(self) -> float:
+    def condition(self, without: BufferedMeasurement | None = None) -> float:
         """Condition number of the whitened measurement Jacobian of the initializing
         subset and the accepted members at ``x_lin`` (how well all the measurements used
         determine the feature; near-collinear views stay ill conditioned even when the
-        noisy pair happened to intersect at a good angle)."""
-        bs = list(self.subset) + [self.members[k] for k in self.accepted_rows]
+        noisy pair happened to intersect at a good angle), optionally ``without`` one of
+        them."""
+        bs = [b for b in list(self.subset) + [self.members[k] for k in self.accepted_rows]
+              if b is not without]
         _, _, A = self.fit(bs, 0)
         w = np.linalg.eigvalsh(0.5 * (A + A.T))
         if not np.all(np.isfinite(w)) or w[0] <= w[-1] * 1e-14:
             return float("inf")
         return float(np.sqrt(w[-1] / w[0]))
+
+    def seeds_consistent(self, max_condition: float, steps: int) -> bool:
+        """Whether every initializing measurement agrees with the feature estimated from
+        the accepted members alone (which must determine it, condition number at most
+        ``max_condition``): its innovation there, with the variance of that estimate, of
+        its pose and of the measurement, inside the individual gate."""
+        acc = [self.members[k] for k in self.accepted_rows]
+        if not acc:
+            return False
+        x, _, A = self.fit(acc, steps)
+        w = np.linalg.eigvalsh(0.5 * (A + A.T))
+        if not np.all(np.isfinite(w)) or w[0] <= 0 or np.sqrt(w[-1] / w[0]) > max_condition:
+            return False
+        Pf = np.linalg.solve(A, np.eye(A.shape[0]))  # covariance of the estimate (dim, dim)
+        state, ft = self.state, self.ft
+        for b in self.subset:
+            m = b.measurement
+            pose_sl = state.slice(b.pose_id)
+            pred = ft.predict(state.mean[pose_sl], x, m.kind, m.sensor)
+            nu = ft.innovation(m.z, pred.z, m.kind)
+            S = (m.R + pred.H_feature @ Pf @ pred.H_feature.T
+                 + pred.H_pose @ state.cov[pose_sl, pose_sl] @ pred.H_pose.T)
+            try:
+                d2 = float(nu @ np.linalg.solve(S, nu))
+            except np.linalg.LinAlgError:
+                return False
+            if not d2 <= self.chi2(m.dim):
+                return False
+        return True
 
     def joint_nis(self, rows: Sequence[int]) -> float | None:
         """Joint NIS of the members ``rows`` (None if their ``S`` is not PD)."""
@@ -599,7 +632,8 @@ class DelayedInitializer:
         new: list[int] = []
         for cand, key in self._candidates(cml, fresh):
             out = self.initialize_from_candidates(cml, cand.feature_type, cand.buffered_ids,
-                                                  cand.x0, subsets=cand.subsets)
+                                                  cand.x0, subsets=cand.subsets,
+                                                  strict=cand.strict)
             if out.feature_id is not None:
                 new.append(out.feature_id)
                 self._retry.pop(key, None)
@@ -760,7 +794,7 @@ class DelayedInitializer:
         ft = get_feature_type(a.ftype)
         state = cml.state
         if ft.initialize(state.x(a.pose_id), a.measurement) is not None:
-            return Candidate(ft, ids, subsets=((a.id,),))
+            return Candidate(ft, ids, subsets=((a.id,),), strict=True)
         here = state.x(a.pose_id)[:2]
         base = {}
         for b in same:
@@ -773,7 +807,7 @@ class DelayedInitializer:
             return None
         chosen = set(partners)
         subsets = tuple((b.id, a.id) for b in same if b.pose_id in chosen)
-        return Candidate(ft, ids, subsets=subsets)
+        return Candidate(ft, ids, subsets=subsets, strict=True)
 
     # ---- one candidate -----------------------------------------------------------------
     def initialize_from_candidates(
@@ -784,6 +818,7 @@ class DelayedInitializer:
         x0: Array | None = None,
         *,
         subsets: Sequence[Sequence[int]] | None = None,
+        strict: bool = False,
     ) -> InitOutcome:
         """Initialize one feature from a candidate set of buffered measurements.
 
@@ -798,14 +833,16 @@ class DelayedInitializer:
         Args:
             cml: the pipeline (state, EKF, update and add_feature).
             feature_type: the type of the new feature (instance or registered name).
-            buffered_ids: ids in :attr:`buffer` (unknown ids are ignored; at most the
-                newest ``max_buffered_per_candidate`` are used).
+            buffered_ids: ids in :attr:`buffer` (unknown ids are ignored).
             x0: optional starting state for least squares (types without a closed form).
             subsets: optional initializing subsets (tuples of buffered ids) to evaluate;
                 default: the newest member alone when one measurement determines the
                 feature, else the newest with each other member, largest baseline first
                 (``max_subsets``), or least squares over all members when the type has
                 no closed form.
+            strict: the subsets are guesses nobody vouches for (the built-in geometric
+                grouping pairs measurements of possibly different features): also require
+                the initialization to survive dropping either seed (see :meth:`_choose`).
 
         Returns:
             the :class:`InitOutcome`.
@@ -814,11 +851,10 @@ class DelayedInitializer:
         cfg = self.config
         members = [self.buffer[i] for i in dict.fromkeys(buffered_ids) if i in self.buffer]
         members.sort(key=lambda b: b.id)
-        members = members[-cfg.max_buffered_per_candidate:]
         if len(members) < cfg.min_measurements:
             return InitOutcome(None, Refusal.TOO_FEW)
         options, reasons = self._options(cml, ft, members, x0, subsets)
-        chosen, reason = self._choose(cml, ft, members, options, reasons)
+        chosen, reason = self._choose(cml, ft, members, options, reasons, strict)
         tested = sum(o.sup is not None for o in options)
         if chosen is None:
             reason = reason or Refusal.TOO_FEW
@@ -943,7 +979,7 @@ class DelayedInitializer:
     # ---- choice: support by the other members, disambiguation, conditioning -------------
     def _choose(
         self, cml: Cml, ft: FeatureType, members: list[BufferedMeasurement],
-        options: list[_Option], reasons: Counter[Refusal],
+        options: list[_Option], reasons: Counter[Refusal], strict: bool = False,
     ) -> tuple[_Option | None, Refusal | None]:
         """The option to initialize from, or None and the reason.
 
@@ -992,8 +1028,19 @@ class DelayedInitializer:
             return None, Refusal.ILL_CONDITIONED if ill else Refusal.TOO_FEW
         best = max(o.support for o in valid)
         choice = min((o for o in valid if o.support == best), key=lambda o: o.condition)
-        if not label_mode and self._duplicate(cml, ft, choice):
-            return None, Refusal.DUPLICATE
+        if strict and choice.method == "closed_form":
+            # a wrong seed (measurements of two features) can gather support along one of
+            # them: the feature must stay determined without either seed, and each seed
+            # must agree with the feature the supporters give
+            assert choice.sup is not None
+            if any(choice.sup.condition(b) > cfg.max_condition for b in choice.subset):
+                return None, Refusal.ILL_CONDITIONED
+            if not choice.sup.seeds_consistent(cfg.max_condition,
+                                               max(cfg.refine_iterations, 5)):
+                return None, Refusal.INCONSISTENT
+        if not label_mode:
+            if self._duplicate(cml, ft, choice):
+                return None, Refusal.DUPLICATE
         return choice, None
 
     def _beats(self, cml: Cml, ft: FeatureType, o: _Option, alt: _Option,

@@ -529,3 +529,23 @@ def test_bad_delayed_options_name_the_key(key, value):
     with pytest.raises(ConfigError) as e:
         from_mapping(FilterConfig, {"delayed": {key: value}})
     assert e.value.key == f"delayed.{key}"
+
+
+def test_geometric_grouping_maps_unlabeled_bearings_without_spurious_features():
+    """No labels: candidates are seeded by pairs of a new bearing with the bearings of the
+    trajectory states of largest baseline and supported by the rest of the buffer."""
+    lms = np.array([[8.0, 6.0], [-6.0, 9.0], [2.0, -9.0]])
+    cfg = FilterConfig(initialization=InitializationMode.DELAYED, association="jcbb",
+                       delayed=DelayedConfig(min_measurements=6))
+    cml = Cml(cfg, record=False)
+    assert cml.initializer.grouping is Grouping.GEOMETRIC
+    rng = np.random.default_rng(4)
+    step = _odo(0.5, 0.0, 0.1, sig=0.005)
+    for _ in range(70):
+        _observe(cml, step, lambda q: [_bearing(q, p, label=None, noise=rng.normal(0, SIG_B))
+                                       for p in lms])
+    est = np.array([cml.state.x(e.id) for e in cml.state.features()])
+    assert est.shape == (3, 2)
+    err = np.min(np.linalg.norm(est[:, None, :] - lms[None], axis=-1), axis=0)
+    assert np.all(err < 0.3), err
+    assert len(cml.initializer.trajectory_states) <= cml.config.delayed.window
