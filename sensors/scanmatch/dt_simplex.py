@@ -22,9 +22,9 @@ from numpy.typing import NDArray
 from scipy.optimize import minimize
 
 from cmlkernel import geometry as geo
-from cmlkernel.errors import ConfigError, ShapeError
+from cmlkernel.errors import ConfigError
 from sensors.scanmatch.grid import DistanceGrid, GridConfig
-from sensors.scanmatch.result import MatchResult, MatchStatus, judge, voxel_subsample
+from sensors.scanmatch.result import MatchResult, judge, prepare_match
 
 Array = NDArray[np.float64]
 
@@ -159,20 +159,9 @@ class DtSimplexMatcher:
             The :class:`MatchResult`; its pose is ``initial`` unless the status is OK.
         """
         cfg = self.config
-        cur = np.asarray(current, dtype=float)
-        if cur.ndim != 2 or cur.shape[1] != 2:
-            raise ShapeError(f"current points must be (k, 2), got {cur.shape}")
-        x0 = np.asarray(initial, dtype=float)
-        if x0.shape != (3,):
-            raise ShapeError(f"initial pose must have shape (3,), got {x0.shape}")
-        cur = cur[voxel_subsample(cur, cfg.subsample_cell)]
-        if len(cur) < cfg.min_points:
-            return MatchResult(
-                x0.copy(),
-                MatchStatus.TOO_FEW_POINTS,
-                f"{len(cur)} current points < min_points {cfg.min_points}",
-                n_points=len(cur),
-            )
+        cur, x0, refused = prepare_match(current, initial, cfg.subsample_cell, cfg.min_points)
+        if refused is not None:
+            return refused
         grid = reference if isinstance(reference, DistanceGrid) else self.prepare(reference)
         f = self._cost_fn(grid, cur)
         step = np.asarray(cfg.initial_step, dtype=float)

@@ -27,7 +27,7 @@ from scipy.spatial import cKDTree
 
 from cmlkernel import geometry as geo
 from cmlkernel.errors import ConfigError, ShapeError
-from sensors.scanmatch.result import MatchResult, MatchStatus, judge, voxel_subsample
+from sensors.scanmatch.result import MatchResult, MatchStatus, judge, prepare_match
 
 Array = NDArray[np.float64]
 
@@ -185,20 +185,9 @@ class IcpMatcher:
             The :class:`MatchResult`; its pose is ``initial`` unless the status is OK.
         """
         cfg = self.config
-        cur = np.asarray(current, dtype=float)
-        if cur.ndim != 2 or cur.shape[1] != 2:
-            raise ShapeError(f"current points must be (k, 2), got {cur.shape}")
-        x0 = np.asarray(initial, dtype=float)
-        if x0.shape != (3,):
-            raise ShapeError(f"initial pose must have shape (3,), got {x0.shape}")
-        cur = cur[voxel_subsample(cur, cfg.subsample_cell)]
-        if len(cur) < cfg.min_points:
-            return MatchResult(
-                x0.copy(),
-                MatchStatus.TOO_FEW_POINTS,
-                f"{len(cur)} current points < min_points {cfg.min_points}",
-                n_points=len(cur),
-            )
+        cur, x0, refused = prepare_match(current, initial, cfg.subsample_cell, cfg.min_points)
+        if refused is not None:
+            return refused
         ref = reference if isinstance(reference, IcpReference) else self.prepare(reference)
         line = cfg.variant is IcpVariant.POINT_TO_LINE
         T = x0.copy()

@@ -15,6 +15,8 @@ from enum import Enum, unique
 import numpy as np
 from numpy.typing import NDArray
 
+from cmlkernel.errors import ShapeError
+
 Array = NDArray[np.float64]
 
 
@@ -114,3 +116,23 @@ def voxel_subsample(points: Array, cell: float) -> NDArray[np.intp]:
     key = k[:, 0] * (int(k[:, 1].max()) + 1) + k[:, 1]
     _, first = np.unique(key, return_index=True)
     return np.sort(first)
+
+
+def prepare_match(
+    current: Array, initial: Array, subsample_cell: float, min_points: int
+) -> tuple[Array, Array, MatchResult | None]:
+    """Validate and thin a matcher's input: current points ``(k, 2)`` (voxel-subsampled at
+    ``subsample_cell`` m) and the initial pose ``(3,)``. The third item is the refusal to
+    return (pose = initial, ``TOO_FEW_POINTS``) when fewer than ``min_points`` remain."""
+    cur = np.asarray(current, dtype=float)
+    if cur.ndim != 2 or cur.shape[1] != 2:
+        raise ShapeError(f"current points must be (k, 2), got {cur.shape}")
+    x0 = np.asarray(initial, dtype=float)
+    if x0.shape != (3,):
+        raise ShapeError(f"initial pose must have shape (3,), got {x0.shape}")
+    cur = cur[voxel_subsample(cur, subsample_cell)]
+    if len(cur) < min_points:
+        return cur, x0, MatchResult(x0.copy(), MatchStatus.TOO_FEW_POINTS,
+                                    f"{len(cur)} current points < min_points {min_points}",
+                                    n_points=len(cur))
+    return cur, x0, None
