@@ -130,8 +130,8 @@ class DelayedConfig:
             :func:`iterated_update`; 1 = the plain EKF update; the first linearization
             is at the refined estimate of the new feature). Default 2.
         refine_iterations: robust Gauss-Newton steps refining a new feature's
-            linearization point for the support tests and the batch update (0: none).
-            Default 5.
+            linearization point for the support tests and the batch update (0: none;
+            the choice between two circle intersections fits with at least 3). Default 3.
         retry_spacing: a label group refused for its geometry (ill conditioned, short
             baseline, ambiguous, no intersection, ...) is evaluated again only once the
             robot has moved this far (m): new views add information only with motion.
@@ -151,7 +151,7 @@ class DelayedConfig:
     grouping: Grouping = Grouping.AUTO
     ls_max_evaluations: int = 50
     batch_iterations: int = 2
-    refine_iterations: int = 5
+    refine_iterations: int = 3
     retry_spacing: float = 1.0
 
     def __post_init__(self) -> None:
@@ -316,6 +316,15 @@ class _Hypothesis:
         self.Sff = 0.5 * (Sff + Sff.T)
 
 
+def _groups(bs: Sequence[BufferedMeasurement]) -> list[list[int]]:
+    """Indices of ``bs`` grouped by measurement kind and sensor mounting (one batched
+    ``predict`` per group)."""
+    groups: dict[tuple[Hashable, bytes], list[int]] = {}
+    for k, b in enumerate(bs):
+        groups.setdefault((b.measurement.kind, b.measurement.sensor.tobytes()), []).append(k)
+    return list(groups.values())
+
+
 class _Support:
     """Buffered measurements against a hypothetical feature: their innovations, Jacobians
     and individual distances, the joint NIS of any subset of them (all cross-covariances:
@@ -362,12 +371,6 @@ class _Support:
         self.subset = list(subset)
         self.refine = refine
 
-    def _groups(self, bs: Sequence[BufferedMeasurement]) -> list[list[int]]:
-        groups: dict[tuple[Hashable, bytes], list[int]] = {}
-        for k, b in enumerate(bs):
-            groups.setdefault((b.measurement.kind, b.measurement.sensor.tobytes()), []).append(k)
-        return list(groups.values())
-
     def _linearize(self, x_lin: Array) -> None:
         """Innovations, Jacobians (at the pose estimates and ``x_lin``) and individual
         distances of every member."""
@@ -380,7 +383,7 @@ class _Support:
         self.d2 = np.full(n, np.inf)
         P = state.cov
         shift = ft.wrap_state(hyp.x - x_lin)
-        for ks in self._groups(self.members):
+        for ks in _groups(self.members):
             bs = [self.members[k] for k in ks]
             kind = bs[0].measurement.kind
             off = np.array([state.entity(b.pose_id).offset for b in bs])
@@ -409,65 +412,9 @@ class _Support:
 
     def fit(self, bs: Sequence[BufferedMeasurement], steps: int, x0: Array | None = None,
             huber: float = 2.0, tol: float = 1e-6) -> tuple[Array, float, Array]:
-        """Robust (Huber, threshold ``huber`` in whitened units) Gauss-Newton estimate of
-        the feature from ``bs`` with the poses fixed at their estimates, from ``x0``
-        (default ``x_lin``), with step halving, until a step is below ``tol`` (state
-        units). Returns the estimate, its robust cost
-        ``sum_j rho(|L_j^-1 nu_j|)`` (``rho(a) = a^2`` up to ``huber``, linear beyond) and the
-        weighted normal matrix ``J^T W J`` ``(dim, dim)`` there. Only a linearization
-        point and a likelihood score: nothing enters the state."""
-        state, ft = self.state, self.ft
-        x = (self.x_lin if x0 is None else np.asarray(x0, dtype=float)).copy()
-        groups = []
-        for ks in self._groups(bs):
-            g = [bs[k] for k in ks]
-            off = np.array([state.entity(b.pose_id).offset for b in g])
-            poses = state.mean[off[:, None] + np.arange(3)]
-            Z = np.stack([b.measurement.z for b in g])
-            R = np.stack([b.measurement.R for b in g])  # (g, m, m)
-            # whitening by R = L L^T: scalar measurements divide by the std
-            L = 1.0 / np.sqrt(R) if R.shape[1] == 1 else np.linalg.cholesky(R)
-            groups.append((g[0].measurement.kind, g[0].measurement.sensor, poses, Z, L))
-
-        def whiten(L: Array, v: Array) -> Array:
-            return L * v if L.shape[1] == 1 else np.linalg.solve(L, v)
-
-        def evaluate(x: Array) -> tuple[float, Array, Array]:
-            cost = 0.0
-            A = np.zeros((x.size, x.size))
-            rhs = np.zeros(x.size)
-            for kind, sensor, poses, Z, L in groups:
-                pred = ft.predict(poses, x, kind, sensor)
-                # whitened residual and Jacobian: L^-1 nu, L^-1 H_f
-                r = whiten(L, ft.innovation(Z, pred.z, kind)[..., None])  # (g, m, 1)
-                J = whiten(L, np.broadcast_to(pred.H_feature, r.shape[:2] + (x.size,)))
-                a = np.sqrt(np.sum(r * r, axis=(1, 2)))
-                cost += float(np.sum(np.where(a > huber, 2.0 * huber * a - huber * huber, a * a)))
-                w = np.where(a > huber, huber / np.maximum(a, 1e-300), 1.0)[:, None, None]
-                A += np.einsum("gmi,gmj->ij", w * J, J)
-                rhs += np.einsum("gmi,gm->i", w * J, r[..., 0])
-            return cost, A, rhs
-
-        cost, A, rhs = evaluate(x)
-        for _ in range(steps):
-            try:
-                dx = np.linalg.solve(A, rhs)
-            except np.linalg.LinAlgError:
-                break
-            if not np.all(np.isfinite(dx)):
-                break
-            for _halve in range(6):
-                x_new = ft.wrap_state(x + dx)
-                new = evaluate(x_new)
-                if new[0] <= cost:
-                    break
-                dx = 0.5 * dx
-            else:
-                break
-            x, (cost, A, rhs) = x_new, new
-            if float(np.max(np.abs(dx))) < tol:
-                break
-        return x, cost, A
+        """:func:`robust_fit` of ``bs`` from ``x0`` (default ``x_lin``)."""
+        return robust_fit(self.state, self.ft, bs, self.x_lin if x0 is None else x0, steps,
+                          huber, tol)
 
     def _stack(self, rows: Sequence[int]) -> tuple[Array, Array, Array]:
         """Joint innovation ``(M,)``, its covariance ``S`` ``(M, M)`` and the row starts."""
@@ -569,6 +516,72 @@ class _Support:
         return acc
 
 
+def robust_fit(state: State, ft: FeatureType, bs: Sequence[BufferedMeasurement], x0: Array,
+               steps: int, huber: float = 2.0, tol: float = 1e-6) -> tuple[Array, float, Array]:
+    """Robust (Huber, threshold ``huber`` in whitened units) Gauss-Newton estimate of a
+    feature of type ``ft`` from the buffered measurements ``bs``, the poses fixed at their
+    estimates, from ``x0`` ``(dim,)``, with step halving, until a step is below ``tol``
+    (state units) or after ``steps`` steps.
+
+    Returns:
+        the estimate ``(dim,)``, its robust cost ``sum_j rho(|L_j^-1 nu_j|)`` (``R_j = L_j
+        L_j^T``; ``rho(a) = a^2`` up to ``huber``, linear beyond) and the weighted normal
+        matrix ``J^T W J`` ``(dim, dim)`` there. A linearization point and a likelihood
+        score only: nothing enters the state.
+    """
+    x = np.asarray(x0, dtype=float).copy()
+    groups = []
+    for ks in _groups(bs):
+        g = [bs[k] for k in ks]
+        off = np.array([state.entity(b.pose_id).offset for b in g])
+        poses = state.mean[off[:, None] + np.arange(3)]
+        Z = np.stack([b.measurement.z for b in g])
+        R = np.stack([b.measurement.R for b in g])  # (g, m, m)
+        # whitening by R = L L^T: scalar measurements divide by the std
+        L = np.asarray(1.0 / np.sqrt(R) if R.shape[1] == 1 else np.linalg.cholesky(R), float)
+        groups.append((g[0].measurement.kind, g[0].measurement.sensor, poses, Z, L))
+
+    def whiten(L: Array, v: Array) -> Array:
+        return np.asarray(L * v if L.shape[1] == 1 else np.linalg.solve(L, v), dtype=float)
+
+    def evaluate(x: Array) -> tuple[float, Array, Array]:
+        cost = 0.0
+        A = np.zeros((x.size, x.size))
+        rhs = np.zeros(x.size)
+        for kind, sensor, poses, Z, L in groups:
+            pred = ft.predict(poses, x, kind, sensor)
+            # whitened residual and Jacobian: L^-1 nu, L^-1 H_f
+            r = whiten(L, ft.innovation(Z, pred.z, kind)[..., None])  # (g, m, 1)
+            J = whiten(L, np.broadcast_to(pred.H_feature, r.shape[:2] + (x.size,)))
+            a = np.sqrt(np.sum(r * r, axis=(1, 2)))
+            cost += float(np.sum(np.where(a > huber, 2.0 * huber * a - huber * huber, a * a)))
+            w = np.where(a > huber, huber / np.maximum(a, 1e-300), 1.0)[:, None, None]
+            A += np.einsum("gmi,gmj->ij", w * J, J)
+            rhs += np.einsum("gmi,gm->i", w * J, r[..., 0])
+        return cost, A, rhs
+
+    cost, A, rhs = evaluate(x)
+    for _ in range(steps):
+        try:
+            dx = np.linalg.solve(A, rhs)
+        except np.linalg.LinAlgError:
+            break
+        if not np.all(np.isfinite(dx)):
+            break
+        for _halve in range(6):
+            x_new = ft.wrap_state(x + dx)
+            new = evaluate(x_new)
+            if new[0] <= cost:
+                break
+            dx = 0.5 * dx
+        else:
+            break
+        x, (cost, A, rhs) = x_new, new
+        if float(np.max(np.abs(dx))) < tol:
+            break
+    return x, cost, A
+
+
 # ---------------------------------------------------------------------------------------
 # the initializer
 # ---------------------------------------------------------------------------------------
@@ -620,6 +633,7 @@ class DelayedInitializer:
         self._pose_step: dict[int, int] = {}
         self._by_label: dict[tuple[str, Hashable], list[int]] = {}
         self._retry: dict[tuple[str, Hashable], Array] = {}  # label group -> robot xy
+        self._fits: dict[frozenset[int], tuple[dict[int, float], bool]] = {}
         self._next = 0
         self._chi2 = ChiSquareTable(cfg.batch_gate_probability)
 
@@ -636,7 +650,8 @@ class DelayedInitializer:
                                                   strict=cand.strict)
             if out.feature_id is not None:
                 new.append(out.feature_id)
-                self._retry.pop(key, None)
+                if key is not None:
+                    self._retry.pop(key, None)
             elif key is not None and out.reason is not Refusal.TOO_FEW:
                 # refused for its geometry: retry once the robot has moved on
                 self._retry[key] = cml.state.robot[:2].copy()
@@ -777,9 +792,9 @@ class DelayedInitializer:
                 yield Candidate(b.ftype, tuple(self._by_label[key])), key
         elif self.grouping is Grouping.GEOMETRIC:
             for bid in fresh:
-                cand = self._geometric_candidate(cml, bid)
-                if cand is not None:
-                    yield cand, None
+                geo_cand = self._geometric_candidate(cml, bid)
+                if geo_cand is not None:
+                    yield geo_cand, None
 
     def _geometric_candidate(self, cml: Cml, bid: int) -> Candidate | None:
         """The buffer of ``bid``'s feature type, with ``bid`` paired with the measurements
@@ -987,15 +1002,20 @@ class DelayedInitializer:
         subset plus the other members jointly compatible with it). An option is valid when
         its support reaches ``min_measurements``, all the measurements it would use are
         still well conditioned at the refined estimate (:meth:`_Support.condition`), and it
-        beats every alternative solution of
-        its subset (the mirror intersection of two circles): the alternative explains no
-        more members and, on the members the option explains, its joint NIS is larger by
-        at least the one-dof chi-square quantile of ``batch_gate_probability`` (a
-        likelihood ratio); otherwise the candidate is ambiguous and waits. The valid option
-        of largest support, then smallest condition number, wins; with label grouping the
-        first (best conditioned) valid option that every member supports is taken at once.
+        beats every alternative solution of its subset (the mirror intersection of two
+        circles) by a likelihood ratio (:meth:`_separates` with label grouping, before any
+        support test; :meth:`_beats` otherwise); if not, the candidate is ambiguous and
+        waits. The valid option of largest support, then smallest condition number, wins;
+        with label grouping the first (best conditioned) valid option that every member
+        supports is taken at once.
+
+        Without labels the choice must not duplicate a mapped feature; with ``strict``
+        (seeds nobody vouches for: the geometric grouping) a closed-form choice must also
+        stay well conditioned without either of its initializing measurements, and each
+        of them must agree with the feature estimated from the accepted members alone.
         """
         cfg = self.config
+        self._fits = {}  # the likelihood-ratio fits of sibling options, for this call
         usable = sorted((o for o in options if np.isfinite(o.condition)),
                         key=lambda o: o.condition)
         if not usable:
@@ -1009,6 +1029,11 @@ class DelayedInitializer:
         valid: list[_Option] = []
         ambiguous = ill = False
         for o in usable:
+            siblings = [s for s in groups[o.group] if s is not o]
+            if label_mode and not all(self._separates(cml, ft, o, s, members)
+                                      for s in siblings):
+                ambiguous = True  # told apart before any support test
+                continue
             self._evaluate(cml, ft, o, members)
             if o.support < cfg.min_measurements:
                 continue
@@ -1016,7 +1041,8 @@ class DelayedInitializer:
             if o.sup.condition() > cfg.max_condition:
                 ill = True
                 continue
-            if not all(self._beats(cml, ft, o, s, members) for s in groups[o.group] if s is not o):
+            if not label_mode and not all(self._beats(cml, ft, o, s, members)
+                                          for s in siblings):
                 ambiguous = True
                 continue
             if label_mode and o.support == full:
@@ -1036,7 +1062,7 @@ class DelayedInitializer:
             if any(choice.sup.condition(b) > cfg.max_condition for b in choice.subset):
                 return None, Refusal.ILL_CONDITIONED
             if not choice.sup.seeds_consistent(cfg.max_condition,
-                                               max(cfg.refine_iterations, 5)):
+                                               max(cfg.refine_iterations, 3)):
                 return None, Refusal.INCONSISTENT
         if not label_mode:
             if self._duplicate(cml, ft, choice):
@@ -1058,16 +1084,42 @@ class DelayedInitializer:
         rows = sorted(set(o.sup.passing) | set(alt.sup.passing))
         if not rows:
             return False  # nothing but the subset: the solutions explain it equally
-        bs = [o.sup.members[k] for k in rows] + list(o.subset)
-        steps = max(self.config.refine_iterations, 5)
-        x_o, c_o, _ = o.sup.fit(bs, steps)
-        x_a, c_a, _ = alt.sup.fit(bs, steps)
-        gap = ft.wrap_state(x_a - x_o)
-        try:
-            meet = float(gap @ np.linalg.solve(o.hyp.Sff, gap)) < 1.0  # type: ignore[union-attr]
-        except np.linalg.LinAlgError:
-            meet = False
-        return meet or c_a - c_o >= self._chi2(1)
+        key = frozenset((id(o), id(alt)))
+        cached = self._fits.get(key)
+        if cached is None:
+            bs = [o.sup.members[k] for k in rows] + list(o.subset)
+            steps = max(self.config.refine_iterations, 3)
+            x_o, c_o, _ = o.sup.fit(bs, steps)
+            x_a, c_a, _ = alt.sup.fit(bs, steps)
+            gap = ft.wrap_state(x_a - x_o)
+            assert o.hyp is not None
+            try:
+                meet = float(gap @ np.linalg.solve(o.hyp.Sff, gap)) < 1.0
+            except np.linalg.LinAlgError:
+                meet = False
+            cached = self._fits[key] = ({id(o): c_o, id(alt): c_a}, meet)
+        costs, meet = cached
+        return meet or costs[id(alt)] - costs[id(o)] >= self._chi2(1)
+
+    def _separates(self, cml: Cml, ft: FeatureType, o: _Option, alt: _Option,
+                   members: list[BufferedMeasurement]) -> bool:
+        """Label grouping (every member comes from the feature): whether option ``o`` is
+        clearly more likely than the alternative solution ``alt`` of its subset -- both
+        fitted (:func:`robust_fit`) to every member from their own first estimates, ``o``
+        with the lower cost by at least the one-dof chi-square quantile of
+        ``batch_gate_probability``, unless the two fits meet (within one standard
+        deviation of each other)."""
+        key = frozenset((id(o), id(alt)))
+        cached = self._fits.get(key)
+        if cached is None:
+            steps = max(self.config.refine_iterations, 3)
+            x_o, c_o, A = robust_fit(cml.state, ft, members, o.init.x, steps)
+            x_a, c_a, _ = robust_fit(cml.state, ft, members, alt.init.x, steps)
+            gap = ft.wrap_state(x_a - x_o)
+            meet = float(gap @ A @ gap) < 1.0
+            cached = self._fits[key] = ({id(o): c_o, id(alt): c_a}, meet)
+        costs, meet = cached
+        return meet or costs[id(alt)] - costs[id(o)] >= self._chi2(1)
 
     def _evaluate(self, cml: Cml, ft: FeatureType, o: _Option,
                   members: list[BufferedMeasurement]) -> int:
@@ -1234,12 +1286,11 @@ def iterated_update(ekf: Ekf, pairings: Sequence[Pairing], iterations: int = 5,
     x_i = x_bar
     angle = np.zeros(s.n, dtype=bool)
     angle[s.angle_indices] = True
-    lin, r = _linearize_at(ekf, pairings, x_bar, x_bar, angle)
     if start:
         x_i = x_bar.copy()
         for eid, block in start.items():
             x_i[s.slice(eid)] = block
-        lin, r = _linearize_at(ekf, pairings, x_bar, x_i, angle)
+    lin, r = _linearize_at(ekf, pairings, x_bar, x_i, angle)
     for _ in range(iterations - 1):
         PHt, S = ekf.innovation_covariance(lin)
         try:

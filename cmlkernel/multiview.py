@@ -36,7 +36,7 @@ from enum import Enum, unique
 from typing import TYPE_CHECKING
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import cho_factor, cho_solve
 from scipy.optimize import least_squares
 from scipy.special import chdtri
@@ -73,7 +73,7 @@ class Refusal(str, Enum):
     NO_FEATURE_TYPE = "no_feature_type"  #: not buffered: no registered type explains it
 
 
-class Solutions(list):  # type: ignore[type-arg]
+class Solutions(list[Initialization]):
     """A list of :class:`~cmlkernel.feature.Initialization` (the solutions of a multi-view
     inverse model); when empty, ``reason`` (a :class:`Refusal`) says why."""
 
@@ -90,7 +90,7 @@ def _finite(*arrays: Array) -> bool:
 # explicit solutions
 # ---------------------------------------------------------------------------------------
 def two_circle_intersection(
-    sensor_poses: Array, ranges: Array, min_sine: float = 1e-9
+    sensor_poses: ArrayLike, ranges: ArrayLike, min_sine: float = 1e-9
 ) -> Solutions:
     """Both intersections of the circles ``|p - c_i| = r_i`` of two range-only returns.
 
@@ -147,7 +147,7 @@ def two_circle_intersection(
 
 
 def two_ray_intersection(
-    sensor_poses: Array, bearings: Array, min_sine: float = 1e-9
+    sensor_poses: ArrayLike, bearings: ArrayLike, min_sine: float = 1e-9
 ) -> Solutions:
     """The intersection of the rays of two bearing-only measurements.
 
