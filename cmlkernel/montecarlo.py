@@ -368,7 +368,11 @@ def run_sweep(
         else:
             todo.append(t)
     reused = len(outcomes)
-    if client is not None or cfg.scheduler is not None:
+    runner: Iterator[RunOutcome]
+    if not todo:
+        executor = "none (all runs stored)"
+        runner = iter(())
+    elif client is not None or cfg.scheduler is not None:
         executor = f"dask({cfg.scheduler or 'client'})"
         runner = _run_dask(fn, todo, cfg, client)
     elif cfg.workers > 1 and len(todo) > 1:
