@@ -549,3 +549,28 @@ def test_geometric_grouping_maps_unlabeled_bearings_without_spurious_features():
     err = np.min(np.linalg.norm(est[:, None, :] - lms[None], axis=-1), axis=0)
     assert np.all(err < 0.3), err
     assert len(cml.initializer.trajectory_states) <= cml.config.delayed.window
+
+
+def test_batched_linearization_equals_the_ekf_linearization():
+    from cmlkernel.delayed import linearize_batched
+
+    rng = np.random.default_rng(8)
+    s = _random_state(rng)
+    poses = []
+    for _ in range(4):
+        Ekf(s).predict(_odo(0.4, 0.1, 0.2))
+        poses.append(s.add_pose_copy())
+    feats = [e.id for e in s.features()]
+    mount = np.array([0.1, 0.2, 0.3])
+    ps = []
+    for k, pid in enumerate(poses + [None]):
+        for j, fid in enumerate(feats):
+            pose = s.robot if pid is None else s.x(pid)
+            make = (_range, _bearing)[(k + j) % 2]
+            m = make(pose, s.x(fid) + rng.normal(0, 0.1, 2), mount if j else None)
+            ps.append(Pairing(m, fid, pid))
+    rng.shuffle(ps)
+    a, b = linearize_batched(s, ps), Ekf(s).linearize(ps)
+    assert np.array_equal(a.cols, b.cols)
+    assert np.allclose(a.nu, b.nu, atol=1e-12) and np.allclose(a.H, b.H, atol=1e-12)
+    assert np.array_equal(a.R, b.R) and a.rows == b.rows
