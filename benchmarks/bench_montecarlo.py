@@ -48,8 +48,10 @@ def main() -> None:
                                              max_steps=args.max_steps)
                 assert res.computed == args.runs and not res.failures()
                 rates.setdefault(k, []).append(res.runs_per_minute())
+                per_run = statistics.median(o.elapsed_s for o in res.outcomes)
                 print(f"repeat {rep}: {k} worker(s): {res.runs_per_minute():.1f} runs/min "
-                      f"({res.wall_s:.1f} s, load average before {load:.1f})", flush=True)
+                      f"({res.wall_s:.1f} s; one run {per_run:.1f} s median inside its worker; "
+                      f"load average before {load:.1f})", flush=True)
     med = {k: statistics.median(v) for k, v in rates.items()}
     base = med.get(1)
     steps = args.max_steps or "all"

@@ -238,6 +238,26 @@ def test_failed_run_is_recorded_and_the_sweep_continues(tmp_path):
     assert retried.computed == 2 and not retried.failures()
 
 
+def test_per_step_landmark_and_position_nees_match_direct_computation():
+    """The run function's landmark NEES at the last step equals the mean of the final
+    map's NEES computed by Cholesky solves, and the position NEES that of the 2x2 block."""
+    from cmlkernel.consistency import nees
+    from sensors.sim.nees_command import LandmarkNees, position_nees
+    from sensors.sim.run import simulate
+
+    sc = _small_loop(steps=40)
+    hook = LandmarkNees(40)
+    res = simulate(sc, record=False, keep_cml=False, on_step=hook)
+    direct = res.landmark_nees()
+    assert hook.count[-1] == direct.size > 3
+    assert hook.mean[-1] == pytest.approx(direct.mean(), rel=1e-9)
+    err = res.estimate - res.trajectory.poses[:41]
+    q = position_nees(err, res.covariance)
+    assert np.isnan(q[0])  # the anchored start has no position uncertainty
+    for k in (5, 20, 40):
+        assert q[k] == pytest.approx(nees(err[k, :2], res.covariance[k, :2, :2]), rel=1e-9)
+
+
 # ---- the science: the ideal EKF is consistent ----------------------------------------------
 def test_ideal_ekf_sweep_is_inside_the_bounds(tmp_path):
     res = run_scenario_sweep(_small_loop(), ["ideal"], 20, tmp_path,

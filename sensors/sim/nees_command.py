@@ -122,14 +122,15 @@ class LandmarkNees:
         if not idx or k >= self.mean.size:
             return
         i = np.asarray(idx)
-        e = s.mean[np.stack([i, i + 1], 1)] - np.asarray(tru)  # (L, 2)
+        err = s.mean[np.stack([i, i + 1], 1)] - np.asarray(tru)  # (L, 2)
         a, b, d = s.cov[i, i], s.cov[i, i + 1], s.cov[i + 1, i + 1]
         det = a * d - b * b
         ok = det > 0
         if not ok.any():
             return
         # e^T P^-1 e of each 2x2 block in closed form
-        q = (d * e[:, 0] ** 2 - 2 * b * e[:, 0] * e[:, 1] + a * e[:, 1] ** 2)[ok] / det[ok]
+        q = (d * err[:, 0] ** 2 - 2 * b * err[:, 0] * err[:, 1]
+             + a * err[:, 1] ** 2)[ok] / det[ok]
         self.mean[k] = float(np.mean(q))
         self.count[k] = q.size
 
