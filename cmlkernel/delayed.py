@@ -107,6 +107,11 @@ class DelayedConfig:
             whitened initialization Jacobian accepted; two rays (or two circles at the
             feature) crossing at an angle ``a`` give ``cot(a / 2)``, so 6 needs about 19 deg.
             Default 6.
+        max_condition_all: the largest condition number of all the measurements an
+            initialization would use (initializing subset and batch) at the refined
+            estimate: a noisy pair may cross at a good angle in a geometry that does not
+            (a landmark straight ahead). Many views of one side make this ratio grow even
+            when every direction is well determined, hence a looser bound. Default 20.
         min_baseline: least distance (m) between the sensor positions of a multi-view
             initializing subset. Default 0.5 m.
         min_spacing: a new trajectory state is added only once the robot is this far (m)
@@ -119,8 +124,9 @@ class DelayedConfig:
             duplicate test and of the least-squares residual test. Default 0.99.
         min_measurements: a candidate is initialized only when at least this many of its
             measurements (initializing subset plus batch) are jointly compatible. Default 3.
-        max_subsets: initializing subsets evaluated per candidate and step (newest
-            measurement with the others, largest baseline first). Default 2.
+        max_subsets: initializing subsets evaluated per candidate and step: the newest
+            measurement with the one of largest baseline and with others spread evenly
+            over the candidate's history. Default 3.
         partner_states: geometric grouping: trajectory states (largest baseline first)
             whose measurements are paired with each new measurement. Default 2.
         grouping: :class:`Grouping`. Default ``auto``.
@@ -141,12 +147,13 @@ class DelayedConfig:
     window: int = 40
     keep: KeepPolicy = KeepPolicy.USEFUL
     max_condition: float = 6.0
+    max_condition_all: float = 20.0
     min_baseline: float = 0.5
     min_spacing: float = 0.25
     max_buffered_per_candidate: int = 30
     batch_gate_probability: float = 0.99
     min_measurements: int = 3
-    max_subsets: int = 2
+    max_subsets: int = 3
     partner_states: int = 2
     grouping: Grouping = Grouping.AUTO
     ls_max_evaluations: int = 50
@@ -159,6 +166,8 @@ class DelayedConfig:
                 f"must be an integer >= 0, got {self.window!r}")
         require(self.max_condition >= 1.0, "max_condition",
                 f"must be >= 1 (a condition number), got {self.max_condition!r}")
+        require(self.max_condition_all >= 1.0, "max_condition_all",
+                f"must be >= 1 (a condition number), got {self.max_condition_all!r}")
         require(self.min_baseline >= 0.0, "min_baseline",
                 f"must be >= 0 m, got {self.min_baseline!r}")
         require(self.min_spacing >= 0.0, "min_spacing",
@@ -852,9 +861,9 @@ class DelayedInitializer:
             x0: optional starting state for least squares (types without a closed form).
             subsets: optional initializing subsets (tuples of buffered ids) to evaluate;
                 default: the newest member alone when one measurement determines the
-                feature, else the newest with each other member, largest baseline first
-                (``max_subsets``), or least squares over all members when the type has
-                no closed form.
+                feature, else the newest with ``max_subsets`` others (the one of largest
+                baseline, the rest spread over the candidate's history), or least squares
+                over all members when the type has no closed form.
             strict: the subsets are guesses nobody vouches for (the built-in geometric
                 grouping pairs measurements of possibly different features): also require
                 the initialization to survive dropping either seed (see :meth:`_choose`).
@@ -896,9 +905,15 @@ class DelayedInitializer:
             subs = [(b,) for b in members[::-1][: cfg.max_subsets]]
         else:
             dist = np.hypot(xy[:, 0] - xy[-1, 0], xy[:, 1] - xy[-1, 1])
-            order = [int(i) for i in np.argsort(-dist, kind="stable")
-                     if members[i].pose_id != newest.pose_id and dist[i] >= cfg.min_baseline]
-            subs = [(members[i], newest) for i in order[: cfg.max_subsets]]
+            ok = [i for i in range(len(members) - 1)
+                  if members[i].pose_id != newest.pose_id and dist[i] >= cfg.min_baseline]
+            # partners of the newest: the one of largest baseline, then others spread
+            # evenly over the candidate's history (its views from every part of the path)
+            picks = [max(ok, key=lambda i: dist[i])] if ok else []
+            if len(ok) > 1 and cfg.max_subsets > 1:
+                spread = np.linspace(0, len(ok) - 1, cfg.max_subsets).round().astype(int)
+                picks += [ok[j] for j in spread if ok[j] not in picks]
+            subs = [(members[i], newest) for i in picks[: cfg.max_subsets]]
             if not subs:
                 reasons[Refusal.SHORT_BASELINE] += 1
         options: list[_Option] = []
@@ -1038,7 +1053,7 @@ class DelayedInitializer:
             if o.support < cfg.min_measurements:
                 continue
             assert o.sup is not None
-            if o.sup.condition() > cfg.max_condition:
+            if o.sup.condition() > cfg.max_condition_all:
                 ill = True
                 continue
             if not label_mode and not all(self._beats(cml, ft, o, s, members)

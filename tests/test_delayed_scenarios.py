@@ -142,7 +142,7 @@ def test_cml_simulate_runs_the_shipped_delayed_scenarios(tmp_path, name):
         assert main(["simulate", str(path), "--out", str(out), "--no-plot"]) == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["features_initialized_delayed"] == s["n_features_mapped"]
-    assert s["n_features_mapped_true"] >= 0.9 * s["n_features_true"]
+    assert s["n_features_mapped_true"] == s["n_features_true"] == 30
     assert 0 < s["trajectory_states_max"] <= sc.filter.delayed.window
     assert s["robot_nees_fraction_in_95"] >= 0.8
     assert s["landmark_nees_mean"] < 4.0
