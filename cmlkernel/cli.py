@@ -43,6 +43,9 @@ def build_parser(load: Sequence[str] | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cml", description="Concurrent mapping and "
                                      "localization (2-D EKF SLAM) with cmlkernel.")
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
+    parser.add_argument("--blas-threads", type=int, default=1, metavar="N",
+                        help="BLAS threads (default 1: the filter's matrices are small, and "
+                             "more threads only contend)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (_, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
@@ -67,8 +70,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     mod = _load(args.command)
     runner = getattr(mod, f"run_{args.command.replace('-', '_')}", None) or getattr(mod, "run")
+    from threadpoolctl import threadpool_limits
+
     try:
-        return int(runner(args) or 0)
+        with threadpool_limits(limits=max(1, args.blas_threads)):
+            return int(runner(args) or 0)
     except CmlError as e:
         print(f"cml {args.command}: error: {e}", file=sys.stderr)
         return 2
