@@ -21,7 +21,7 @@ every other step, so the median over all steps would fall between the two kinds)
 95th percentile and the maximum, with the ratios to ``rb immediate``. BLAS runs on one
 thread.
 
-Run: ``.venv/bin/python benchmarks/bench_delayed.py`` (about a minute)
+Run: ``.venv/bin/python benchmarks/bench_delayed.py`` (about 15 s; ``--seeds N``)
 """
 
 from __future__ import annotations
