@@ -372,7 +372,7 @@ class ImmediateInitializer:
 def make_initializer(config: FilterConfig) -> Any:
     """The initializer for ``config.initialization``."""
     if config.initialization is InitializationMode.DELAYED:
-        from cmlkernel.delayed import DelayedInitializer  # type: ignore[import-not-found]
+        from cmlkernel.delayed import DelayedInitializer
 
         return DelayedInitializer(config)
     return ImmediateInitializer()
