@@ -26,17 +26,34 @@ Each step :class:`DelayedInitializer`
    and keeps the solution whose initialization Jacobian is best conditioned
    (:func:`cmlkernel.multiview.conditioning`), refusing while none meets
    ``max_condition`` (the paper's "well-conditioned" rule: a short baseline waits);
-   several solutions (two circle intersections) are told apart by how many of the other
-   buffered measurements they explain;
+   several solutions (the two circle intersections) are told apart by a likelihood ratio
+   of robust fits to the other buffered measurements, and wait while the data cannot
+   (poses on a line see a mirror image);
 4. adds the feature (equations 5-6 with the trajectory-state Jacobians) and makes one
    **batch update** with every other buffered measurement of the candidate that passes the
    joint chi-square test against the new feature (computed before the feature is added,
-   with all cross-covariances);
+   with all cross-covariances), linearized at a refined estimate and iterated
+   (:func:`iterated_update`), since many measurements then correct a first estimate from
+   two;
 5. releases every trajectory state that no buffered measurement refers to any more -- in
    any order, not first-in first-out as a fixed-lag smoother would (:meth:`prune`).
 
 Nothing non-finite reaches the state: circles that do not meet, parallel rays and
-singular geometry give no feature and a counted :class:`~cmlkernel.multiview.Refusal`.
+singular geometry give no feature and a counted :class:`~cmlkernel.multiview.Refusal`
+(``summary()["delayed_refusals"]``). Each delayed feature's entity ``info`` says when
+(``initialized_step``, ``initialized_time``, ``first_seen_step``) and from how many
+measurements and poses it was initialized (``n_measurements``, ``n_poses``,
+``n_initializing``, ``n_batch``, ``pose_steps``, ``condition``, ``method``).
+
+Perceptual grouping front ends (sonar Hough voting, paper 001 section 3) feed the same
+machinery: either as a :data:`CandidateSource` given to the initializer (called every
+step with the ids of the measurements just buffered; ``grouping: external`` turns the
+built-in grouping off), or by calling
+:meth:`DelayedInitializer.initialize_from_candidates` with the buffered ids of the returns
+that voted for a hypothesis, the hypothesis as a starting state ``x0`` and, optionally,
+initializing subsets to try. The buffer (:attr:`DelayedInitializer.buffer`, ids ->
+:class:`BufferedMeasurement` with the trajectory state each return was taken from) and
+:attr:`DelayedInitializer.trajectory_states` are public for that.
 """
 
 from __future__ import annotations
@@ -83,6 +100,16 @@ class KeepPolicy(str, Enum):
 
     USEFUL = "useful"  #: the one carrying the fewest buffered measurements (oldest on ties)
     OLDEST = "oldest"  #: the oldest (fixed-lag behaviour, for comparison)
+
+
+@unique
+class InitMethod(str, Enum):
+    """How an initialization was computed (a feature's ``info["method"]``)."""
+
+    SINGLE = "single"  #: one measurement (the type's inverse model)
+    CLOSED_FORM = "closed_form"  #: the type's multi-view solution (two circles, two rays)
+    LEAST_SQUARES = "least_squares"  #: non-linear least squares over many measurements
+    NONE = "none"  #: no closed form for these measurements (least squares comes next)
 
 
 @unique
@@ -293,7 +320,7 @@ class _Option:
     subset: tuple[BufferedMeasurement, ...]
     init: Initialization
     condition: float
-    method: str
+    method: InitMethod
     group: int  #: options of one subset share a group (alternative solutions)
     accepted: list[BufferedMeasurement] | None = None
     rejected: list[BufferedMeasurement] | None = None
@@ -925,13 +952,13 @@ class DelayedInitializer:
                     reasons[Refusal.SHORT_BASELINE] += 1
                     continue
             sols, method = self._solve(cml, ft, sub, x0)
-            if method == "none":  # no closed form: least squares over the given subset,
+            if method is InitMethod.NONE:  # no closed form: least squares over the given subset,
                 if subsets is None:  # or over every member by default
                     sub = tuple(members)
                 sols, method = self._solve(cml, ft, sub, x0, least_squares=True)
             if not sols:
                 reasons[getattr(sols, "reason", None) or Refusal.NO_INITIAL_GUESS] += 1
-                if method == "least_squares":
+                if method is InitMethod.LEAST_SQUARES:
                     break
                 continue
             ms = [b.measurement for b in sub]
@@ -943,7 +970,7 @@ class DelayedInitializer:
                     options.append(_Option(sub, init, float("inf"), method, g))
                     continue
                 options.append(_Option(sub, init, kappa, method, g))
-            if method == "least_squares":
+            if method is InitMethod.LEAST_SQUARES:
                 break
         for r, k in reasons.items():
             self.stats.subset_refusals[r.value] += k
@@ -952,23 +979,23 @@ class DelayedInitializer:
     def _solve(
         self, cml: Cml, ft: FeatureType, sub: tuple[BufferedMeasurement, ...],
         x0: Array | None, least_squares: bool = False,
-    ) -> tuple[Sequence[Initialization], str]:
-        """Solutions of one subset and the method: ``single``, ``closed_form``,
-        ``least_squares`` or ``none`` (no closed form; the caller turns to least squares)."""
+    ) -> tuple[Sequence[Initialization], InitMethod]:
+        """Solutions of one subset and the :class:`InitMethod` (``NONE``: no closed form;
+        the caller turns to least squares)."""
         state = cml.state
         poses = np.stack([state.x(b.pose_id) for b in sub])
         ms = [b.measurement for b in sub]
         if len(sub) == 1 and not least_squares:
             init = ft.initialize(poses[0], ms[0])
-            return ([] if init is None else [init]), "single"
+            return ([] if init is None else [init]), InitMethod.SINGLE
         if not least_squares:
             sols = multi_view_solutions(ft, poses, ms)
             if len(sols) or sols.reason is not None:
-                return sols, "closed_form"
-            return Solutions(), "none"
+                return sols, InitMethod.CLOSED_FORM
+            return Solutions(), InitMethod.NONE
         guesses = [np.asarray(x0, dtype=float)] if x0 is not None else self._guesses(cml, ft, sub)
         if not guesses:
-            return Solutions(reason=Refusal.NO_INITIAL_GUESS), "least_squares"
+            return Solutions(reason=Refusal.NO_INITIAL_GUESS), InitMethod.LEAST_SQUARES
         last: Sequence[Initialization] = Solutions(reason=Refusal.NO_INITIAL_GUESS)
         for g in guesses:
             last = least_squares_initialization(
@@ -976,7 +1003,7 @@ class DelayedInitializer:
                 gate_probability=self.config.batch_gate_probability)
             if last:
                 break
-        return last, "least_squares"
+        return last, InitMethod.LEAST_SQUARES
 
     def _guesses(self, cml: Cml, ft: FeatureType,
                  sub: tuple[BufferedMeasurement, ...]) -> list[Array]:
@@ -1069,7 +1096,7 @@ class DelayedInitializer:
             return None, Refusal.ILL_CONDITIONED if ill else Refusal.TOO_FEW
         best = max(o.support for o in valid)
         choice = min((o for o in valid if o.support == best), key=lambda o: o.condition)
-        if strict and choice.method == "closed_form":
+        if strict and choice.method is InitMethod.CLOSED_FORM:
             # a wrong seed (measurements of two features) can gather support along one of
             # them: the feature must stay determined without either seed, and each seed
             # must agree with the feature the supporters give
@@ -1192,7 +1219,7 @@ class DelayedInitializer:
             "n_batch": len(accepted),
             "pose_steps": sorted({self._pose_step.get(b.pose_id, b.step) for b in used}),
             "condition": o.condition,
-            "method": o.method,
+            "method": o.method.value,
         }
         fid = cml.add_feature(ft, o.init, [b.measurement for b in o.subset],
                               [b.pose_id for b in o.subset], info=info)
