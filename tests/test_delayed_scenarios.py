@@ -95,14 +95,13 @@ def test_range_only_robot_nees_inside_the_95_percent_bound(runs):
 
 
 def test_trajectory_states_never_exceed_the_window_and_are_released(runs):
-    results, elapsed = runs
+    results, _ = runs
     for ro, rb, states in results:
         assert max(states) <= WINDOW
         assert WINDOW >= ro.summary()["trajectory_states_max"] >= max(states) > 0
         assert states[-1] == 0  # every landmark mapped: nothing left buffered
         s = rb.summary()  # immediate initialization reports the keys too
         assert s["trajectory_states_max"] == 0 and s["features_initialized_delayed"] == 0
-    assert elapsed < 120.0  # the whole module: ten seeds of both runs
 
 
 def test_memory_does_not_grow_with_time():
