@@ -72,6 +72,14 @@ class FilterConfig:
     delayed: DelayedConfig = field(default_factory=DelayedConfig)
 
     def __post_init__(self) -> None:
+        # options built in code may be given as strings: coerce, naming the key when bad
+        for key, enum in (("linearization", Linearization), ("initialization", InitializationMode)):
+            value = getattr(self, key)
+            try:
+                setattr(self, key, enum(value))
+            except ValueError:
+                allowed = ", ".join(m.value for m in enum)
+                require(False, key, f"must be one of {allowed}; got {value!r}")
         require(self.association in ("known", "nn", "scnn", "jcbb"), "association",
                 f"must be one of known, nn, scnn, jcbb; got {self.association!r}")
         require(self.initial_sigma_xy >= 0, "initial_sigma_xy", "must be >= 0")
