@@ -33,8 +33,13 @@ def build(n_features: int, rng: np.random.Generator) -> State:
         r, b = rng.uniform(2, 30), rng.uniform(-np.pi, np.pi)
         m = Measurement(MeasurementKind.RANGE_BEARING, [r, b], R)
         init = pt.initialize(s.robot, m)
-        s.add(EntityKind.FEATURE, init.x, {ROBOT_ID: init.G_poses[0]}, init.noise_covariance([m]),
-              ftype="point")
+        s.add(
+            EntityKind.FEATURE,
+            init.x,
+            {ROBOT_ID: init.G_poses[0]},
+            init.noise_covariance([m]),
+            ftype="point",
+        )
     return s
 
 
@@ -55,7 +60,9 @@ def main() -> None:
     with threadpool_limits(1):
         blas = {i["internal_api"]: i.get("architecture") for i in threadpool_info()}
         print(f"BLAS (1 thread): {blas}")
-        print(f"{'n':>6} {'k':>4} {'update ms':>10} {'floor ms':>9} {'ratio':>6} {'predict us':>10}")
+        print(
+            f"{'n':>6} {'k':>4} {'update ms':>10} {'floor ms':>9} {'ratio':>6} {'predict us':>10}"
+        )
         for nf in (100, 300, 1000):
             s = build(nf, rng)
             n = s.n
@@ -67,11 +74,21 @@ def main() -> None:
                 chosen = rng.choice(feats, size=k // 2, replace=False)
                 pairs = []
                 for fid in chosen:
-                    z = get_feature_type("point").predict(s.robot, s.x(int(fid)),
-                                                          MeasurementKind.RANGE_BEARING).z
-                    pairs.append(Pairing(Measurement(MeasurementKind.RANGE_BEARING,
-                                                     z + [0.05, 0.005], np.diag([0.01, 1e-4])),
-                                         int(fid)))
+                    z = (
+                        get_feature_type("point")
+                        .predict(s.robot, s.x(int(fid)), MeasurementKind.RANGE_BEARING)
+                        .z
+                    )
+                    pairs.append(
+                        Pairing(
+                            Measurement(
+                                MeasurementKind.RANGE_BEARING,
+                                z + [0.05, 0.005],
+                                np.diag([0.01, 1e-4]),
+                            ),
+                            int(fid),
+                        )
+                    )
 
                 def full_update():
                     s.cov[:] = P0
@@ -94,8 +111,10 @@ def main() -> None:
                 fl = statistics.median(floor() for _ in range(args.repeat))
                 odo = Odometry(np.array([0.1, 0.0, 0.01]), np.eye(3) * 1e-4)
                 pr = median_time(lambda: ekf.predict(odo), args.repeat)
-                print(f"{n:>6} {k:>4} {up * 1e3:>10.3f} {fl * 1e3:>9.3f} {up / fl:>6.2f} "
-                      f"{pr * 1e6:>10.1f}")
+                print(
+                    f"{n:>6} {k:>4} {up * 1e3:>10.3f} {fl * 1e3:>9.3f} {up / fl:>6.2f} "
+                    f"{pr * 1e6:>10.1f}"
+                )
 
 
 if __name__ == "__main__":

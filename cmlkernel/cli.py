@@ -12,7 +12,7 @@ import argparse
 import importlib
 import logging
 import sys
-from typing import Sequence
+from collections.abc import Sequence
 
 from cmlkernel.errors import CmlError
 
@@ -52,7 +52,7 @@ def build_parser(load: Sequence[str] | None = None) -> argparse.ArgumentParser:
         if load is None or name in load:
             mod = _load(name)
             adder = getattr(mod, f"add_{name.replace('-', '_')}_arguments", None) or \
-                getattr(mod, "add_arguments")
+                mod.add_arguments
             adder(p)
     return parser
 
@@ -69,7 +69,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     mod = _load(args.command)
-    runner = getattr(mod, f"run_{args.command.replace('-', '_')}", None) or getattr(mod, "run")
+    runner = getattr(mod, f"run_{args.command.replace('-', '_')}", None) or mod.run
     from threadpoolctl import threadpool_limits
 
     try:

@@ -20,8 +20,9 @@ import dataclasses
 import enum
 import types
 import typing
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping, TypeVar, Union, get_args, get_origin
+from typing import Any, TypeVar, Union, get_args, get_origin
 
 from cmlkernel.errors import ConfigError
 
@@ -101,7 +102,8 @@ def _convert(value: Any, tp: Any, path: str) -> Any:
         if origin is tuple and args and args[-1] is not Ellipsis:
             if len(value) != len(args):
                 raise ConfigError(f"expected {len(args)} items, got {len(value)}", path)
-            return tuple(_convert(v, a, f"{path}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+            return tuple(_convert(v, a, f"{path}[{i}]")
+                         for i, (v, a) in enumerate(zip(value, args)))
         item = args[0] if args else Any
         out = [_convert(v, item, f"{path}[{i}]") for i, v in enumerate(value)]
         return tuple(out) if origin is tuple else out
@@ -109,7 +111,8 @@ def _convert(value: Any, tp: Any, path: str) -> Any:
         if not isinstance(value, Mapping):
             raise ConfigError(f"expected a mapping, got {value!r}", path)
         kt, vt = get_args(tp) or (Any, Any)
-        return {_convert(k, kt, path): _convert(v, vt, _join(path, str(k))) for k, v in value.items()}
+        return {_convert(k, kt, path): _convert(v, vt, _join(path, str(k)))
+                for k, v in value.items()}
     if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         return from_mapping(tp, value, path)
     if isinstance(tp, type) and issubclass(tp, enum.Enum):

@@ -19,9 +19,9 @@ Linearization points (``Linearization``):
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from enum import Enum, unique
-from typing import Callable, Sequence
 
 import numpy as np
 from numpy.typing import NDArray

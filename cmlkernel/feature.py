@@ -19,9 +19,10 @@ group, so the kernel never imports a concrete type by name.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
 from importlib import metadata
-from typing import Any, ClassVar, Hashable, Sequence, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -318,4 +319,5 @@ def feature_type_for(kind: Hashable, initializable: bool = True) -> FeatureType:
     for name, cls in types_.items():
         if kind in cls.measurement_kinds:
             return get_feature_type(name)
-    raise UnknownFeatureTypeError(f"no registered feature type explains measurements of kind {kind!r}")
+    raise UnknownFeatureTypeError(
+        f"no registered feature type explains measurements of kind {kind!r}")

@@ -11,7 +11,7 @@ Nothing else in the package re-derives these formulas.
 
 from __future__ import annotations
 
-from typing import overload, Literal
+from typing import Literal, overload
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray

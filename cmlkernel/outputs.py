@@ -9,8 +9,9 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -67,7 +68,8 @@ def read_tum(path: str | Path) -> tuple[Array, Array]:
     """Read a TUM trajectory back into times ``(K,)`` and planar poses ``(K, 3)``."""
     data = np.loadtxt(path, ndmin=2)
     yaw = 2 * np.arctan2(data[:, 6], data[:, 7])
-    return data[:, 0], np.column_stack([data[:, 1], data[:, 2], (yaw + np.pi) % (2 * np.pi) - np.pi])
+    heading = (yaw + np.pi) % (2 * np.pi) - np.pi
+    return data[:, 0], np.column_stack([data[:, 1], data[:, 2], heading])
 
 
 def ellipse_points(mean: ArrayLike, cov: ArrayLike, nsigma: float = 2.0, n: int = 48) -> Array:

@@ -9,9 +9,10 @@ kind comes from the registry.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, field
 from enum import Enum, unique
-from typing import Any, Callable, Hashable, Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -100,7 +101,7 @@ class StepTruth:
 
     pose_before: Array
     pose: Array
-    feature: Callable[[Entity], "Array | None"]
+    feature: Callable[[Entity], Array | None]
 
 
 @dataclass

@@ -9,9 +9,10 @@ smoothing cross-check can run long after the filter did.
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -33,7 +34,7 @@ class RecordedMeasurement:
     label: int | None = None
 
     @classmethod
-    def of(cls, m: Measurement) -> "RecordedMeasurement":
+    def of(cls, m: Measurement) -> RecordedMeasurement:
         kind = m.kind.value if isinstance(m.kind, MeasurementKind) else str(m.kind)
         return cls(kind, m.z.tolist(), m.R.tolist(), m.sensor.tolist(), m.label)
 
@@ -131,7 +132,7 @@ class RunRecord:
         tmp.replace(path)
 
     @classmethod
-    def load(cls, path: str | Path) -> "RunRecord":
+    def load(cls, path: str | Path) -> RunRecord:
         path = Path(path)
         with path.open() as f:
             lines = iter(enumerate(f, 1))
@@ -142,7 +143,8 @@ class RunRecord:
             try:
                 head = json.loads(first)
                 rec = cls(head["initial_pose"], head["initial_cov"],
-                          landmarks_true={int(k): v for k, v in head.get("landmarks_true", {}).items()},
+                          landmarks_true={int(k): v for k, v in
+                                          head.get("landmarks_true", {}).items()},
                           meta=head.get("meta", {}),
                           final_map=[RecordedFeature(int(f["feature_id"]), f["ftype"], f["x"],
                                                      f["cov"], f.get("label"))
@@ -177,7 +179,8 @@ def _step_to_json(s: StepRecord) -> dict[str, Any]:
 def _step_from_json(d: dict[str, Any]) -> StepRecord:
     return StepRecord(
         step=int(d["step"]), time=float(d["time"]), delta=d["delta"], delta_cov=d["delta_cov"],
-        pairings=[RecordedPairing(_meas_from(p["measurement"]), int(p["feature_id"]), p.get("pose_id"),
+        pairings=[RecordedPairing(_meas_from(p["measurement"]), int(p["feature_id"]),
+                                  p.get("pose_id"),
                                   p.get("feature_label"))
                   for p in d.get("pairings", [])],
         inits=[RecordedInit(int(i["feature_id"]), i["ftype"], i["x"],

@@ -14,9 +14,10 @@ only O(log n) times over a run.
 from __future__ import annotations
 
 import copy
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from enum import Enum, unique
-from typing import Any, Iterable, Iterator, Mapping
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -325,7 +326,7 @@ class State:
         if np.min(np.linalg.eigvalsh(P)) < -tol * scale:
             raise CovarianceError("state covariance is not positive semi-definite")
 
-    def snapshot(self) -> "State":
+    def snapshot(self) -> State:
         """A deep copy with compact storage."""
         s = State.__new__(State)
         n = self._n

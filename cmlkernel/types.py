@@ -6,9 +6,10 @@ malformed value is refused where it enters, not deep inside the filter.
 
 from __future__ import annotations
 
+from collections.abc import Hashable, Mapping
 from dataclasses import dataclass, field
 from enum import Enum, unique
-from typing import Any, Hashable, Mapping
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -124,7 +125,8 @@ class Odometry:
         d = np.asarray(self.delta, dtype=float)
         c = np.asarray(self.cov, dtype=float)
         if d.shape != (3,):
-            raise ShapeError(f"odometry at t={self.time}: delta must have shape (3,), got {d.shape}")
+            raise ShapeError(
+                f"odometry at t={self.time}: delta must have shape (3,), got {d.shape}")
         if c.shape != (3, 3):
             raise ShapeError(f"odometry at t={self.time}: cov must be 3x3, got {c.shape}")
         if not (np.all(np.isfinite(d)) and np.all(np.isfinite(c))):

@@ -65,14 +65,15 @@ class SonarRingModel:
         """Transducer poses on the robot ``(count, 3)`` (x m, y m, heading rad)."""
         sign = -1.0 if self.clockwise else 1.0
         a = np.deg2rad(self.first_angle_deg) + sign * np.arange(self.count) * 2 * np.pi / self.count
-        return np.column_stack([self.radius * np.cos(a), self.radius * np.sin(a), geo.wrap_angle(a)])
+        return np.column_stack([self.radius * np.cos(a), self.radius * np.sin(a),
+                                geo.wrap_angle(a)])
 
     def sigma(self, ranges: ArrayLike) -> Array:
         """Range std (m) of readings ``ranges`` (m)."""
         return np.maximum(self.sigma_range_frac * np.asarray(ranges, dtype=float),
                           self.sigma_range_min)
 
-    def reading(self, time: float, ranges: ArrayLike, sensor_id: str = "sonar") -> "SonarRing":
+    def reading(self, time: float, ranges: ArrayLike, sensor_id: str = "sonar") -> SonarRing:
         """A :class:`SonarRing` from raw ranges (m), one per transducer; readings outside
         ``[min_range, max_range)`` (maximum readings included) and NaN are no returns."""
         r = np.asarray(ranges, dtype=float).reshape(-1)

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import ClassVar, Hashable
+from collections.abc import Hashable
+from typing import ClassVar
 
 import numpy as np
 import pytest

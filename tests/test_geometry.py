@@ -49,15 +49,21 @@ def test_point_transform_round_trip(a, p):
 def test_wrap_angle_range(x):
     w = geo.wrap_angle(x)
     assert -np.pi <= w < np.pi
-    assert np.isclose(np.cos(w), np.cos(x), atol=1e-6) and np.isclose(np.sin(w), np.sin(x), atol=1e-6)
+    assert np.isclose(np.cos(w), np.cos(x), atol=1e-6) and np.isclose(
+        np.sin(w), np.sin(x), atol=1e-6
+    )
 
 
 @settings(max_examples=50)
 @given(poses, poses)
 def test_compose_jacobians(a, b):
     _, ja, jb = geo.compose(a, b, jacobians=True)
-    np.testing.assert_allclose(ja, numeric_jacobian(lambda x: geo.compose(x, b), a, angle_out=(2,)), atol=1e-5)
-    np.testing.assert_allclose(jb, numeric_jacobian(lambda x: geo.compose(a, x), b, angle_out=(2,)), atol=1e-5)
+    np.testing.assert_allclose(
+        ja, numeric_jacobian(lambda x: geo.compose(x, b), a, angle_out=(2,)), atol=1e-5
+    )
+    np.testing.assert_allclose(
+        jb, numeric_jacobian(lambda x: geo.compose(a, x), b, angle_out=(2,)), atol=1e-5
+    )
 
 
 @settings(max_examples=50)
@@ -71,19 +77,31 @@ def test_inverse_jacobian(a):
 @given(poses, poses)
 def test_relative_jacobians(a, b):
     _, ja, jb = geo.relative(a, b, jacobians=True)
-    np.testing.assert_allclose(ja, numeric_jacobian(lambda x: geo.relative(x, b), a, angle_out=(2,)), atol=1e-5)
-    np.testing.assert_allclose(jb, numeric_jacobian(lambda x: geo.relative(a, x), b, angle_out=(2,)), atol=1e-5)
+    np.testing.assert_allclose(
+        ja, numeric_jacobian(lambda x: geo.relative(x, b), a, angle_out=(2,)), atol=1e-5
+    )
+    np.testing.assert_allclose(
+        jb, numeric_jacobian(lambda x: geo.relative(a, x), b, angle_out=(2,)), atol=1e-5
+    )
 
 
 @settings(max_examples=50)
 @given(poses, points)
 def test_point_transform_jacobians(a, p):
     _, jpose, jp = geo.transform_point(a, p, jacobians=True)
-    np.testing.assert_allclose(jpose, numeric_jacobian(lambda x: geo.transform_point(x, p), a), atol=1e-5)
-    np.testing.assert_allclose(jp, numeric_jacobian(lambda x: geo.transform_point(a, x), p), atol=1e-5)
+    np.testing.assert_allclose(
+        jpose, numeric_jacobian(lambda x: geo.transform_point(x, p), a), atol=1e-5
+    )
+    np.testing.assert_allclose(
+        jp, numeric_jacobian(lambda x: geo.transform_point(a, x), p), atol=1e-5
+    )
     _, jpose, jp = geo.inverse_transform_point(a, p, jacobians=True)
-    np.testing.assert_allclose(jpose, numeric_jacobian(lambda x: geo.inverse_transform_point(x, p), a), atol=1e-5)
-    np.testing.assert_allclose(jp, numeric_jacobian(lambda x: geo.inverse_transform_point(a, x), p), atol=1e-5)
+    np.testing.assert_allclose(
+        jpose, numeric_jacobian(lambda x: geo.inverse_transform_point(x, p), a), atol=1e-5
+    )
+    np.testing.assert_allclose(
+        jp, numeric_jacobian(lambda x: geo.inverse_transform_point(a, x), p), atol=1e-5
+    )
 
 
 @pytest.mark.parametrize("omega", [0.0, 1e-7, 1e-3, 0.5, -2.0])

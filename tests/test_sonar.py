@@ -58,7 +58,8 @@ def test_oblique_wall_is_silent_and_corner_answers():
     r, lab = sim.echo(wall, [0.0, 0.0, np.deg2rad(21.0)])
     assert lab is None and np.isinf(r)
     # a corner in the beam answers as a point even though both walls are oblique
-    corner = GeometryWorld.from_mapping(walls=[[[3.0, 3.0], [3.0, -3.0]], [[3.0, 3.0], [-3.0, 3.0]]])
+    corner = GeometryWorld.from_mapping(
+        walls=[[[3.0, 3.0], [3.0, -3.0]], [[3.0, 3.0], [-3.0, 3.0]]])
     r, lab = sim.echo(corner, [0.0, 0.0, np.pi / 4])
     assert lab is not None and lab >= VERTEX_LABEL_BASE
     assert r == pytest.approx(np.hypot(3.0, 3.0))

@@ -108,5 +108,6 @@ def format_table(summary: dict[str, Any]) -> str:
         rows.append(f"  {k:<28} {v:.4g}" if isinstance(v, float) else f"  {k:<28} {v}")
     assoc = summary.get("association")
     if isinstance(assoc, dict):
-        rows.append("  association                  " + ", ".join(f"{k}={v}" for k, v in assoc.items()))
+        counts = ", ".join(f"{k}={v}" for k, v in assoc.items())
+        rows.append(f"  {'association':<28} {counts}")
     return "\n".join(rows)

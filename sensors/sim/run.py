@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from cmlkernel import geometry as geo
 from cmlkernel.consistency import chi2_bound, mahalanobis2, pose_nees
 from cmlkernel.errors import CovarianceError
 from cmlkernel.metrics import ate_rmse, heading_rmse
@@ -30,7 +30,7 @@ from sensors.sim.world import World
 Array = NDArray[np.float64]
 
 #: ``true_feature(world, ftype, label) -> true state or None``, one per feature type
-TRUE_FEATURES: dict[str, Callable[[World, int], "Array | None"]] = {}
+TRUE_FEATURES: dict[str, Callable[[World, int], Array | None]] = {}
 
 
 def true_feature_state(world: World, ftype: str, label: int | None) -> Array | None:

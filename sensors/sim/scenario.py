@@ -19,9 +19,10 @@ Example::
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -30,8 +31,10 @@ from cmlkernel.errors import ConfigError
 from cmlkernel.pipeline import FilterConfig
 from cmlkernel.types import Velocity
 from sensors.regions_config import RegionsConfig
-from sensors.sim import laser_sensor  # noqa: F401  (registers sensor type "laser")
-from sensors.sim import sonar_sensor  # noqa: F401  (registers sensor type "sonar_ring")
+from sensors.sim import (
+    laser_sensor,  # noqa: F401  (registers sensor type "laser")
+    sonar_sensor,  # noqa: F401  (registers sensor type "sonar_ring")
+)
 from sensors.sim.sensors import SensorConfig
 from sensors.sim.trajectory import TrajectoryConfig
 from sensors.sim.world import WorldConfig

@@ -33,7 +33,7 @@ class SensorConfig:
     def __post_init__(self) -> None:
         require(self.rate_hz > 0, "rate_hz", f"must be > 0, got {self.rate_hz}")
 
-    def make(self, world: object) -> "SimulatedSensor":  # pragma: no cover - abstract
+    def make(self, world: object) -> SimulatedSensor:  # pragma: no cover - abstract
         raise NotImplementedError
 
 
@@ -66,8 +66,8 @@ class _PointSensorConfig(SensorConfig):
     def sigmas(self) -> Array:  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def make(self, world: object) -> "PointSensor":
-        return PointSensor(self, np.asarray(getattr(world, "landmarks"), dtype=float))
+    def make(self, world: object) -> PointSensor:
+        return PointSensor(self, np.asarray(world.landmarks, dtype=float))
 
 
 @SensorConfig.registry.register("range_bearing")

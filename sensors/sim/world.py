@@ -96,7 +96,7 @@ class World:
     config: WorldConfig
 
     @classmethod
-    def build(cls, config: WorldConfig, rng: np.random.Generator) -> "World":
+    def build(cls, config: WorldConfig, rng: np.random.Generator) -> World:
         lm = config.landmarks
         if isinstance(lm, LandmarkGenerator):
             x0, y0, x1, y1 = lm.random.region
