@@ -4,10 +4,10 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test bench clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml Makefile
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test,dask,ros]'
+	$(PY) -m pip install --quiet -e '.[test,dask,ros,serial]'
 	touch $(STAMP)
 
 demo: $(STAMP)
