@@ -163,12 +163,9 @@ class _Table:
         ok = j < self.cells.size
         j, nk = j[ok], nk[ok]
         j = j[self.cells[j] == nk]
-        if j.size == 0:
-            return np.zeros(0, np.intp)
-        mark = np.zeros(alive.size, dtype=bool)
-        for c in j:
-            mark[self.owner[self.start[c]:self.end[c]]] = True
-        return np.flatnonzero(mark & alive)
+        parts = [self.owner[self.start[c]:self.end[c]] for c in j]
+        m = np.unique(np.concatenate(parts)) if parts else np.zeros(0, np.intp)
+        return m[alive[m]]
 
 
 def _wrap(a: Array) -> Array:
@@ -325,10 +322,7 @@ def hough_group(
         z, inside = _residuals(kind, x, P[live], r[live], w_fit[live], sig[live])
         first = mem
         mem = live[(np.abs(z) < 3.0) & inside]
-        mark = np.zeros(k, dtype=bool)
-        mark[first] = True
-        mark[mem] = True
-        involved = np.flatnonzero(mark)
+        involved = np.union1d(first, mem)
         if mem.size < need:
             return involved, None
         return involved, (x, mem)
@@ -363,11 +357,7 @@ def hough_group(
         cands = []
         for kind, (table, need) in tables.items():
             counts = table.counts(alive)
-            top = min(cfg.candidates, counts.size)
-            best_cells = np.argpartition(-counts, top - 1)[:top] if top else counts[:0]
-            # strongest first; ties by cell order, as a stable sort of all counts would
-            order = np.lexsort((-best_cells, counts[best_cells]))[::-1]
-            for ci in best_cells[order]:
+            for ci in np.argsort(counts)[::-1][:cfg.candidates]:
                 if counts[ci] < need / 3:
                     break
                 key = (kind, int(ci))
