@@ -118,7 +118,7 @@ def plot_sonar_returns(
     matched = matched or {}
     cls = np.array([matched.get(_key(rings[a].step, rings[a].mounts[j], rings[a].ranges[j]),
                                 "") for a, j in zip(ring_i, ret_i)], dtype=object)
-    fig, axes = plt.subplots(1, 2, figsize=(15, 6.5), sharex=True, sharey=True)
+    fig, axes = plt.subplots(2, 1, figsize=(14, 7.5), sharex=True, sharey=True)
     for ax, mode in zip(axes, ("points", "arcs")):
         if true_segments is not None:
             for seg in np.asarray(true_segments, dtype=float).reshape(-1, 2, 2):
@@ -145,14 +145,16 @@ def plot_sonar_returns(
             else:
                 xy = np.asarray(geom.coords)
                 ax.plot(xy[:, 0], xy[:, 1], color="tab:red", lw=1.6, zorder=4)
-        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_aspect("equal", adjustable="box")
         ax.set_xlabel("x [m]")
         ax.set_title(f"sonar returns as {mode}" + (f" ({title})" if title else ""))
         ax.grid(True, lw=0.3)
-        if pts.size:
-            lo, hi = pts.min(axis=0), pts.max(axis=0)
-            ax.set_xlim(lo[0] - 0.5, hi[0] + 0.5)
-            ax.set_ylim(lo[1] - 0.5, hi[1] + 0.5)
+        # the view: the trajectory and the matched returns (multipath and far echoes that
+        # nothing explains are not allowed to shrink the map)
+        keep = np.vstack([P[:, :2], pts[cls != ""]]) if pts.size else P[:, :2]
+        lo, hi = keep.min(axis=0), keep.max(axis=0)
+        ax.set_xlim(lo[0] - 1.0, hi[0] + 1.0)
+        ax.set_ylim(lo[1] - 1.0, hi[1] + 1.0)
     axes[0].set_ylabel("y [m]")
     axes[0].legend(loc="upper right", fontsize=7, markerscale=6)
     path = Path(path)

@@ -9,7 +9,8 @@ steps (the data's own description), so transducer ``k`` (from 0) looks along
 ``ring_radius`` around the robot centre. A reading at ``max_range`` is a no-echo.
 
 Yields :class:`~sensors.logs.common.SonarReturns` events -- :class:`~sensors.sonar.SonarRing`
-firings (readings at or beyond ``max_range``, or below ``min_range``, are no returns); the label of each row is available from
+firings (readings at or beyond ``max_range``, or below ``min_range``, are no returns); the
+label of each row is available from
 :meth:`UciSonarReader.rows`, and :meth:`UciSonarConfig.model` gives the ring model that
 turns a reading into range measurements.
 """

@@ -228,14 +228,15 @@ def sonar_map_summary(result: Any, angle_tol_deg: float = 2.0, offset_tol: float
     A true wall (a distinct line of edges at least 1 m long) counts as *seen* when at
     least ``min_returns`` returns came from it (default: the Hough line vote threshold),
     and as *mapped* when some line feature is within ``angle_tol_deg`` and ``offset_tol``
-    of it in angle and offset (:func:`line_errors`). Corners and edges seen by at least the point vote
-    threshold count as mapped when a point feature lies within 0.1 m.
+    of it in angle and offset (:func:`line_errors`). Corners and edges seen by at least
+    the point vote threshold count as mapped when a point feature lies within 0.1 m.
 
     Returns:
         ``n_line_features``, ``n_point_features``, ``n_walls_seen``, ``n_walls_mapped``,
         ``wall_angle_error_max_deg``, ``wall_offset_error_max_m`` and
         ``wall_mid_offset_error_max_m`` over the seen walls (their best line),
-        ``n_line_features_unmatched`` (no true wall within 5 deg and 0.3 m), ``n_line_duplicates`` (extra lines within the tolerances of one wall),
+        ``n_line_features_unmatched`` (no true wall within 5 deg and 0.3 m),
+        ``n_line_duplicates`` (extra lines within the tolerances of one wall),
         ``n_corners_seen``, ``n_corners_mapped``, per-wall ``walls``, and the front end's
         figures.
     """
@@ -255,7 +256,7 @@ def sonar_map_summary(result: Any, angle_tol_deg: float = 2.0, offset_tol: float
     tol = np.deg2rad(angle_tol_deg)
     walls = []
     claimed: set[int] = set()
-    for ln, span, labs in true_walls(result.world):
+    for ln, _, labs in true_walls(result.world):
         seen = sum(counts.get(lab, 0) for lab in labs)
         errs = [line_errors(f.x, f.extent, ln) for f in lines]
         good = [k for k, (a, o, _) in enumerate(errs) if a < tol and o < offset_tol]
