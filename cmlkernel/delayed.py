@@ -492,7 +492,7 @@ class _Support:
         bs = [b for b in list(self.subset) + [self.members[k] for k in self.accepted_rows]
               if b is not without]
         _, _, A = self.fit(bs, 0)
-        w = np.linalg.eigvalsh(0.5 * (A + A.T))
+        w = _local_eigvals(A, self.ft, self.x_lin, self.state, bs)
         if not np.all(np.isfinite(w)) or w[0] <= w[-1] * 1e-14:
             return float("inf")
         return float(np.sqrt(w[-1] / w[0]))
@@ -506,7 +506,7 @@ class _Support:
         if not acc:
             return False
         x, _, A = self.fit(acc, steps)
-        w = np.linalg.eigvalsh(0.5 * (A + A.T))
+        w = _local_eigvals(A, self.ft, x, self.state, acc)
         if not np.all(np.isfinite(w)) or w[0] <= 0 or np.sqrt(w[-1] / w[0]) > max_condition:
             return False
         Pf = np.linalg.solve(A, np.eye(A.shape[0]))  # covariance of the estimate (dim, dim)
@@ -550,6 +550,18 @@ class _Support:
                 acc.append(k)
                 sel = trial
         return acc
+
+
+def _local_eigvals(A: Array, ft: FeatureType, x: Array, state: State,
+                   bs: Sequence[BufferedMeasurement]) -> Array:
+    """Eigenvalues (ascending) of a feature's normal matrix ``A`` ``(dim, dim)`` in the
+    frame local to the views of ``bs`` (:meth:`FeatureType.conditioning_frame` ``T``:
+    ``T^-T A T^-1``), for the conditioning rule."""
+    T = ft.conditioning_frame(x, DelayedInitializer._sensor_xys(state, bs)) if bs else None
+    if T is not None:
+        Ti = np.linalg.solve(np.asarray(T, dtype=float), np.eye(A.shape[0]))
+        A = Ti.T @ A @ Ti
+    return np.linalg.eigvalsh(0.5 * (A + A.T))
 
 
 def robust_fit(state: State, ft: FeatureType, bs: Sequence[BufferedMeasurement], x0: Array,
@@ -962,8 +974,9 @@ class DelayedInitializer:
                     break
                 continue
             ms = [b.measurement for b in sub]
+            views = xy[[row[b.id] for b in sub]]
             for init in sols:
-                kappa = conditioning(init, ms)
+                kappa = conditioning(init, ms, ft.conditioning_frame(init.x, views))
                 if not np.isfinite(kappa) or kappa > cfg.max_condition:
                     reasons[Refusal.ILL_CONDITIONED] += 1
                     # keep it as a placeholder so its sibling is not taken as unique

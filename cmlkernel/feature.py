@@ -177,6 +177,14 @@ class FeatureType(ABC):
                 out[a, b] = bool(self.pregate(X[b], extents[b], m, sp))
         return out
 
+    def conditioning_frame(self, x: Array, sensor_xy: Array) -> Array | None:
+        """The matrix ``T`` ``(dim, dim)`` that re-expresses a small change of the state
+        ``x`` in a frame local to the views -- sensor positions ``(k, 2)``, world frame --
+        for the conditioning rule of delayed mapping (paper 001, section 4: "well
+        conditioned" must not depend on where the map origin is), or None: the state's
+        own coordinates are local already (a point). Default None."""
+        return None
+
     def pregates(self, measurement: Measurement) -> bool:
         """Whether :meth:`pregate` may refuse pairs with ``measurement``; association skips
         the per-pair test when it cannot. Default: whenever the type overrides

@@ -332,7 +332,8 @@ def least_squares_initialization(
 # ---------------------------------------------------------------------------------------
 # conditioning
 # ---------------------------------------------------------------------------------------
-def conditioning(init: Initialization, measurements: Sequence[Measurement]) -> float:
+def conditioning(init: Initialization, measurements: Sequence[Measurement],
+                 frame: Array | None = None) -> float:
     """Condition number of the whitened initialization Jacobian ``[G_z,1 R_1^1/2 ...]``.
 
     For an exactly determined initializer ``G_z = H_f^-1`` (stacked measurement Jacobian
@@ -343,6 +344,11 @@ def conditioning(init: Initialization, measurements: Sequence[Measurement]) -> f
     section 4: "the addition of new features ... delayed to occur only when the
     initializing Jacobians indicate that the new feature estimate is well-conditioned".
 
+    ``frame`` (the feature type's :meth:`~cmlkernel.feature.FeatureType.conditioning_frame`,
+    ``(dim, dim)``) re-expresses the feature in a frame local to the views first
+    (``T G``): a line's ``(rho, theta)`` would otherwise grow ill conditioned with its
+    distance from the map origin alone.
+
     Returns:
         the ratio of the largest to the smallest singular value (``inf`` when rank
         deficient or non-finite).
@@ -352,6 +358,8 @@ def conditioning(init: Initialization, measurements: Sequence[Measurement]) -> f
     if not blocks:
         return float("inf")
     A = np.hstack(blocks)
+    if frame is not None:
+        A = np.asarray(frame, dtype=float) @ A
     if not _finite(A) or A.shape[1] < A.shape[0]:
         return float("inf")
     sv = np.linalg.svd(A, compute_uv=False)

@@ -302,6 +302,15 @@ class LineFeature(FeatureType):
         normal = x[1] + (np.pi if rho_r < 0 else 0.0)  # direction from the sensor to the foot
         return bool(abs(geo.wrap_angle(normal - s[2])) <= 0.5 * float(width) + margin)
 
+    def conditioning_frame(self, x: Array, sensor_xy: Array) -> Array:
+        """``(rho, theta)`` measures ``rho`` at the map origin, so the conditioning of a
+        line seen far from it grows with that distance alone; this frame measures the
+        offset at the centroid ``c`` of the views instead: ``rho_c = rho - c . n(theta)``,
+        ``d rho_c = d rho - (c . n'(theta)) d theta``, ``T = [[1, -c . n'], [0, 1]]``."""
+        c = np.asarray(sensor_xy, dtype=float).reshape(-1, 2).mean(axis=0)
+        th = float(np.asarray(x, dtype=float)[1])
+        return np.array([[1.0, -(-c[0] * np.sin(th) + c[1] * np.cos(th))], [0.0, 1.0]])
+
     def in_view(self, sensor_pose: Array, x: Array, max_range: float, fov: float,
                 margin: float = 0.0) -> np.ndarray:
         """Lines ``(f, 2)`` that cross the sensor's view sector (radius ``max_range``,

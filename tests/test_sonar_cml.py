@@ -265,3 +265,155 @@ def test_ring_echoes_match_one_transducer_at_a_time():
             assert (np.isinf(r1) and np.isinf(r[i])) or r[i] == pytest.approx(r1, abs=1e-9)
             answered += np.isfinite(r1)
     assert answered > 300
+
+
+# ---- sonar CML in a corridor with door mouldings -----------------------------------------
+SCENARIO = __import__("pathlib").Path(__file__).resolve().parents[1] / "benchmarks" / "scenarios"
+
+
+def _short_corridor(seed: int) -> dict:
+    """The shipped sonar corridor (same ring, front end and filter) shortened to 12 m,
+    with two door recesses and a pilaster in each wall, driven twice back and forth."""
+    from cmlkernel.config import read_mapping
+    from sensors.sim.corridor import CorridorConfig, corridor_walls
+
+    data = read_mapping(SCENARIO / "sonar_corridor.yaml")
+    cfg = CorridorConfig(length=12.0, doors_north=(3.0, 8.0), doors_south=(5.5, 9.5),
+                         pilasters_north=(6.0,), pilasters_south=(2.5,))
+    data["world"] = {"walls": corridor_walls(cfg)}
+    data["trajectory"]["waypoints"] = [[1.5, 0.3], [10.5, 0.3], [10.5, -0.3], [1.5, -0.3]]
+    data["seed"] = seed
+    data["name"] = f"sonar_corridor_12m_seed{seed}"
+    return data
+
+
+def _check_walls(summary: dict) -> None:
+    walls = [w for w in summary["walls"] if w["seen"]]
+    # the two side walls, the two lines of door recesses and the two end walls
+    assert len(walls) == 6
+    for w in walls:
+        assert w["mapped"], w
+        assert w["angle_error_deg"] < 2.0 and w["offset_error_m"] < 0.05, w
+
+
+def test_sonar_corridor_maps_every_wall_with_consistent_robot_nees():
+    """Five seeds: every wall mapped from sonar alone (angle error < 2 deg, offset error
+    < 5 cm), corners mapped as points, and the robot NEES inside the 95 % chi-square
+    bound (3 dof) on at least 80 % of the steps of the five runs together."""
+    from cmlkernel.consistency import chi2_bound
+    from sensors.sim.run import simulate
+    from sensors.sim.scenario import scenario_from_mapping
+    from sensors.sim.sonar_sensor import sonar_map_summary
+
+    nees = []
+    for seed in range(1, 6):
+        res = simulate(scenario_from_mapping(_short_corridor(seed)), record=False)
+        s = sonar_map_summary(res)
+        _check_walls(s)
+        assert s["n_corners_mapped"] >= 0.5 * s["n_corners_seen"]
+        assert s["n_point_features"] <= 1.5 * s["n_corners_seen"]
+        assert s["n_line_features_unmatched"] <= 4  # lines no wall explains (corner echoes)
+        nees.append(res.robot_nees[1:])
+    n = np.concatenate(nees)
+    n = n[np.isfinite(n)]
+    assert n.size > 3000
+    assert np.mean(n <= chi2_bound(3, 0.95)) >= 0.8
+
+
+def test_sonar_corridor_needs_delayed_initialization():
+    from cmlkernel.errors import ConfigError
+    from sensors.sim.run import simulate
+    from sensors.sim.scenario import scenario_from_mapping
+
+    data = _short_corridor(1)
+    data["filter"] = {"association": "jcbb"}
+    with pytest.raises(ConfigError, match="initialization: delayed"):
+        simulate(scenario_from_mapping(data), max_steps=3)
+
+
+# ---- the conditioning rule judges a line at its views, not at the map origin ------------
+def test_line_conditioning_does_not_depend_on_the_map_origin():
+    from cmlkernel.multiview import conditioning, least_squares_initialization
+
+    ft = get_feature_type("line")
+    noise = np.random.default_rng(2).normal(0, 0.01, 8)
+    kappas = {}
+    for shift in (0.0, 20.0):
+        x_true = np.array([1.2, np.pi / 2])  # the wall y = 1.2, seen from y = 0.3
+        poses = np.column_stack([shift + np.linspace(0.0, 1.0, 8), np.full(8, 0.3),
+                                 np.zeros(8)])
+        ms = []
+        for p, e in zip(poses, noise):
+            r = ft.measure(p, x_true, RANGE).z[0] + e
+            ms.append(Measurement(RANGE, [r], [[1e-4]]))
+        init = least_squares_initialization(ft, poses, ms, x_true + [0.02, 0.01])
+        assert len(init) == 1
+        frame = ft.conditioning_frame(init[0].x, poses[:, :2])
+        kappas[shift] = (conditioning(init[0], ms), conditioning(init[0], ms, frame))
+    # in (rho, theta) the same views 20 m further look 20x worse conditioned ...
+    assert kappas[20.0][0] > 10 * kappas[0.0][0]
+    # ... at the views they are the same, and well conditioned
+    assert kappas[20.0][1] == pytest.approx(kappas[0.0][1], rel=1e-6)
+    assert kappas[0.0][1] < 6.0
+    assert get_feature_type("point").conditioning_frame(np.zeros(2), np.zeros((3, 2))) is None
+
+
+# ---- free space and first echo --------------------------------------------------------------
+def test_free_space_removes_what_the_robot_drives_through():
+    from cmlkernel.delayed import DelayedConfig, DelayedInitializer
+    from cmlkernel.pipeline import Cml, FilterConfig
+    from cmlkernel.state import EntityKind
+    from cmlkernel.types import Odometry
+    from sensors.extract.sonar_frontend import SonarFrontEnd
+    from sensors.sonar import SonarRingModel
+
+    cml = Cml(FilterConfig(association="jcbb", initialization="delayed",
+                           delayed=DelayedConfig(grouping="external")), np.zeros(3),
+              np.eye(3) * 1e-4)
+    fe = SonarFrontEnd(SonarRingModel())
+    fe.attach(cml)
+    assert isinstance(cml.initializer, DelayedInitializer)
+    assert cml.initializer.candidate_source is fe
+    st = cml.state
+    J = {0: np.hstack([np.eye(2), np.zeros((2, 1))])}
+    across = st.add(EntityKind.FEATURE, np.array([1.0, 0.0]), J, np.eye(2) * 1e-4,
+                    ftype="line", extent=np.array([[1.0, -0.5], [1.0, 0.5]]))
+    wall = st.add(EntityKind.FEATURE, np.array([1.2, np.pi / 2]), J, np.eye(2) * 1e-4,
+                  ftype="line", extent=np.array([[-1.0, 1.2], [3.0, 1.2]]))
+    on_path = st.add(EntityKind.FEATURE, np.array([1.5, 0.1]), J, np.eye(2) * 1e-4,
+                     ftype="point")
+    corner = st.add(EntityKind.FEATURE, np.array([1.5, 1.2]), J, np.eye(2) * 1e-4,
+                    ftype="point")
+    fe.prune_free_space(cml)  # first call: where the robot is
+    cml.ekf.predict(Odometry([2.0, 0.0, 0.0], np.eye(3) * 1e-6))
+    gone = fe.prune_free_space(cml)
+    assert sorted(gone) == sorted([across, on_path])
+    assert {e.id for e in st.features()} == {wall, corner}
+    assert fe.stats.pruned == {"line": 1, "point": 1}
+
+
+def test_first_echo_refuses_a_point_hidden_by_a_nearer_one():
+    from cmlkernel.association.base import Hypothesis
+    from cmlkernel.ekf import Ekf
+    from cmlkernel.state import EntityKind, State
+    from cmlkernel.types import Pairing
+    from sensors.extract.sonar_frontend import FirstEchoAssociator
+
+    st = State(np.zeros(3), np.eye(3) * 1e-4)
+    J = {0: np.hstack([np.eye(2), np.zeros((2, 1))])}
+    near = st.add(EntityKind.FEATURE, np.array([2.0, 0.1]), J, np.eye(2) * 1e-4, ftype="point")
+    far = st.add(EntityKind.FEATURE, np.array([2.5, 0.0]), J, np.eye(2) * 1e-4, ftype="point")
+    aside = st.add(EntityKind.FEATURE, np.array([0.0, 3.0]), J, np.eye(2) * 1e-4, ftype="point")
+    ms = [_sonar(2.5), _sonar(2.0), _sonar(3.0, sensor=(0, 0, np.pi / 2))]
+
+    class Fixed:
+        config = None
+
+        def associate(self, ekf, measurements, candidates=None):
+            return Hypothesis((Pairing(measurements[0], far), Pairing(measurements[1], near),
+                               Pairing(measurements[2], aside)), (), frozenset(), 1.0, 3)
+
+    hyp = FirstEchoAssociator(Fixed()).associate(Ekf(st), ms)
+    # the far point cannot have answered: the near one in the same beam would have
+    assert [p.feature_id for p in hyp.pairings] == [near, aside]
+    assert hyp.unpaired == (0,) and hyp.dof == 2

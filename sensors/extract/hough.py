@@ -10,8 +10,12 @@ filter's delayed initialization and batch update.
 
 Peaks are taken greedily: the strongest cell (votes summed over a 3 x 3 neighbourhood, so a
 peak split across cell borders is not lost) becomes a hypothesis, its returns withdraw all
-their votes, and the next peak is searched, until none reaches the threshold. Lines are
-kept with ``rho >= 0`` (``(rho, theta)`` and ``(-rho, theta + pi)`` are one line).
+their votes, and the next peak is searched, until none reaches the threshold. Inside
+the grouping a line is ``(rho, theta)`` with ``theta`` the direction of its normal *from
+the sensors* (a return votes along its beam), so ``rho = x_s cos theta + y_s sin theta +
+r`` may be negative and runs continuously through 0: a wall through the map origin keeps
+its votes in one cell and its fit in one branch. Hypotheses are reported with ``rho >= 0``
+(``(rho, theta)`` and ``(-rho, theta + pi)`` are one line).
 
 Cost: the evaluation of a candidate cell (a fit to the returns voting near it, which
 then gathers every alive return it explains; a refit; the model selection) depends only
@@ -103,9 +107,14 @@ class HoughHypothesis:
     members: NDArray[np.intp]
 
 
+#: rho cell indices are offset by this so that cell keys stay non-negative
+_RHO_OFFSET = 1 << 20
+
+
 def _line_votes(poses: Array, ranges: Array, widths: Array, cfg: HoughConfig,
                 ) -> tuple[NDArray[np.int64], NDArray[np.intp]]:
-    """Keys of the (rho, theta) cells each return votes for, and the voting return."""
+    """Keys of the (rho, theta) cells each return votes for (``theta`` the normal's
+    direction from the sensor, signed ``rho``), and the voting return."""
     dth = np.deg2rad(cfg.theta_cell_deg)
     n_th = int(np.ceil(2 * np.pi / dth))
     lo = np.floor((poses[:, 2] - widths / 2) / dth).astype(np.int64)
@@ -116,11 +125,8 @@ def _line_votes(poses: Array, ranges: Array, widths: Array, cfg: HoughConfig,
     cell = np.arange(owner.size) + start
     th = (cell + 0.5) * dth
     rho = poses[owner, 0] * np.cos(th) + poses[owner, 1] * np.sin(th) + ranges[owner]
-    flip = rho < 0
-    rho = np.abs(rho)
-    th = np.where(flip, th + np.pi, th)
-    ti = np.mod(np.floor(th / dth), n_th).astype(np.int64)
-    ri = np.floor(rho / cfg.rho_cell).astype(np.int64)
+    ti = np.mod(cell, n_th).astype(np.int64)
+    ri = np.floor(rho / cfg.rho_cell).astype(np.int64) + _RHO_OFFSET
     return ri * n_th + ti, owner
 
 
@@ -163,9 +169,12 @@ class _Table:
         ok = j < self.cells.size
         j, nk = j[ok], nk[ok]
         j = j[self.cells[j] == nk]
-        parts = [self.owner[self.start[c]:self.end[c]] for c in j]
-        m = np.unique(np.concatenate(parts)) if parts else np.zeros(0, np.intp)
-        return m[alive[m]]
+        if j.size == 0:
+            return np.zeros(0, np.intp)
+        mark = np.zeros(alive.size, dtype=bool)
+        for c in j:
+            mark[self.owner[self.start[c]:self.end[c]]] = True
+        return np.flatnonzero(mark & alive)
 
 
 def _wrap(a: Array) -> Array:
@@ -230,8 +239,6 @@ def _fit(kind: HypothesisKind, x0: Array, P: Array, r: Array, w: Array, sig: Arr
     z, inside = _residuals(kind, x, P, r, w, sig)
     inl = (np.abs(z) < 3.0) & inside
     chi = float(np.mean(z[inl] ** 2)) if inl.any() else np.inf
-    if kind is HypothesisKind.LINE and x[0] < 0:
-        x = np.array([-x[0], geo.wrap_angle(x[1] + np.pi)])
     return x, inl, chi
 
 
@@ -249,7 +256,8 @@ def hough_group(
     the returns that voted for them; a candidate is kept only when its model explains its
     returns better than the other model does (returns from a corner also vote for the lines
     through the corner): more of them, or as many with a smaller sum of squared normalized
-    residuals (by ``line_selection_margin`` for a line); and its score is the number of returns it explains within 3 sigma
+    residuals (by ``line_selection_margin`` for a line); and its score is the number of
+    returns it explains within 3 sigma
     with the feature inside each return's beam.
 
     Args:
@@ -292,7 +300,8 @@ def hough_group(
 
     def centre(kind: HypothesisKind, c: np.int64) -> Array:
         if kind is HypothesisKind.LINE:
-            return np.array([(c // n_th + 0.5) * cfg.rho_cell, (c % n_th + 0.5) * dth])
+            return np.array([(c // n_th - _RHO_OFFSET + 0.5) * cfg.rho_cell,
+                             (c % n_th + 0.5) * dth])
         return np.array([(c // span - span // 2 + 0.5) * cfg.point_cell,
                          (c % span - span // 2 + 0.5) * cfg.point_cell])
 
@@ -322,7 +331,10 @@ def hough_group(
         z, inside = _residuals(kind, x, P[live], r[live], w_fit[live], sig[live])
         first = mem
         mem = live[(np.abs(z) < 3.0) & inside]
-        involved = np.union1d(first, mem)
+        mark = np.zeros(k, dtype=bool)
+        mark[first] = True
+        mark[mem] = True
+        involved = np.flatnonzero(mark)
         if mem.size < need:
             return involved, None
         return involved, (x, mem)
@@ -357,7 +369,11 @@ def hough_group(
         cands = []
         for kind, (table, need) in tables.items():
             counts = table.counts(alive)
-            for ci in np.argsort(counts)[::-1][:cfg.candidates]:
+            top = min(cfg.candidates, counts.size)
+            best_cells = np.argpartition(-counts, top - 1)[:top] if top else counts[:0]
+            # strongest first; ties by cell order, as a stable sort of all counts would
+            order = np.lexsort((-best_cells, counts[best_cells]))[::-1]
+            for ci in best_cells[order]:
                 if counts[ci] < need / 3:
                     break
                 key = (kind, int(ci))
@@ -384,8 +400,10 @@ def hough_group(
         if best is None:
             break
         kind, x, n_in, members = best
-        out.append(HoughHypothesis(kind, np.array([x[0], geo.wrap_angle(x[1])])
-                                   if kind is HypothesisKind.LINE else x, n_in, members))
+        if kind is HypothesisKind.LINE:  # reported with rho >= 0
+            x = np.array([-x[0], x[1] + np.pi]) if x[0] < 0 else x
+            x = np.array([x[0], geo.wrap_angle(x[1])])
+        out.append(HoughHypothesis(kind, x, n_in, members))
         alive[members] = False
     return out
 

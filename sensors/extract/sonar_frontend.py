@@ -31,6 +31,14 @@ rule, for a state in metres. (The delayed initializer's own condition number of 
 in ``(rho, theta)`` grows with the line's distance from the map origin, so sonar
 scenarios raise ``delayed.max_condition`` and rely on this screen.)
 
+First echo: a ring reports the *nearest* echo in each beam. A return that the association
+paired with a point feature while another mapped point lies inside the same beam clearly
+nearer (by three range standard deviations) cannot have come from the farther one (the
+nearer corner would have answered first); :class:`FirstEchoAssociator`, which
+:meth:`SonarFrontEnd.attach` wraps around the pipeline's associator (``first_echo``),
+leaves such a return unpaired. (Lines are not used as occluders: a mapped wall's
+extent spans the doors in it.)
+
 Free space: the robot cannot drive through a wall nor over a corner. Each step, a line
 feature whose mapped extent (lengthened by the ring radius at each end) the robot's
 estimated path crossed since the last step, or a point feature within the ring radius
@@ -92,6 +100,8 @@ class SonarFrontEndConfig:
             about 20 deg; returns taken moving straight towards a point do not fix it).
         subset_size: returns in the spread initializing subset.
         prune_free_space: remove features the robot's estimated path runs through.
+        first_echo: refuse pairings of returns with points that a nearer mapped point in
+            the same beam would have hidden (:class:`FirstEchoAssociator`).
         keep_rings: keep the rings turned into measurements (for the plots).
     """
 
@@ -102,6 +112,8 @@ class SonarFrontEndConfig:
     max_point_condition: float = 10.0
     subset_size: int = 3
     prune_free_space: bool = True
+    first_echo: bool = True
+    spread_subsets: bool = False
     keep_rings: bool = True
 
     def __post_init__(self) -> None:
@@ -141,6 +153,7 @@ class SonarFrontEndStats:
     hypotheses: Counter[str] = field(default_factory=Counter)
     screened: Counter[str] = field(default_factory=Counter)
     pruned: Counter[str] = field(default_factory=Counter)
+    hidden: int = 0
     grouping_ms: list[float] = field(default_factory=list)
 
 
@@ -212,6 +225,8 @@ class SonarFrontEnd:
             init.candidate_source = self
         if init.config.grouping is Grouping.AUTO:
             init.grouping = Grouping.EXTERNAL
+        if self.config.first_echo and not isinstance(cml.associator, FirstEchoAssociator):
+            cml.associator = FirstEchoAssociator(cml.associator, self.stats)
 
     # ---- candidate source --------------------------------------------------------------
     def __call__(self, initializer: DelayedInitializer, cml: Cml,
@@ -267,10 +282,11 @@ class SonarFrontEnd:
                 self.stats.screened[reason] += 1
                 continue
             ids = tuple(batch[i].id for i in h.members)
-            spread = tuple(batch[i].id for i in self._spread_subset(h, sp))
+            subsets: tuple[tuple[int, ...], ...] = (ids,)
+            if h.kind is HypothesisKind.LINE and self.config.spread_subsets:
+                subsets = (tuple(batch[i].id for i in self._spread_subset(h, sp)), ids)
             out.append(Candidate(get_feature_type(FEATURE_OF[h.kind]), ids,
-                                 x0=np.asarray(h.params, dtype=float),
-                                 subsets=(spread, ids)))
+                                 x0=np.asarray(h.params, dtype=float), subsets=subsets))
             self.stats.grouped_returns += len(ids)
         self.stats.groupings += 1
         self.stats.grouping_ms.append((time.perf_counter() - t0) * 1e3)
@@ -345,8 +361,73 @@ class SonarFrontEnd:
             "sonar_hypotheses": dict(sorted(s.hypotheses.items())),
             "sonar_screened": dict(sorted(s.screened.items())),
             "sonar_pruned": dict(sorted(s.pruned.items())),
+            "sonar_hidden_pairings": s.hidden,
             "sonar_grouping_ms_median": float(np.median(ms)) if ms.size else float("nan"),
         }
+
+
+class FirstEchoAssociator:
+    """Wraps an associator: its pairings of sonar returns with point features are kept
+    only when no other mapped point lies inside the return's beam (the bare beam, no
+    margin) nearer than the paired one by three range standard deviations (see the
+    module). The joint NIS is recomputed for the pairings kept; the refused returns are
+    unpaired (and may be buffered for new features).
+
+    Args:
+        inner: the associator (``associate(ekf, measurements, candidates) ->
+            Hypothesis``), e.g. JCBB.
+        stats: counters to add the refused pairings to (``hidden``).
+        n_sigma: how much nearer (in range standard deviations) the hiding point must be.
+    """
+
+    def __init__(self, inner: Any, stats: SonarFrontEndStats | None = None,
+                 n_sigma: float = 3.0):
+        self.inner = inner
+        self.config = inner.config
+        self.stats = stats
+        self.n_sigma = n_sigma
+
+    def associate(self, ekf: Any, measurements: Sequence[Measurement],
+                  candidates: Sequence[int] | None = None) -> Any:
+        import dataclasses
+
+        from cmlkernel.association.compatibility import joint_nis
+
+        hyp = self.inner.associate(ekf, measurements, candidates)
+        state = ekf.state
+        pts = [e for e in state.features() if e.ftype == "point"]
+        if len(pts) < 2 or not hyp.pairings:
+            return hyp
+        P = np.stack([state.x(e.id)[:2] for e in pts])
+        row = {e.id: k for k, e in enumerate(pts)}
+        robot = state.robot
+        keep, hidden = [], []
+        for p in hyp.pairings:
+            m = p.measurement
+            k = row.get(p.feature_id)
+            if k is None or p.pose_id is not None or not _is_sonar(m):
+                keep.append(p)
+                continue
+            s = geo.compose(robot, m.sensor)
+            d = P - s[:2]
+            r = np.hypot(d[:, 0], d[:, 1])
+            b = geo.wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - s[2])
+            inside = np.abs(b) <= 0.5 * float(m.attrs["beam_width"])
+            inside[k] = False
+            if np.any(inside & (r < r[k] - self.n_sigma * float(np.sqrt(m.R[0, 0])))):
+                hidden.append(p)
+            else:
+                keep.append(p)
+        if not hidden:
+            return hyp
+        if self.stats is not None:
+            self.stats.hidden += len(hidden)
+        index = {id(m): i for i, m in enumerate(measurements)}
+        gone = {index[id(p.measurement)] for p in hidden}
+        nis, dof = joint_nis(ekf, keep) if keep else (0.0, 0)
+        return dataclasses.replace(
+            hyp, pairings=tuple(keep), unpaired=tuple(sorted(set(hyp.unpaired) | gone)),
+            joint_nis=float(nis), dof=int(dof))
 
 
 def _segments_cross(a: Array, b: Array, p: Array, q: Array) -> bool:
