@@ -19,6 +19,7 @@ from sensors.logs.victoria_park import (
     VictoriaParkConfig,
     VictoriaParkReader,
     car_rates,
+    compound_segments,
 )
 from tests.helpers import numeric_jacobian
 
@@ -60,7 +61,7 @@ def test_car_rates_follow_the_documented_model():
 def test_fixture_stream_order_cuts_and_values():
     cfg = VictoriaParkConfig(noise=CarNoise(sigma_speed=0.1, speed_fraction=0.0, sigma_steer=0.01))
     r = VictoriaParkReader(FIX / "victoria_park", cfg)
-    ev = list(r.events())
+    ev = list(r.events(compound=False))
     times = [e.time for e in ev]
     assert times == sorted(times)
     odo = [e for e in ev if isinstance(e, Odometry)]
@@ -97,6 +98,57 @@ def test_fixture_stream_order_cuts_and_values():
     # gps: the last fix jumps 50 m in 0.05 s
     assert [g.jump for g in gps] == [False, False, True]
     assert r.stats[Reason.GPS_JUMP] == 1
+
+
+def _sequential(us, Qs):
+    """Compounding one increment at a time with first-order covariance propagation."""
+    d, P = np.zeros(3), np.zeros((3, 3))
+    for u, Q in zip(us, Qs, strict=True):
+        d, J1, J2 = geo.compose(d, u, jacobians=True)
+        P = J1 @ P @ J1.T + J2 @ Q @ J2.T
+    return d, P
+
+
+def test_compound_segments_equals_sequential_compounding():
+    rng = np.random.default_rng(3)
+    k = 40
+    u = np.column_stack([rng.uniform(0, 0.3, k), rng.normal(0, 0.05, k), rng.normal(0, 0.2, k)])
+    A = rng.normal(size=(k, 3, 3)) * 1e-2
+    Q = A @ np.swapaxes(A, 1, 2)
+    ends = np.zeros(k, dtype=bool)
+    ends[[0, 6, 7, 25]] = True  # one-row segments too; rows 26.. make an open segment
+    D, C, last = compound_segments(u, Q, ends)
+    np.testing.assert_array_equal(last, [0, 6, 7, 25, 39])
+    first = [0, 1, 7, 8, 26]
+    for s, (a, b) in enumerate(zip(first, last, strict=True)):
+        d, P = _sequential(u[a : b + 1], Q[a : b + 1])
+        np.testing.assert_allclose(D[s], d, atol=1e-12)
+        np.testing.assert_allclose(C[s], P, rtol=1e-9, atol=1e-15)
+        np.testing.assert_array_equal(C[s], C[s].T)
+
+
+def test_compounded_motion_ends_at_scans_and_fixes_and_equals_per_input_motion():
+    cfg = VictoriaParkConfig(noise=CarNoise(sigma_speed=0.1, speed_fraction=0.0, sigma_steer=0.01))
+    r = VictoriaParkReader(FIX / "victoria_park", VictoriaParkConfig(cfg.car, cfg.noise, block=2))
+    per_input = list(r.events(compound=False))
+    comp = list(r.events())
+    odo = [e for e in comp if isinstance(e, Odometry)]
+    # one increment per scan or fix after the first input (1.05, 1.06, 1.10, 1.11), and
+    # the motion after the last one; the scan at 0.99 and the fix at 1.0 precede any input
+    assert [o.time for o in odo] == pytest.approx([1.05, 1.06, 1.1, 1.11, 1.125])
+    i = 0
+    for o in odo:
+        group = []
+        while i < len(per_input) and per_input[i].time <= o.time + 1e-12:
+            if isinstance(per_input[i], Odometry):
+                group.append(per_input[i])
+            i += 1
+        d, P = _sequential([g.delta for g in group], [g.cov for g in group])
+        np.testing.assert_allclose(o.delta, d, atol=1e-12)
+        np.testing.assert_allclose(o.cov, P, rtol=1e-9, atol=1e-18)
+    assert [type(e) for e in comp if not isinstance(e, Odometry)] == [
+        type(e) for e in per_input if not isinstance(e, Odometry)
+    ]
 
 
 def test_rear_axle_origin_puts_the_laser_offset_in_the_sensor_pose():

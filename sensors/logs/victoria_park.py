@@ -31,6 +31,7 @@ jump faster than ``gps_jump_speed`` from the previous fix.
 
 from __future__ import annotations
 
+import heapq
 import itertools
 import os
 from collections.abc import Iterator
@@ -39,7 +40,9 @@ from enum import Enum, unique
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import NDArray
 
+from cmlkernel import geometry as geo
 from cmlkernel.errors import ConfigError, NonFiniteError
 from cmlkernel.types import Detections, Measurement, MeasurementKind, Odometry, check_covariance
 from sensors.logs.common import (
@@ -246,11 +249,11 @@ class VictoriaParkReader:
             if len(v) and clock.check(float(v[0]), lineno) is not None:
                 yield float(v[0]), float(v[1]), float(v[2])
 
-    def motion(self, cut_times: Iterator[float] | None = None) -> Iterator[Odometry]:
-        """Odometry increments of the car model, cut at ``cut_times`` (sorted, s)."""
+    def _input_blocks(self) -> Iterator[tuple[Array, Array, Array, Array]]:
+        """Blocks of held inputs: times ``(k+1,)`` (input ``i`` is held over
+        ``[times[i], times[i+1])``), encoder speeds ``(k,)``, robot-frame rates ``(k, 3)`` and
+        rate covariances ``(k, 3, 3)`` (``J Q J^T``, per second squared)."""
         cfg = self.config
-        cuts = iter(cut_times) if cut_times is not None else iter(())
-        pending: list[float] = []
         rows = self.inputs()
         prev: tuple[float, float, float] | None = next(rows, None)
         if prev is None:
@@ -260,7 +263,6 @@ class VictoriaParkReader:
             if not block:
                 return
             arr = np.array([prev] + block)
-            starts, ends = arr[:-1, 0], arr[1:, 0]
             speed, steer = arr[:-1, 1], arr[:-1, 2]
             rate, J = car_rates(speed, steer, cfg.car, cfg.origin)
             sv = cfg.noise.sigma_speed + cfg.noise.speed_fraction * np.abs(speed)
@@ -269,14 +271,65 @@ class VictoriaParkReader:
             Q[:, 1, 1] = cfg.noise.sigma_steer**2
             C = J @ Q @ np.swapaxes(J, -1, -2)
             C = 0.5 * (C + np.swapaxes(C, -1, -2))
-            check_covariances(C, f"{self.folder / 'inputs.dat'} near t={starts[0]}")
+            check_covariances(C, f"{self.folder / 'inputs.dat'} near t={arr[0, 0]}")
             if not np.all(np.isfinite(rate)):
-                raise NonFiniteError(f"car model: non-finite rate near t={starts[0]}")
+                raise NonFiniteError(f"car model: non-finite rate near t={arr[0, 0]}")
+            yield arr[:, 0], speed, rate, C
+            prev = block[-1]
+
+    def motion(self, cut_times: Iterator[float] | None = None) -> Iterator[Odometry]:
+        """Odometry increments of the car model, one per input interval, cut at
+        ``cut_times`` (sorted, s)."""
+        cuts = iter(cut_times) if cut_times is not None else iter(())
+        pending: list[float] = []
+        for times, _, rate, C in self._input_blocks():
+            starts, ends = times[:-1], times[1:]
             T = ends - starts
             for i, t0, t1 in split_at(starts, ends, cuts, pending):
                 h = t1 - t0
                 yield prevalidated(Odometry, delta=h * rate[i], cov=(h * T[i]) * C[i], time=t1)
-            prev = block[-1]
+
+    def compounded_motion(self, cut_times: Iterator[float]) -> Iterator[Odometry]:
+        """The car's motion compounded from one cut time to the next: one
+        :class:`Odometry` ending exactly at each cut time after the first input (and one
+        for the motion after the last cut), equal to compounding the increments of
+        :meth:`motion` one by one (as successive EKF predictions would), computed per
+        block of inputs without a Python loop over them (see :func:`compound_segments`).
+
+        Args:
+            cut_times: sorted times (s) at which an increment must end (scans, fixes).
+        """
+        cuts = iter(cut_times)
+        nxt = next(cuts, None)
+        carry: tuple[Array, Array] | None = None
+        t_last = None
+        for times, _, rate, C in self._input_blocks():
+            t_last = float(times[-1])
+            inside = []
+            while nxt is not None and nxt <= t_last:
+                if nxt > times[0]:
+                    inside.append(nxt)
+                nxt = next(cuts, None)
+            bounds = np.union1d(times, inside)
+            h = np.diff(bounds)
+            i = np.searchsorted(times, bounds[:-1], side="right") - 1
+            T = times[1:] - times[:-1]
+            u = h[:, None] * rate[i]
+            Q = (h * T[i])[:, None, None] * C[i]
+            ends = np.isin(bounds[1:], inside)
+            deltas, covs, last_row = compound_segments(u, Q, ends)
+            if carry is not None:  # the block's first segment continues the last one
+                d0, J1, J2 = geo.compose(carry[0], deltas[0], jacobians=True)
+                covs[0] = J1 @ carry[1] @ J1.T + J2 @ covs[0] @ J2.T
+                deltas[0] = d0
+            end_times = bounds[1:][last_row]
+            n_closed = int(ends.sum())
+            for k in range(n_closed):
+                yield prevalidated(Odometry, delta=deltas[k], cov=covs[k],
+                                   time=float(end_times[k]))
+            carry = (deltas[-1], covs[-1]) if n_closed < len(deltas) else None
+        if carry is not None and t_last is not None:
+            yield prevalidated(Odometry, delta=carry[0], cov=carry[1], time=t_last)
 
     def detections(self) -> Iterator[Detections]:
         """One :class:`Detections` per laser scan (lines sharing a time stamp)."""
@@ -345,16 +398,72 @@ class VictoriaParkReader:
     def __iter__(self) -> Iterator[Event]:
         return self.events()
 
-    def events(self, gps: bool = True) -> Iterator[Event]:
-        """The whole log as one time-ordered stream: odometry (ending at every scan time),
-        GPS fixes (when ``gps``) and tree detections."""
+    def events(self, gps: bool = True, compound: bool = True) -> Iterator[Event]:
+        """The whole log as one time-ordered stream: odometry (ending at every scan time
+        and, when ``gps``, every fix time), GPS fixes (when ``gps``) and tree detections.
+
+        Args:
+            gps: include the GPS fixes (and end motion at their times, so that the
+                estimate at a fix is the pose at its time stamp).
+            compound: one increment per interval between scans/fixes
+                (:meth:`compounded_motion`); else one per input interval (:meth:`motion`).
+        """
         dets_for_cuts, dets = itertools.tee(self.detections())
-        motion = self.motion(d.time for d in dets_for_cuts)
-        streams: list[Iterator[Event]] = [motion]
+        streams: list[Iterator[Event]] = [dets]
+        cuts: Iterator[float] = (d.time for d in dets_for_cuts)
         if gps:
-            streams.append(self.gps())
-        streams.append(dets)
-        return merge_by_time(*streams)
+            fixes_for_cuts, fixes = itertools.tee(self.gps())
+            streams.insert(0, fixes)
+            cuts = heapq.merge(cuts, (f.time for f in fixes_for_cuts))
+        motion = self.compounded_motion(cuts) if compound else self.motion(cuts)
+        return merge_by_time(motion, *streams)
+
+
+def compound_segments(u: Array, Q: Array, ends: NDArray[np.bool_]) -> tuple[Array, Array,
+                                                                            NDArray[np.intp]]:
+    """Compound consecutive robot-frame increments segment by segment, vectorized.
+
+    The increments ``u_1 .. u_k`` are split into segments, each ending at a row flagged in
+    ``ends`` (the rows after the last flag make one more, open, segment). A segment's
+    increment is ``D = u_a (+) ... (+) u_b`` (paper 001, section 4: compounding) and its
+    covariance ``sum_r J_r Q_r J_r^T`` with ``J_r = dD/du_r``, exactly what compounding the
+    increments one at a time with first-order covariance propagation gives. With the prefix
+    poses ``G_r = u_1 (+) ... (+) u_r`` (``G_0`` the identity), a segment is
+    ``D = (-)G_{a-1} (+) G_b`` and, writing ``D = A (+) u_r (+) B``,
+    ``J_r = J_1(A (+) u_r, B) J_2(A, u_r)`` with ``A = (-)G_{a-1} (+) G_{r-1}`` and
+    ``B = (-)G_r (+) G_b`` (both Jacobians from :func:`cmlkernel.geometry.compose`).
+
+    Args:
+        u: increments ``(k, 3)`` (m, m, rad) in the frame of the pose before each.
+        Q: their covariances ``(k, 3, 3)``.
+        ends: ``(k,)`` True where a segment ends (after that row).
+
+    Returns:
+        the segment increments ``(s, 3)``, their covariances ``(s, 3, 3)`` (symmetric) and
+        the last row of each segment ``(s,)``.
+    """
+    k = u.shape[0]
+    theta = np.concatenate([[0.0], np.cumsum(u[:, 2])])
+    step_xy = np.einsum("rij,rj->ri", geo.rotation(theta[:-1]), u[:, :2])
+    G = np.zeros((k + 1, 3))
+    G[1:, :2] = np.cumsum(step_xy, axis=0)
+    G[:, 2] = geo.wrap_angle(theta)
+    last = np.flatnonzero(ends)
+    if last.size == 0 or last[-1] != k - 1:
+        last = np.append(last, k - 1)
+    first = np.concatenate([[0], last[:-1] + 1])
+    seg = np.repeat(np.arange(last.size), last - first + 1)  # segment of each row
+    D = geo.relative(G[first], G[last + 1])
+    rows = np.arange(k)
+    A = geo.relative(G[first[seg]], G[rows])
+    X, _, J2 = geo.compose(A, u, jacobians=True)
+    B = geo.relative(G[rows + 1], G[last[seg] + 1])
+    _, J1, _ = geo.compose(X, B, jacobians=True)
+    J = J1 @ J2
+    JQJ = J @ Q @ np.swapaxes(J, -1, -2)
+    cov = np.add.reduceat(JQJ, first, axis=0)
+    cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
+    return D, cov, last
 
 
 def _folder(data_dir: str | os.PathLike[str] | None) -> Path:
