@@ -29,7 +29,7 @@ def run(name: str, seed: int, association: str) -> dict[str, int]:
     sc.seed = seed
     sc.filter = dataclasses.replace(sc.filter, association=association)
     res = simulate(sc, record=False, keep_cml=False)
-    return dataclasses.asdict(res.association)
+    return res.association.as_dict()
 
 
 def test_pairs_and_triples_jcbb_makes_no_false_pairing():

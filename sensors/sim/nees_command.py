@@ -170,7 +170,7 @@ class ScenarioRun:
         res = simulate(sc, record=False, keep_cml=False, max_steps=self.max_steps, on_step=hook)
         truth = res.trajectory.poses[: res.estimate.shape[0]]
         err = geo.pose_difference(res.estimate, truth)
-        assoc = dataclasses.asdict(res.association)
+        assoc = res.association.as_dict()
         nis = np.asarray(res.nis, dtype=float).reshape(-1, 3)
         return {
             "robot_nees": res.robot_nees,

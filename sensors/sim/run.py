@@ -63,30 +63,75 @@ def initializer_summary(cml: Cml) -> dict[str, Any]:
 
 @dataclass
 class AssociationCounts:
-    """Association outcomes scored against simulation labels."""
+    """Association outcomes scored against simulation labels.
+
+    A pairing is true when the measurement's label and the feature's denote the same true
+    feature: the same label, or labels whose true states (:func:`true_feature_state`) of
+    the feature's type coincide -- collinear wall edges are one infinite line, so a line
+    feature made from one door recess's back wall is rightly paired with the returns from
+    the next. ``world`` None compares labels only.
+    """
 
     true_pairings: int = 0
     false_pairings: int = 0
     missed_pairings: int = 0
     spurious_as_features: int = 0
     budget_hits: int = 0
+    world: World | None = field(default=None, repr=False, compare=False)
+    _keys: dict[tuple[str, int], object] = field(default_factory=dict, repr=False,
+                                                 compare=False)
+
+    def feature_key(self, ftype: str, label: int) -> object:
+        """What identifies the true feature of type ``ftype`` labelled ``label``: its true
+        state rounded to 1e-6 (angles wrapped), or the label when it has none."""
+        k = (ftype, int(label))
+        if k not in self._keys:
+            x = None if self.world is None else true_feature_state(self.world, ftype, label)
+            if x is None:
+                self._keys[k] = ("label", int(label))
+            else:
+                from cmlkernel.feature import get_feature_type
+                from cmlkernel.geometry import wrap_angle
+                x = np.array(x, dtype=float)
+                angles = list(get_feature_type(ftype).state_angles)
+                x[angles] = wrap_angle(x[angles])
+                x[angles] = np.where(np.isclose(x[angles], -np.pi), np.pi, x[angles])
+                self._keys[k] = ("state", tuple(np.round(x, 6) + 0.0))
+        return self._keys[k]
+
+    def mapped_keys(self, cml: Cml) -> set[tuple[str, object]]:
+        """The true features the map holds now, as ``(ftype, key)``."""
+        return {(e.ftype or "", self.feature_key(e.ftype or "", e.label))
+                for e in cml.state.features() if e.label is not None}
 
     def add(self, cml: Cml, report: StepReport, measurements: list[Measurement],
-            labels_before: set[int]) -> None:
+            mapped_before: set[tuple[str, object]]) -> None:
         paired = set()
         for p in report.pairings:
-            lab = cml.state.entity(p.feature_id).label
-            ok = p.measurement.label is not None and p.measurement.label == lab
+            ent = cml.state.entity(p.feature_id)
+            ft = ent.ftype or ""
+            ok = (p.measurement.label is not None and ent.label is not None
+                  and self.feature_key(ft, p.measurement.label) == self.feature_key(ft, ent.label))
             self.true_pairings += ok
             self.false_pairings += not ok
             paired.add(id(p.measurement))
+        types = {ft for ft, _ in mapped_before}
         for m in measurements:
-            if m.label is not None and m.label in labels_before and id(m) not in paired:
+            if m.label is None or id(m) in paired:
+                continue
+            if any((ft, self.feature_key(ft, m.label)) in mapped_before for ft in types):
                 self.missed_pairings += 1
         for fid in report.new_features:
             if cml.state.entity(fid).label is None:
                 self.spurious_as_features += 1
         self.budget_hits += bool(getattr(report.hypothesis, "budget_hit", False))
+
+    def as_dict(self) -> dict[str, int]:
+        """The counts, as ``summary.json``'s ``association`` object."""
+        return {"true_pairings": self.true_pairings, "false_pairings": self.false_pairings,
+                "missed_pairings": self.missed_pairings,
+                "spurious_as_features": self.spurious_as_features,
+                "budget_hits": self.budget_hits}
 
 
 @dataclass
@@ -144,7 +189,7 @@ class SimulationResult:
             "landmark_nees_mean": float(np.mean(lm_nees)) if lm_nees.size else float("nan"),
             "step_ms_median": float(np.median(self.step_ms)) if self.step_ms.size else 0.0,
             "step_ms_p95": float(np.percentile(self.step_ms, 95)) if self.step_ms.size else 0.0,
-            "association": dataclasses.asdict(self.association),
+            "association": self.association.as_dict(),
             "linearization": self.scenario.filter.linearization.value,
             "association_method": self.scenario.filter.association,
         }
@@ -194,7 +239,7 @@ def simulate(
     step_ms = np.zeros(K)
     est[0] = cml.state.robot
     cov[0] = cml.state.cov[:3, :3]
-    counts = AssociationCounts()
+    counts = AssociationCounts(world=world)
     nis_log: list[tuple[int, float, int]] = []
     bar = _progress(K, progress, scenario.name or "simulate")
     for k in range(K):
@@ -207,12 +252,12 @@ def simulate(
                 meas.extend(s.observe(traj.poses[k + 1], t, rng, step=k + 1))
         if r_scale2 != 1.0:
             meas = [dataclasses.replace(m, R=m.R * r_scale2) for m in meas]
-        labels_before = {e.label for e in cml.state.features() if e.label is not None}
+        mapped_before = counts.mapped_keys(cml)
         truth = StepTruth(traj.poses[k], traj.poses[k + 1], true_feature)
         t0 = time.perf_counter()
         rep = cml.step(motion, meas, truth, time_s=t)
         step_ms[k] = (time.perf_counter() - t0) * 1e3
-        counts.add(cml, rep, meas, labels_before)
+        counts.add(cml, rep, meas, mapped_before)
         if on_step is not None:
             on_step(k + 1, cml, rep, truth)
         if rep.update is not None:
