@@ -173,7 +173,7 @@ def candidate_features(
     keep: set[int] = set()
     for name, group in by_type.items():
         ft = get_feature_type(name)
-        X = np.stack([state.x(e.id) for e in group])
+        X = state.mean[np.array([e.offset for e in group])[:, None] + np.arange(group[0].dim)]
         mask = np.zeros(len(group), dtype=bool)
         for (kind, _, max_range, fov), m in views.items():
             if kind not in ft.measurement_kinds:
@@ -254,8 +254,8 @@ def individual_compatibility(
         cols = np.array(cols_l, dtype=np.intp)
         ents = [features[j] for j in cols_l]
         dim = ents[0].dim
-        X = np.stack([state.x(e.id) for e in ents])  # (f_g, d)
-        idx = np.array([np.arange(e.offset, e.offset + dim) for e in ents])  # (f_g, d)
+        idx = np.array([e.offset for e in ents])[:, None] + np.arange(dim)  # (f_g, d)
+        X = state.mean[idx]  # (f_g, d)
         Pff = P[idx[:, :, None], idx[:, None, :]]  # (f_g, d, d)
         Prf = np.moveaxis(P[:3][:, idx], 0, 1)  # (f_g, 3, d)
         for (kind, k, _), rows_l in mgroups.items():
@@ -291,8 +291,7 @@ def individual_compatibility(
             nu = ft.innovation(Z[:, None, :], z_hat, kind)
             S = S0 + Rm[:, None]
             S = 0.5 * (S + np.swapaxes(S, -1, -2))
-            sol = np.linalg.solve(S, nu[..., None])[..., 0]
-            dist = np.einsum("abk,abk->ab", nu, sol)
+            dist = _mahalanobis2(S, nu)
             if _overrides_pregate(ft):
                 pg = [a for a, i in enumerate(rows_l) if ft.pregates(measurements[i])]
                 if pg:
@@ -305,12 +304,36 @@ def individual_compatibility(
             bi = len(blocks)
             blocks.append(_Block(rows, cols, nu, np.ascontiguousarray(Hr),
                                  np.ascontiguousarray(Hf), S))
-            for a, b in np.argwhere(np.isfinite(dist)):
-                where[(rows_l[a], cols_l[b])] = (bi, int(a), int(b))
+            a_l, b_l = (x.tolist() for x in np.nonzero(np.isfinite(dist)))
+            where.update(zip(zip(rows[a_l].tolist(), cols[b_l].tolist()),
+                             ((bi, a, b) for a, b in zip(a_l, b_l))))
     gate = d2 <= threshold[:, None]
     near = gate | (d2 <= near_t[:, None])
     return Compatibility(tuple(measurements), tuple(features), d2, gate, threshold, near, near_t,
                          where, blocks)
+
+
+def _mahalanobis2(S: Array, nu: Array) -> Array:
+    """``nu^T S^-1 nu`` over leading axes (``S`` ``(..., k, k)`` symmetric positive
+    definite, ``nu`` ``(..., k)``) through the Cholesky factor, in closed form for the
+    common sizes 1 and 2; ``inf`` where ``S`` is not positive definite."""
+    k = nu.shape[-1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        if k == 1:
+            a = S[..., 0, 0]
+            out = nu[..., 0] ** 2 / a
+            return np.where(a > 0, out, np.inf)
+        if k == 2:
+            a, b, c = S[..., 0, 0], S[..., 1, 0], S[..., 1, 1]
+            l00 = np.sqrt(a)
+            l10 = b / l00
+            e = c - l10 * l10
+            y0 = nu[..., 0] / l00
+            y1 = (nu[..., 1] - l10 * y0) / np.sqrt(e)
+            return np.where((a > 0) & (e > 0), y0 * y0 + y1 * y1, np.inf)
+    L = np.linalg.cholesky(S)
+    y = np.linalg.solve(L, nu[..., None])[..., 0]  # triangular L: forward substitution
+    return np.einsum("...k,...k->...", y, y)
 
 
 # ---------------------------------------------------------------------------------------
