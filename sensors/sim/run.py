@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 
 from cmlkernel.consistency import chi2_bound, mahalanobis2, pose_nees
 from cmlkernel.errors import CovarianceError
+from cmlkernel.feature import get_feature_type
 from cmlkernel.metrics import ate_rmse, heading_rmse
 from cmlkernel.pipeline import Cml, MappedFeature, StepReport, StepTruth
 from cmlkernel.state import Entity
@@ -83,20 +84,18 @@ class AssociationCounts:
 
     def feature_key(self, ftype: str, label: int) -> object:
         """What identifies the true feature of type ``ftype`` labelled ``label``: its true
-        state rounded to 1e-6 (angles wrapped), or the label when it has none."""
+        state rounded to 1e-6 (angles as cosine and sine), or the label when it has none."""
         k = (ftype, int(label))
         if k not in self._keys:
             x = None if self.world is None else true_feature_state(self.world, ftype, label)
             if x is None:
                 self._keys[k] = ("label", int(label))
             else:
-                from cmlkernel.feature import get_feature_type
-                from cmlkernel.geometry import wrap_angle
-                x = np.array(x, dtype=float)
+                x = np.asarray(x, dtype=float)
                 angles = list(get_feature_type(ftype).state_angles)
-                x[angles] = wrap_angle(x[angles])
-                x[angles] = np.where(np.isclose(x[angles], -np.pi), np.pi, x[angles])
-                self._keys[k] = ("state", tuple(np.round(x, 6) + 0.0))
+                rest = np.delete(x, angles)
+                key = np.concatenate([rest, np.cos(x[angles]), np.sin(x[angles])])
+                self._keys[k] = ("state", tuple(np.round(key, 6) + 0.0))
         return self._keys[k]
 
     def mapped_keys(self, cml: Cml) -> set[tuple[str, object]]:
