@@ -27,6 +27,7 @@ factor of ``S_H``; :func:`joint_nis` is the direct computation through the EKF.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
@@ -306,7 +307,7 @@ def individual_compatibility(
                                  np.ascontiguousarray(Hf), S))
             a_l, b_l = (x.tolist() for x in np.nonzero(np.isfinite(dist)))
             where.update(zip(zip(rows[a_l].tolist(), cols[b_l].tolist()),
-                             ((bi, a, b) for a, b in zip(a_l, b_l))))
+                             zip(itertools.repeat(bi), a_l, b_l)))
     gate = d2 <= threshold[:, None]
     near = gate | (d2 <= near_t[:, None])
     return Compatibility(tuple(measurements), tuple(features), d2, gate, threshold, near, near_t,
