@@ -151,6 +151,24 @@ def test_compounded_motion_ends_at_scans_and_fixes_and_equals_per_input_motion()
     ]
 
 
+def test_steer_offset_and_laser_time_offset():
+    base = VictoriaParkReader(FIX / "victoria_park")
+    cfg = VictoriaParkConfig(steer_offset=0.02, laser_time_offset=-0.005)
+    shifted = VictoriaParkReader(FIX / "victoria_park", cfg)
+    # the steering offset is added to the logged angle before the car model
+    odo = list(shifted.motion())
+    rate, _ = car_rates(np.array([2.0]), np.array([0.1 + 0.02]), cfg.car)
+    np.testing.assert_allclose(odo[2].delta, 0.025 * rate[0], rtol=1e-12)
+    straight, _ = car_rates(np.array([2.0]), np.array([0.02]), cfg.car)
+    np.testing.assert_allclose(odo[0].delta, 0.025 * straight[0], rtol=1e-12)
+    # scans move earlier by 5 ms, and the motion ends at the shifted times
+    t0 = [d.time for d in base.detections()]
+    t1 = [d.time for d in shifted.detections()]
+    np.testing.assert_allclose(np.array(t1) - t0, -0.005, atol=1e-12)
+    ends = [e.time for e in shifted.events() if isinstance(e, Odometry)]
+    assert any(abs(t - 1.055) < 1e-9 for t in ends)
+
+
 def test_rear_axle_origin_puts_the_laser_offset_in_the_sensor_pose():
     cfg = VictoriaParkConfig(origin=VehicleOrigin.REAR_AXLE, range_to_centre=True)
     dets = list(VictoriaParkReader(FIX / "victoria_park", cfg).detections())

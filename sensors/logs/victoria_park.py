@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import heapq
 import itertools
+import math
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -133,6 +134,10 @@ class VictoriaParkConfig:
         bearing_offset: added to the logged bearing to get the robot-frame bearing (rad).
         range_to_centre: add half the trunk diameter to the range (the laser sees the
             trunk's surface).
+        steer_offset: added to the logged steering angle (rad): the steering sensor's
+            zero offset.
+        laser_time_offset: added to the scan time stamps (s): a scan taken
+            ``-laser_time_offset`` seconds before it was stamped.
         min_range: detections closer than this are dropped (m).
         max_range: detections farther than this are dropped (m).
         gps_jump_speed: a fix implying a speed above this from the previous one is
@@ -148,6 +153,8 @@ class VictoriaParkConfig:
     sigma_bearing: float = float(np.deg2rad(1.0))
     bearing_offset: float = float(-np.pi / 2)
     range_to_centre: bool = False
+    steer_offset: float = 0.0
+    laser_time_offset: float = 0.0
     min_range: float = 0.0
     max_range: float = float("inf")
     gps_jump_speed: float = 10.0
@@ -263,7 +270,7 @@ class VictoriaParkReader:
             if not block:
                 return
             arr = np.array([prev] + block)
-            speed, steer = arr[:-1, 1], arr[:-1, 2]
+            speed, steer = arr[:-1, 1], arr[:-1, 2] + cfg.steer_offset
             rate, J = car_rates(speed, steer, cfg.car, cfg.origin)
             sv = cfg.noise.sigma_speed + cfg.noise.speed_fraction * np.abs(speed)
             Q = np.zeros(speed.shape + (2, 2))
@@ -345,6 +352,7 @@ class VictoriaParkReader:
             t = clock.check(float(v[0]), lineno)
             if t is None:
                 continue
+            t += cfg.laser_time_offset
             r, b, d = float(v[1]), float(v[2]), float(v[3])
             if r <= 0 or d < 0:
                 src.fail(f"range {r} and diameter {d} must be positive", lineno)
@@ -358,9 +366,8 @@ class VictoriaParkReader:
                 continue
             if cfg.range_to_centre:
                 r += 0.5 * d
-            bearing = float(
-                np.arctan2(np.sin(b + cfg.bearing_offset), np.cos(b + cfg.bearing_offset))
-            )
+            b += cfg.bearing_offset
+            bearing = math.atan2(math.sin(b), math.cos(b))
             current.append(
                 prevalidated(
                     Measurement,
