@@ -39,11 +39,14 @@ nearer corner would have answered first); :class:`FirstEchoAssociator`, which
 leaves such a return unpaired. (Lines are not used as occluders: a mapped wall's
 extent spans the doors in it.)
 
-Free space: the robot cannot drive through a wall nor over a corner. Each step, a line
-feature whose mapped extent (lengthened by the ring radius at each end) the robot's
-estimated path crossed since the last step, or a point feature within the ring radius
-of that path, is removed from the map (``prune_free_space``): such features come from
-returns that fit them by chance (a corner far ahead fits a line across the corridor).
+Free space: the robot cannot drive through a wall nor over a corner. A line feature whose
+mapped extent (lengthened by the ring radius at each end) crosses the robot's estimated
+path, or a point feature within the ring radius of it, is removed from the map
+(``prune_free_space``): such features come from returns that fit them by chance (a corner
+far ahead fits a line across the corridor). Each step the newest piece of the path is
+tested against every feature, and a feature that is new or whose extent has grown is
+tested against the whole path so far (the positions as estimated when the robot was
+there).
 
 :meth:`SonarFrontEnd.attach` installs the front end in a pipeline whose initialization is
 delayed; it keeps the rings it turned into measurements (:attr:`SonarFrontEnd.rings`) for
@@ -181,7 +184,8 @@ class SonarFrontEnd:
         self._states_seen: set[int] = set()
         self._new_states = 0
         self._chained: Any = None
-        self._last_robot: Array | None = None
+        self._path: list[Array] = []  # estimated robot positions, one per step
+        self._checked: dict[int, Array | None] = {}  # extent when last tested on the path
 
     # ---- returns -----------------------------------------------------------------------
     @property
@@ -296,26 +300,37 @@ class SonarFrontEnd:
 
     # ---- free space --------------------------------------------------------------------
     def prune_free_space(self, cml: Cml) -> list[int]:
-        """Remove the features the robot's estimated path ran through since the last call
-        (see the module); returns their ids."""
-        robot = cml.state.robot.copy()
-        prev, self._last_robot = self._last_robot, robot
-        if prev is None:
+        """Remove the features that the robot's estimated path runs through (see the
+        module); returns their ids."""
+        self._path.append(cml.state.robot[:2].copy())
+        path = np.asarray(self._path)
+        if path.shape[0] < 2:
             return []
-        a, b = prev[:2], robot[:2]
         rad = self.model.radius
         gone = []
+        checked: dict[int, Array | None] = {}
         for e in cml.state.features():
+            if e.ftype not in ("line", "point") or (e.ftype == "line" and e.extent is None):
+                continue
+            ext = None if e.extent is None else np.asarray(e.extent, dtype=float)
+            seen = self._checked.get(e.id, False)
+            fresh = seen is False or (ext is not None and (
+                seen is None or not np.array_equal(seen, ext)))
+            a, b = (path[:-1], path[1:]) if fresh else (path[-2:-1], path[-1:])
             x = cml.state.x(e.id)
-            if e.ftype == "line" and e.extent is not None:
-                p, q = np.asarray(e.extent, dtype=float)
+            if e.ftype == "line":
+                p, q = ext
                 d = q - p
                 n = float(np.hypot(d[0], d[1]))
                 u = d / n if n > 0 else np.array([-np.sin(x[1]), np.cos(x[1])])
-                if _segments_cross(a, b, p - rad * u, q + rad * u):
-                    gone.append((e.id, "line"))
-            elif e.ftype == "point" and _point_segment_distance(x[:2], a, b) < rad:
-                gone.append((e.id, "point"))
+                hit = bool(np.any(_segments_cross(a, b, p - rad * u, q + rad * u)))
+            else:
+                hit = bool(np.any(_point_segment_distance(x[:2], a, b) < rad))
+            if hit:
+                gone.append((e.id, e.ftype))
+            else:
+                checked[e.id] = ext
+        self._checked = checked
         if gone:
             cml.state.remove(*[fid for fid, _ in gone])
             for _, kind in gone:
@@ -430,23 +445,26 @@ class FirstEchoAssociator:
             joint_nis=float(nis), dof=int(dof))
 
 
-def _segments_cross(a: Array, b: Array, p: Array, q: Array) -> bool:
-    """Whether segments ``a``-``b`` and ``p``-``q`` (points ``(2,)``) intersect."""
-    def side(o: Array, s: Array, t: Array) -> float:
-        return float((s[0] - o[0]) * (t[1] - o[1]) - (s[1] - o[1]) * (t[0] - o[0]))
+def _segments_cross(a: Array, b: Array, p: Array, q: Array) -> NDArray[np.bool_]:
+    """Which of the segments ``a``-``b`` (endpoints ``(k, 2)``) cross the segment
+    ``p``-``q`` (points ``(2,)``); ``(k,)``."""
+    def side(o: Array, s: Array, t: Array) -> Array:
+        return (s[..., 0] - o[..., 0]) * (t[..., 1] - o[..., 1]) - \
+            (s[..., 1] - o[..., 1]) * (t[..., 0] - o[..., 0])
 
     d1, d2 = side(p, q, a), side(p, q, b)
     d3, d4 = side(a, b, p), side(a, b, q)
-    return d1 * d2 < 0 and d3 * d4 < 0
+    return (d1 * d2 < 0) & (d3 * d4 < 0)
 
 
-def _point_segment_distance(x: Array, a: Array, b: Array) -> float:
-    """Distance (m) from point ``x`` to the segment ``a``-``b``."""
+def _point_segment_distance(x: Array, a: Array, b: Array) -> Array:
+    """Distances (m) ``(k,)`` from the point ``x`` ``(2,)`` to the segments ``a``-``b``
+    (endpoints ``(k, 2)``)."""
     d = b - a
-    dd = float(d @ d)
-    t = 0.0 if dd == 0 else min(max(float((x - a) @ d) / dd, 0.0), 1.0)
-    e = x - (a + t * d)
-    return float(np.hypot(e[0], e[1]))
+    dd = np.einsum("ij,ij->i", d, d)
+    t = np.clip(np.einsum("ij,ij->i", x - a, d) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
+    e = x - (a + t[:, None] * d)
+    return np.hypot(e[:, 0], e[:, 1])
 
 
 def _along(line: Array, pts: Array) -> Array:

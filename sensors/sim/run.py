@@ -98,27 +98,32 @@ class AssociationCounts:
                 self._keys[k] = ("state", tuple(np.round(key, 6) + 0.0))
         return self._keys[k]
 
-    def mapped_keys(self, cml: Cml) -> set[tuple[str, object]]:
-        """The true features the map holds now, as ``(ftype, key)``."""
-        return {(e.ftype or "", self.feature_key(e.ftype or "", e.label))
-                for e in cml.state.features() if e.label is not None}
+    def mapped(self, cml: Cml) -> dict[int, tuple[str, int | None]]:
+        """``feature id -> (ftype, label)`` of the map now, taken before a step (a step may
+        remove a feature it paired, e.g. a sonar front end's free-space rule)."""
+        return {e.id: (e.ftype or "", e.label) for e in cml.state.features()}
 
     def add(self, cml: Cml, report: StepReport, measurements: list[Measurement],
-            mapped_before: set[tuple[str, object]]) -> None:
+            mapped_before: dict[int, tuple[str, int | None]]) -> None:
         paired = set()
         for p in report.pairings:
-            ent = cml.state.entity(p.feature_id)
-            ft = ent.ftype or ""
-            ok = (p.measurement.label is not None and ent.label is not None
-                  and self.feature_key(ft, p.measurement.label) == self.feature_key(ft, ent.label))
+            if p.feature_id in cml.state:
+                ent = cml.state.entity(p.feature_id)
+                ft, lab = ent.ftype or "", ent.label
+            else:
+                ft, lab = mapped_before[p.feature_id]
+            ok = (p.measurement.label is not None and lab is not None
+                  and self.feature_key(ft, p.measurement.label) == self.feature_key(ft, lab))
             self.true_pairings += ok
             self.false_pairings += not ok
             paired.add(id(p.measurement))
-        types = {ft for ft, _ in mapped_before}
+        keys = {(ft, self.feature_key(ft, lab)) for ft, lab in mapped_before.values()
+                if lab is not None}
+        types = {ft for ft, _ in keys}
         for m in measurements:
             if m.label is None or id(m) in paired:
                 continue
-            if any((ft, self.feature_key(ft, m.label)) in mapped_before for ft in types):
+            if any((ft, self.feature_key(ft, m.label)) in keys for ft in types):
                 self.missed_pairings += 1
         for fid in report.new_features:
             if cml.state.entity(fid).label is None:
@@ -251,7 +256,7 @@ def simulate(
                 meas.extend(s.observe(traj.poses[k + 1], t, rng, step=k + 1))
         if r_scale2 != 1.0:
             meas = [dataclasses.replace(m, R=m.R * r_scale2) for m in meas]
-        mapped_before = counts.mapped_keys(cml)
+        mapped_before = counts.mapped(cml)
         truth = StepTruth(traj.poses[k], traj.poses[k + 1], true_feature)
         t0 = time.perf_counter()
         rep = cml.step(motion, meas, truth, time_s=t)
