@@ -131,6 +131,25 @@ def test_view_prefilter_uses_measurement_attrs_then_config():
         candidate_features(ekf, [front], [0], cfg)
 
 
+def test_view_prefilter_widens_the_field_of_view_by_the_heading_uncertainty():
+    # a landmark 8 m away at 96 deg of bearing, outside a 180 deg view by more than the
+    # 0.5 m margin (3.6 deg at 8 m): kept once the heading sigma makes a 6 deg rotation of
+    # the view plausible (3.7 deg sigma), not with 0.1 or 0.5 deg
+    b = math.radians(96.0)
+    cfg = AssociationConfig(gate_probability=0.999, view_margin=0.5)
+    m = Measurement(RB, [8.0, math.radians(88.0)], np.diag([0.03**2, 1e-5]),
+                    attrs={"max_range": 10.0, "fov": math.pi})
+    kept = []
+    for sigma_deg in (0.1, 0.5, 3.7):
+        st = State(np.zeros(3), np.diag([1e-4, 1e-4, math.radians(sigma_deg) ** 2]))
+        st.add(EntityKind.FEATURE, 8.0 * np.array([math.cos(b), math.sin(b)]), {},
+               np.eye(2) * 1e-4, ftype="point")
+        kept.append(len(candidate_features(Ekf(st), [m], None, cfg)))
+    # n = 3.29: each edge moves out by 0.33, 1.6 and 12.2 deg, to 93.9, 95.2 and 105.8 deg
+    # with the margin
+    assert kept == [0, 0, 1]
+
+
 def test_view_prefilter_keeps_cost_independent_of_map_size():
     # a large map around a robot whose sensor sees 5 m: only the nearby features are
     # candidates, so the compatibility matrix does not grow with the map
@@ -254,7 +273,9 @@ def test_gate_probability_outside_unit_interval_is_refused(p):
 @pytest.mark.parametrize("key, value", [("node_budget", 0), ("node_budget", 2.5),
                                         ("time_budget", 0.0), ("fallback", "random"),
                                         ("view_margin", -1.0), ("max_range", 0.0),
-                                        ("fov", -1.0)])
+                                        ("fov", -1.0), ("ambiguity_odds", 0.5),
+                                        ("ambiguity_odds", -1.0),
+                                        ("ambiguity_odds", float("inf"))])
 def test_bad_config_values_name_their_key(key, value):
     with pytest.raises(ConfigError) as err:
         AssociationConfig(**{key: value})

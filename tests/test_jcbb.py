@@ -224,7 +224,9 @@ def test_jcbb_matches_exhaustive_search(seed):
     rng = np.random.default_rng(seed)
     m, f = int(rng.integers(1, 7)), int(rng.integers(1, 7))
     ekf, ms = random_problem(rng, m, f)
-    cfg = AssociationConfig(gate_probability=0.95, node_budget=10**6, time_budget=60.0)
+    # the search alone: the ambiguity rule is checked against a direct computation below
+    cfg = AssociationConfig(gate_probability=0.95, node_budget=10**6, time_budget=60.0,
+                            ambiguity_odds=0.0)
     h = Jcbb(cfg).associate(ekf, ms)
     best, best_nis = exhaustive(ekf, ms, cfg.gate_probability)
     assert not h.budget_hit
@@ -232,6 +234,88 @@ def test_jcbb_matches_exhaustive_search(seed):
     assert h.joint_nis == pytest.approx(best_nis, rel=1e-9, abs=1e-12)
     index = {id(mm): i for i, mm in enumerate(ms)}
     assert tuple((index[id(p.measurement)], p.feature_id) for p in h.pairings) == best
+
+
+def neg2_log_likelihood(ekf, pairings):
+    """``nu^T S^-1 nu + ln det S`` of the stacked innovation, through the EKF."""
+    lin = ekf.linearize(pairings)
+    _, S = ekf.innovation_covariance(lin)
+    L = np.linalg.cholesky(S)
+    return joint_nis(ekf, pairings)[0] + 2.0 * float(np.sum(np.log(np.diag(L))))
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_ambiguity_rule_matches_direct_rival_likelihoods(seed):
+    # the default JCBB keeps the search's pairings except those whose measurement, paired
+    # with another free individually compatible feature (the rest kept), gives a jointly
+    # compatible rival that is not 9 times less likely, by direct EKF computations
+    from scipy.stats import chi2
+
+    rng = np.random.default_rng(seed)
+    m, f = int(rng.integers(1, 7)), int(rng.integers(1, 7))
+    ekf, ms = random_problem(rng, m, f)
+    base = dict(gate_probability=0.95, node_budget=10**6, time_budget=60.0)
+    full = Jcbb(AssociationConfig(**base, ambiguity_odds=0.0)).associate(ekf, ms)
+    h = Jcbb(AssociationConfig(**base)).associate(ekf, ms)
+    index = {id(mm): i for i, mm in enumerate(ms)}
+    pairs = [(index[id(p.measurement)], p.feature_id) for p in full.pairings]
+    best = neg2_log_likelihood(ekf, list(full.pairings))
+    feats = [e.id for e in ekf.state.features()]
+    expected_dropped = []
+    used = {g for _, g in pairs}
+    for a, (i, _) in enumerate(pairs):
+        for other in feats:
+            if other in used or joint_nis(ekf, [Pairing(ms[i], other)])[0] > chi2.ppf(0.95, 2):
+                continue
+            rival = list(full.pairings)
+            rival[a] = Pairing(ms[i], other)
+            nis, dof = joint_nis(ekf, rival)
+            rival_odds = neg2_log_likelihood(ekf, rival) - best
+            if nis <= chi2.ppf(0.95, dof) and rival_odds < 2 * np.log(9):
+                expected_dropped.append(i)
+                break
+    kept = [p for p in pairs if p[0] not in expected_dropped]
+    assert [(index[id(p.measurement)], p.feature_id) for p in h.pairings] == kept
+    assert h.ambiguous == tuple(expected_dropped)
+    assert set(h.ambiguous) <= h.gated and set(h.ambiguous) <= set(h.unpaired)
+    if kept:
+        assert h.joint_nis == pytest.approx(joint_nis(ekf, list(h.pairings))[0], rel=1e-9)
+
+
+def test_ambiguity_rule_drops_pairings_in_some_random_problems():
+    # guard for the comparison above: the rule acts on some problems, not on all
+    acted = kept_all = 0
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        m, f = int(rng.integers(1, 7)), int(rng.integers(1, 7))
+        ekf, ms = random_problem(rng, m, f)
+        h = Jcbb(AssociationConfig(gate_probability=0.95, time_budget=60.0)).associate(ekf, ms)
+        acted += bool(h.ambiguous)
+        kept_all += bool(h.pairings) and not h.ambiguous
+    assert acted >= 3 and kept_all >= 10
+
+
+def test_lone_return_between_two_mates_is_left_unpaired():
+    # Two mapped mates 0.45 m apart, 5 m ahead; the heading is 5.5 deg off (sigma 2 deg,
+    # the tail of a loop closure): landmark 0's return lands between the two predictions,
+    # a little nearer landmark 1's. Alone, nothing tells the two apart: the search prefers
+    # the mate, the ambiguity rule leaves the return unpaired and held back from becoming a
+    # feature. A second return (a well-separated landmark) pins the heading: both paired.
+    R = np.diag([0.03**2, np.radians(0.3) ** 2])
+    pts = [(5.0, 0.0), (5.0, 0.45), (4.0, -3.0)]
+    cov = np.diag([1e-3, 1e-3, np.radians(2.0) ** 2])
+    st, ids = map_state(np.zeros(3), cov, pts, 1e-3)
+    ekf = Ekf(st)
+    true_pose = np.array([0.0, 0.0, np.radians(-3.0)])
+    lone = observe(true_pose, pts[0], R, 0)
+    greedy = Jcbb(AssociationConfig(time_budget=60.0, ambiguity_odds=0.0)).associate(ekf, [lone])
+    compat = Jcbb(UNHURRIED).compatibility(ekf, [lone], None)
+    assert compat.gate[0, :2].all()  # individually compatible with both mates
+    assert [p.feature_id for p in greedy.pairings] == [ids[1]]  # the wrong mate
+    h = Jcbb(UNHURRIED).associate(ekf, [lone])
+    assert h.pairings == () and h.ambiguous == (0,) and h.gated == frozenset({0})
+    pinned = Jcbb(UNHURRIED).associate(ekf, [lone, observe(true_pose, pts[2], R, 2)])
+    assert labels(pinned, st) == [(0, 0), (2, 2)] and pinned.ambiguous == ()
 
 
 def test_random_problems_are_ambiguous():

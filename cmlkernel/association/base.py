@@ -73,13 +73,23 @@ class AssociationConfig:
             times the median predicted position sigma of a return (0.18 m) in the
             ambiguity scenarios: a wider margin lets a return near the edge of the view
             (clutter) pair with a feature just outside it that cannot have produced it,
-            which broke a loop closure of scenario (b) with 1 m.
+            which broke a loop closure of scenario (b) with 1 m. The angular test is
+            widened further by the robot's heading uncertainty (:func:`candidate_features`).
         max_range: sensor range in metres when a measurement's ``attrs`` carry no
             ``max_range``. Default infinite (no range pre-filter).
         fov: sensor field of view in radians when a measurement's ``attrs`` carry no
             ``fov``. Default 2 pi (no angular pre-filter).
         unique_features: a feature explains at most one measurement of a batch.
             Default True.
+        ambiguity_odds: JCBB keeps a pairing of its best hypothesis only when that
+            hypothesis is at least this many times as likely (Gaussian density of the
+            stacked innovation, determinant included) as the rival that pairs the same
+            measurement with another free, individually compatible feature and stays
+            jointly compatible; otherwise the measurement is left unpaired (ambiguous, and
+            held back from becoming a feature). Default 9 (the kept pairing has a
+            probability of at least 0.9 against each rival); 0 disables the rule.
+            Committing to a coin flip is irreversible in an EKF, leaving a return out only
+            loses its information.
     """
 
     gate_probability: float = 0.99
@@ -91,6 +101,7 @@ class AssociationConfig:
     max_range: float = math.inf
     fov: float = 2.0 * math.pi
     unique_features: bool = True
+    ambiguity_odds: float = 9.0
 
     def __post_init__(self) -> None:
         p = self.gate_probability
@@ -119,6 +130,11 @@ class AssociationConfig:
             raise ConfigError(f"must be > 0 metres, got {self.max_range!r}", key="max_range")
         if not _positive(self.fov):
             raise ConfigError(f"must be > 0 radians, got {self.fov!r}", key="fov")
+        a = self.ambiguity_odds
+        if (not isinstance(a, (int, float)) or isinstance(a, bool) or not math.isfinite(a)
+                or not (a == 0.0 or a >= 1.0)):
+            raise ConfigError(f"must be 0 (off) or a finite number >= 1, got {a!r}",
+                              key="ambiguity_odds")
 
     @classmethod
     def from_mapping(
@@ -163,6 +179,9 @@ class Hypothesis:
         nodes: interpretation-tree nodes visited (JCBB; pairs tested for the others).
         budget_hit: True when JCBB ran out of its node or time budget.
         fallback: the fallback policy used when the budget was hit, else None.
+        ambiguous: measurements that the search paired but that were left unpaired
+            because a rival feature explained them nearly as well
+            (``AssociationConfig.ambiguity_odds``); they are in ``unpaired`` and ``gated``.
     """
 
     pairings: tuple[Pairing, ...] = ()
@@ -173,6 +192,7 @@ class Hypothesis:
     nodes: int = 0
     budget_hit: bool = False
     fallback: str | None = None
+    ambiguous: tuple[int, ...] = ()
 
     @property
     def n_pairings(self) -> int:

@@ -36,6 +36,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import cholesky, solve_triangular
+from scipy.special import chdtri
 
 from cmlkernel import geometry as geo
 from cmlkernel.association.base import AssociationConfig, ChiSquareTable, Hypothesis
@@ -151,7 +152,17 @@ def candidate_features(
     """Feature entities that may explain some measurement of the batch: ``candidates`` (or
     every feature of the state), kept when their type explains one of the batch's kinds
     and ``in_view`` accepts them for one of the batch's sensors (range and field of view
-    from the measurement's ``attrs`` or the config, plus ``config.view_margin``)."""
+    from the measurement's ``attrs`` or the config, plus ``config.view_margin``).
+
+    The field of view is widened on each side by the robot's heading uncertainty, ``n``
+    sigma with ``n^2`` the 1-dof chi-square quantile at ``config.gate_probability``: an
+    error of the estimated heading rotates the view about the robot, so a landmark at
+    the edge of the true view is predicted outside the estimated one by that error at
+    every distance, which a margin in metres cannot cover (at a loop closure of scenario
+    (c) the returns of two mapped landmarks at 88 deg of bearing were predicted at 96 deg,
+    outside the 90 deg half-view plus the margin, and became duplicate features). The
+    range test keeps the margin in metres alone.
+    """
     state = ekf.state
     if candidates is None:
         ents = state.features()
@@ -165,6 +176,8 @@ def candidate_features(
     if not ents or not measurements:
         return []
     robot = state.robot.copy()
+    heading_sigma = math.sqrt(max(float(state.cov[2, 2]), 0.0))
+    widen = 2.0 * math.sqrt(float(chdtri(1, 1.0 - config.gate_probability))) * heading_sigma
     views: dict[tuple[Hashable, bytes, float, float], Measurement] = {}
     for m in measurements:
         views.setdefault((m.kind, m.sensor.tobytes(), *_view_limits(m, config)), m)
@@ -179,6 +192,7 @@ def candidate_features(
         for (kind, _, max_range, fov), m in views.items():
             if kind not in ft.measurement_kinds:
                 continue
+            fov = min(fov + widen, 2.0 * math.pi)
             if math.isinf(max_range) and fov >= 2.0 * math.pi:
                 mask[:] = True
                 break
@@ -448,6 +462,10 @@ class JointCompatibility:
     def innovation(self, hypothesis: Sequence[int] | None = None) -> Array:
         """Stacked innovation ``(M,)`` of a hypothesis (default: the current)."""
         return self.nu[self._rows(self.hypothesis if hypothesis is None else hypothesis)]
+
+    def rows(self, hyp: Sequence[int]) -> NDArray[np.intp]:
+        """Rows of ``S_all`` and ``nu`` stacked by the hypothesis ``hyp`` (pairing indices)."""
+        return self._rows(hyp)
 
     def _rows(self, hyp: Sequence[int]) -> NDArray[np.intp]:
         parts = [np.arange(self.starts[q], self.starts[q] + self.sizes[q]) for q in hyp]

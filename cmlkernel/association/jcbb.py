@@ -14,6 +14,16 @@ individually compatible candidate) cannot reach more pairings than the best hypo
 or can only equal it while its joint NIS -- which never decreases along a branch -- is
 already no lower.
 
+Ambiguity: the search's best hypothesis is a hard decision even when a rival explains a
+measurement almost as well -- a return of one of two cluster mates when the robot's
+heading error shifts it half-way between their predictions and no other return pins the
+heading. For each pairing whose measurement has another free, individually compatible
+candidate, the rival hypothesis (that one pairing swapped, the rest kept) is compared by
+the Gaussian likelihood of the stacked innovation, ``-2 ln p = D2_H + ln det S_H + const``;
+when the rival is jointly compatible and the best is not ``ambiguity_odds`` times as
+likely, the measurement is left unpaired (and held back from initializing a feature). An
+EKF cannot undo a wrong pairing; leaving a return out only forgoes its information.
+
 Budgets: the search dives first along each measurement's nearest jointly compatible
 candidate, which reaches the SCNN hypothesis after at most one node per measurement and
 one failed test per candidate; from then on it stops after ``node_budget`` nodes or
@@ -24,10 +34,14 @@ one failed test per candidate; from then on it stops after ``node_budget`` nodes
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import cho_factor, cho_solve
 
 from cmlkernel.association.base import FallbackPolicy, Hypothesis
 from cmlkernel.association.compatibility import JointCompatibility, hypothesis_from
@@ -54,12 +68,67 @@ class Jcbb(GatedAssociator):
         module docstring)."""
         cfg = self.config
         res = self.search(jc)
-        if not res.budget_hit:
-            return hypothesis_from(jc.compat, jc, res.pairings, res.nodes)
-        if cfg.fallback is FallbackPolicy.SCNN:
-            hyp, tests = sequential_compatibility(jc, res.levels, cfg.unique_features)
-            return hypothesis_from(jc.compat, jc, hyp, res.nodes + tests, True, cfg.fallback.value)
-        return hypothesis_from(jc.compat, jc, res.pairings, res.nodes, True, cfg.fallback.value)
+        nodes = res.nodes
+        chosen = res.pairings
+        fallback = None
+        if res.budget_hit:
+            fallback = cfg.fallback.value
+            if cfg.fallback is FallbackPolicy.SCNN:
+                chosen, tests = sequential_compatibility(jc, res.levels, cfg.unique_features)
+                nodes += tests
+        kept, dropped = self.drop_ambiguous(jc, chosen)
+        hyp = hypothesis_from(jc.compat, jc, kept, nodes, res.budget_hit, fallback)
+        if not dropped:
+            return hyp
+        return dataclasses.replace(hyp, gated=hyp.gated | frozenset(dropped),
+                                   ambiguous=tuple(sorted(dropped)))
+
+    def drop_ambiguous(
+        self, jc: JointCompatibility, chosen: Sequence[int]
+    ) -> tuple[list[int], list[int]]:
+        """Split the pairing indices ``chosen`` into those kept and the measurements of
+        the ambiguous ones (see the module docstring; ``ambiguity_odds``).
+
+        Each rival is the whole hypothesis with one pairing ``(i, j)`` replaced by
+        ``(i, j')`` for a candidate ``j'`` of measurement ``i`` not used by another pairing
+        (with ``unique_features``); its joint NIS and log-determinant come from one
+        Cholesky factorization of its stacked innovation covariance. All rivals are judged
+        against the same best hypothesis.
+
+        Returns:
+            the kept pairing indices (in the order of ``chosen``) and the measurement
+            indices left unpaired.
+        """
+        odds = self.config.ambiguity_odds
+        if odds == 0.0 or not chosen:
+            return list(chosen), []
+        margin = 2.0 * math.log(odds)
+        compat = jc.compat
+        used = {jc.pairs[q][1] for q in chosen}
+        best = _nis_logdet(jc, chosen)
+        if best is None:
+            return list(chosen), []
+        kept: list[int] = []
+        dropped: list[int] = []
+        for a, q in enumerate(chosen):
+            i, j = jc.pairs[q]
+            ambiguous = False
+            for jj in compat.candidates(i):
+                if jj == j or (self.config.unique_features and jj in used):
+                    continue
+                rival = list(chosen)
+                rival[a] = jc.index[(i, jj)]
+                alt = _nis_logdet(jc, rival)
+                if alt is None or alt[0] > jc.threshold(alt[2]):
+                    continue  # the rival is not jointly compatible
+                if (alt[0] + alt[1]) - (best[0] + best[1]) < margin:
+                    ambiguous = True
+                    break
+            if ambiguous:
+                dropped.append(i)
+            else:
+                kept.append(q)
+        return kept, dropped
 
     def search(self, jc: JointCompatibility) -> SearchResult:
         """The interpretation-tree search alone: the best hypothesis (pairing indices of
@@ -138,3 +207,16 @@ class SearchResult:
     nodes: int
     budget_hit: bool
     levels: list[int]
+
+
+def _nis_logdet(jc: JointCompatibility, hyp: Sequence[int]) -> tuple[float, float, int] | None:
+    """Joint NIS, ``ln det S_H`` and stacked size of the hypothesis ``hyp`` (pairing
+    indices of ``jc``), by one Cholesky factorization; ``None`` if ``S_H`` is not PD."""
+    rows = jc.rows(hyp)
+    try:
+        c = cho_factor(jc.S_all[np.ix_(rows, rows)], lower=True, check_finite=False)
+    except np.linalg.LinAlgError:
+        return None
+    nu = jc.nu[rows]
+    nis = float(nu @ cho_solve(c, nu, check_finite=False))
+    return nis, 2.0 * float(np.sum(np.log(np.diag(c[0])))), int(rows.size)
