@@ -64,6 +64,17 @@ def test_fixture_stream():
     )
 
 
+def test_odometry_calibration_is_applied():
+    cfg = UtiasConfig(odometry_lag=0.15, v_scale=0.9, omega_scale=0.8, omega_bias=-0.01)
+    raw = list(UtiasReader(1, FIX).odometry_records())
+    cal = list(UtiasReader(1, FIX, cfg).odometry_records())
+    assert len(raw) == len(cal) == 4
+    for (t0, v0, w0), (t1, v1, w1) in zip(raw, cal):
+        assert t1 == pytest.approx(t0 + 0.15)
+        assert v1 == pytest.approx(0.9 * v0)
+        assert w1 == pytest.approx(0.8 * w0 - 0.01)
+
+
 def test_velocity_noise_is_positive_definite_at_rest():
     c = VelocityNoise().covariance(0.0, 0.0)
     assert np.all(np.linalg.eigvalsh(c) > 0)
@@ -132,6 +143,37 @@ def test_real_robot2_measurements_project_onto_landmarks(dataset6):
     assert n + r.stats[Reason.OTHER_ROBOT] + r.stats[Reason.UNKNOWN_BARCODE] == 4031
     assert 0.10 < np.median(errs) < 0.18
     assert np.percentile(errs, 90) < 0.4
+
+
+def _heading_drift(reader: UtiasReader, window: float) -> float:
+    """RMS difference (rad) between the integrated commanded turn and the Vicon heading
+    change over ``window``-second windows, one window start per second."""
+    odo = np.array(list(reader.odometry_records()))
+    truth = list(reader.truth_records())
+    tv = np.array([t for t, _ in truth])
+    hv = np.unwrap(np.array([p[2] for _, p in truth]))
+    dt = 0.01
+    t = np.arange(max(odo[0, 0], tv[0]) + 1.0, min(odo[-1, 0], tv[-1]) - 1.0, dt)
+    w = odo[np.clip(np.searchsorted(odo[:, 0], t, side="right") - 1, 0, None), 2]
+    heading = np.concatenate([[0.0], np.cumsum(w * dt)])[:-1]
+    vicon = np.interp(t, tv, hv)
+    k = int(round(window / dt))
+    a = np.arange(0, t.size - k, int(round(1.0 / dt)))
+    e = (heading[a + k] - heading[a]) - (vicon[a + k] - vicon[a])
+    return float(np.sqrt(np.mean(e**2)))
+
+
+def test_real_packaged_calibration_reduces_heading_drift(dataset6):
+    """The packaged odometry calibration (lag, scales, turn-rate bias fitted against
+    Vicon) integrates closer to Vicon's heading than the raw commands, on two robots."""
+    from sensors.logs.command import Dataset, load_run_config
+
+    cal = load_run_config(Dataset.UTIAS).reader
+    assert cal.omega_scale < 1 and cal.omega_bias < 0 and cal.odometry_lag > 0
+    for robot in (2, 4):
+        raw = _heading_drift(UtiasReader(robot, dataset6), 20.0)
+        fitted = _heading_drift(UtiasReader(robot, dataset6, cal), 20.0)
+        assert fitted < 0.9 * raw, (robot, raw, fitted)
 
 
 def test_real_robot1_truth_ends_early(dataset6):

@@ -127,15 +127,18 @@ class UtiasConfig:
             odometry record is applied from ``t + odometry_lag``.
         v_scale: factor applied to the commanded speed.
         omega_scale: factor applied to the commanded turn rate.
+        omega_bias: added to the scaled commanded turn rate (rad/s).
         sensor_id: name given to the camera's detections.
 
-    The commanded speeds of MRCLAM are not exactly what the robots did: against Vicon
-    (dataset 6, all five robots) the motion follows the command by 0.15-0.2 s. The three
-    calibration fields
-    default to the raw log (0 s, 1, 1). (A least-squares fit of Vicon turn rates against
-    the commands suggests a scale of 0.8, but dead reckoning with it is far worse than
-    with 1: the fit is an artefact of the differentiated Vicon headings; the lag, 0.15 s,
-    does improve dead reckoning a little.)
+    The commanded speeds of MRCLAM are not exactly what the robots did. Fitted against
+    Vicon over 2 s windows on all five robots of dataset 6: the motion follows the
+    commands by about 0.15 s, the heading changes by ``0.91 x`` the commanded turn minus
+    ``0.0023 rad/s`` and the robot covers ``0.93 x`` the commanded distance (per robot
+    0.90-0.93, -0.0012 to -0.0029 rad/s and 0.91-0.95). The calibration fields default to
+    the raw log (0 s, 1, 1, 0); the packaged ``configs/utias.yaml`` sets the fitted values.
+    (A least-squares fit of differentiated Vicon turn rates against the commands gives a
+    scale of 0.55-0.7: that fit is biased by the bang-bang turn commands the robots only
+    follow low-pass; the heading-change fit over windows is not.)
     """
 
     noise: VelocityNoise = field(default_factory=VelocityNoise)
@@ -148,6 +151,7 @@ class UtiasConfig:
     odometry_lag: float = 0.0
     v_scale: float = 1.0
     omega_scale: float = 1.0
+    omega_bias: float = 0.0
     sensor_id: str = "camera"
 
     def __post_init__(self) -> None:
@@ -298,7 +302,7 @@ class UtiasReader:
                 yield (
                     float(v[0]) + cfg.odometry_lag,
                     cfg.v_scale * float(v[1]),
-                    cfg.omega_scale * float(v[2]),
+                    cfg.omega_scale * float(v[2]) + cfg.omega_bias,
                 )
 
     def truth_records(self) -> Iterator[tuple[float, Array]]:
