@@ -320,6 +320,32 @@ def test_sonar_corridor_maps_every_wall_with_consistent_robot_nees():
     assert np.mean(n <= chi2_bound(3, 0.95)) >= 0.8
 
 
+@pytest.mark.slow
+def test_shipped_30m_sonar_corridor_over_five_seeds():
+    """The shipped scenario itself (30 m, eight door recesses, four pilasters, two passes
+    back and forth, 2120 steps), five seeds: sonar alone maps every wall within 2 deg and
+    5 cm, and the robot NEES is inside the 95 % bound on >= 80 % of the steps."""
+    from cmlkernel.config import read_mapping
+    from cmlkernel.consistency import chi2_bound
+    from sensors.sim.run import simulate
+    from sensors.sim.scenario import scenario_from_mapping
+    from sensors.sim.sonar_sensor import sonar_map_summary
+
+    nees = []
+    for seed in range(1, 6):
+        data = read_mapping(SCENARIO / "sonar_corridor.yaml")
+        data["seed"] = seed
+        res = simulate(scenario_from_mapping(data), record=False)
+        s = sonar_map_summary(res)
+        _check_walls(s)
+        assert s["n_point_features"] <= 1.5 * s["n_corners_seen"]
+        n = res.robot_nees[1:]
+        nees.append(n[np.isfinite(n)])
+        assert nees[-1].size > 2000
+    n = np.concatenate(nees)
+    assert np.mean(n <= chi2_bound(3, 0.95)) >= 0.8
+
+
 def test_sonar_corridor_needs_delayed_initialization():
     from cmlkernel.errors import ConfigError
     from sensors.sim.run import simulate

@@ -10,7 +10,10 @@
 # multipath) firing at 10 Hz.
 # Filter: sonar returns only. JCBB pairs returns with mapped walls and corners (several
 # returns may come from one wall: unique_features false; the time budget is generous so
-# that the node budget alone bounds the search and runs repeat exactly). Unexplained
+# that the node budget alone bounds the search and runs repeat exactly; JCBB's ambiguity
+# rule is off, ambiguity_odds 0: a wall return near a corner is explained almost equally
+# by the wall and the corner, and the returns it would leave out are buffered by the
+# delayed initializer, where the Hough grouping made them into duplicate walls). Unexplained
 # returns are buffered with trajectory states; every 5 new states the Hough grouping of
 # the newest 20 proposes lines and points to the delayed initializer (least squares from
 # several trajectory states, batch update). First-estimate Jacobians (fej) keep the
@@ -101,7 +104,7 @@ sensors:
 filter:
   linearization: fej
   association: jcbb
-  association_options: {unique_features: false, time_budget: 10.0}
+  association_options: {unique_features: false, time_budget: 10.0, ambiguity_odds: 0}
   initialization: delayed
   delayed:
     window: 40
