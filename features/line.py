@@ -17,7 +17,9 @@ Only the line is estimated; where along it the wall is seen is not observable fr
 parameters, so the *extent* -- the two world endpoints of the mapped segment -- lives
 outside the filter and grows by projecting each newly observed endpoint on the current
 line estimate. Pairing a segment with a mapped line also requires the two to overlap
-along the line (:meth:`LineFeature.pregate`).
+along the line, or the gap between them to be unseen (:meth:`LineFeature.pregate`); the
+extent (:class:`LineExtent`) remembers which of its ends a scan showed to be real ends
+of the surface, and no segment beyond such an end is paired with the line.
 
 Sonar (paper 001 section 3; REFERENCE.md, Polaroid sonar ring): a wall answers a
 transducer specularly, so a line also explains a range-only return
@@ -96,6 +98,44 @@ def along(x: Array, points: Array) -> Array:
     """Coordinates ``(...)`` (m) of points along the line ``x``, in its direction
     ``(-sin theta, cos theta)``."""
     return np.asarray(points, dtype=float) @ _direction(np.asarray(x[1], dtype=float))
+
+
+class LineExtent(np.ndarray):
+    """The mapped extent of a line: its two world endpoints ``(2, 2)`` (m), ordered along
+    the line when made, with ``closed`` ``(2,)``: whether a scan once showed the surface
+    really ending at that endpoint (the beam past it hit something farther, see
+    :attr:`sensors.extract.segments.LineSegment.open_ends`) rather than running on out of
+    sight (beyond range, occluded, grazing). A plain ``(2, 2)`` array reads as two open
+    ends; ``np.asarray`` gives the endpoints alone."""
+
+    closed: tuple[bool, bool]
+
+    def __new__(cls, points: Array, closed: tuple[bool, bool] = (False, False)) -> LineExtent:
+        obj = np.array(points, dtype=float).view(cls)
+        obj.closed = (bool(closed[0]), bool(closed[1]))
+        return obj
+
+    def __array_finalize__(self, obj: Any) -> None:
+        self.closed = getattr(obj, "closed", (False, False))
+
+    def __reduce__(self) -> Any:
+        return (LineExtent, (np.asarray(self), self.closed))
+
+
+def extent_closed(extent: Any) -> tuple[bool, bool]:
+    """The ``closed`` flags of an extent (:class:`LineExtent`); two open ends otherwise."""
+    return getattr(extent, "closed", (False, False))
+
+
+def _closed_ends(measurement: Measurement) -> tuple[bool, bool]:
+    """Which endpoints of a LINE measurement's segment are real ends of the surface (the
+    negation of its ``attrs["open_ends"]``; none without them, or for a sonar return)."""
+    if measurement.kind != _LINE:
+        return (False, False)
+    open_ends = (measurement.attrs or {}).get("open_ends")
+    if open_ends is None:
+        return (False, False)
+    return (not bool(open_ends[0]), not bool(open_ends[1]))
 
 
 def observed_endpoints(measurement: Measurement, sensor_pose: Array) -> Array | None:
@@ -232,29 +272,44 @@ class LineFeature(FeatureType):
 
     # ---- extent (SPMap) ----------------------------------------------------------------
     def new_extent(self, x: Array, measurement: Measurement, sensor_pose: Array) -> Any:
-        """World endpoints ``(2, 2)`` of the observed segment projected on the line ``x``,
-        ordered along the line (both at the foot of the perpendicular for a sonar range);
-        None when the measurement carries no endpoints."""
+        """World endpoints of the observed segment projected on the line ``x``, ordered
+        along the line (both at the foot of the perpendicular for a sonar range), as a
+        :class:`LineExtent` whose ends are closed where the segment's are; None when the
+        measurement carries no endpoints."""
         e = _observed_points(x, measurement, sensor_pose)
         if e is None:
             return None
-        return self._span(x, project(x, e))
+        closed = np.array(_closed_ends(measurement)[:e.shape[0]], dtype=bool)
+        return self._span(x, project(x, e), closed)
 
     def update_extent(self, extent: Any, x: Array, measurement: Measurement,
                       sensor_pose: Array) -> Any:
         """The union, along the current line ``x``, of the mapped extent and the newly
-        observed endpoints (or sonar foot point), all projected on ``x`` (SPMap)."""
+        observed endpoints (or sonar foot point), all projected on ``x`` (SPMap). An end
+        is closed when a closed endpoint (mapped or observed) lies within
+        ``overlap_tolerance`` of it: a surface seen ending stays ended, and an endpoint
+        seen again a few centimetres further out does not reopen it."""
+        old = None if extent is None else np.asarray(extent, dtype=float)
+        old_closed = np.array(extent_closed(extent), dtype=bool)
         e = _observed_points(x, measurement, sensor_pose)
         if e is None:
-            return None if extent is None else self._span(x, project(x, extent))
-        pts = e if extent is None else np.vstack([np.asarray(extent, dtype=float), e])
-        return self._span(x, project(x, pts))
+            return None if old is None else self._span(x, project(x, old), old_closed)
+        new_closed = np.array(_closed_ends(measurement)[:e.shape[0]], dtype=bool)
+        if old is None:
+            return self._span(x, project(x, e), new_closed)
+        return self._span(x, project(x, np.vstack([old, e])),
+                          np.concatenate([old_closed, new_closed]))
 
-    @staticmethod
-    def _span(x: Array, pts: Array) -> Array:
-        """The two extreme points of ``pts`` (on the line) along its direction."""
+    def _span(self, x: Array, pts: Array, closed: Array) -> LineExtent:
+        """The two extreme points of ``pts`` ``(k, 2)`` (on the line) along its direction;
+        each end is closed when one of the points within ``overlap_tolerance`` of it is
+        (``closed`` ``(k,)``)."""
         a = along(x, pts)
-        return np.stack([pts[int(np.argmin(a))], pts[int(np.argmax(a))]])
+        lo, hi = int(np.argmin(a)), int(np.argmax(a))
+        tol = self.config.overlap_tolerance
+        return LineExtent(np.stack([pts[lo], pts[hi]]),
+                          (bool(np.any(closed & (a <= a[lo] + tol))),
+                           bool(np.any(closed & (a >= a[hi] - tol)))))
 
     def pregate(self, x: Array, extent: Any, measurement: Measurement, sensor_pose: Array) -> bool:
         """Whether the observed segment may be the mapped one (before the Mahalanobis gate).
@@ -265,7 +320,11 @@ class LineFeature(FeatureType):
         measurement's ``attrs["open_ends"]``, see
         :attr:`sensors.extract.segments.LineSegment.open_ends`), the two are different
         segments of one line (a door between collinear walls); if that end is open
-        (beyond range, occluded), the gap was simply not seen and the pairing is allowed.
+        (beyond range, occluded), the gap was simply not seen and the pairing is allowed
+        -- unless the mapped extent's end facing the segment is closed
+        (:class:`LineExtent`): the surface was once seen ending there, so what lies
+        beyond is another surface (a pilaster face 30 cm long and the wall 10 cm behind
+        it, a wall and the next one past a door recess), however well the lines agree.
         Always True without an extent or endpoints.
 
         A sonar return (RANGE with ``attrs["beam_width"]``) passes when the direction of the
@@ -286,9 +345,13 @@ class LineFeature(FeatureType):
         if a.min() <= b.max() + tol and a.max() >= b.min() - tol:
             return True
         open_ends = (measurement.attrs or {}).get("open_ends")
+        beyond_max = a.min() > b.max()  # the segment lies past the extent's far end
+        end = int(np.argmax(b)) if beyond_max else int(np.argmin(b))
+        if extent_closed(extent)[end]:
+            return False  # the mapped surface was seen to end there
         if open_ends is None:
             return False
-        facing = int(np.argmax(a)) if a.max() < b.min() else int(np.argmin(a))
+        facing = int(np.argmin(a)) if beyond_max else int(np.argmax(a))
         return bool(open_ends[facing])
 
     def _in_beam(self, x: Array, measurement: Measurement, sensor_pose: Array) -> bool:

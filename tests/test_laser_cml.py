@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cmlkernel.consistency import chi2_bound
 from cmlkernel.errors import ConfigError
 from cmlkernel.types import MeasurementKind
 from sensors.sim.laser_sensor import LaserSensorConfig, line_map_summary, true_line
@@ -107,3 +108,57 @@ def test_cml_simulate_ladar_corridor(tmp_path: Path):
     assert summary["n_line_duplicates"] == 0
     assert summary["ate_rmse_m"] < 0.2
     assert np.isfinite(summary["line_endpoint_error_mean_m"])
+
+
+def _chain(points):
+    return [[list(a), list(b)] for a, b in zip(points[:-1], points[1:], strict=False)]
+
+
+def _moulding_corridor(seed: int):
+    """A 12 m corridor with door recesses (1 m x 0.3 m) and pilasters (0.3 x 0.1 m) on
+    both sides, driven once there and back with a SICK LMS (0.5 deg, 8 m mode), JCBB."""
+    left = [(2, 1.2), (5, 1.2), (5, 1.5), (6, 1.5), (6, 1.2), (9, 1.2), (9, 1.1), (9.3, 1.1),
+            (9.3, 1.2), (14, 1.2)]
+    right = [(2, -1.2), (4, -1.2), (4, -1.1), (4.3, -1.1), (4.3, -1.2), (8, -1.2), (8, -1.5),
+             (9, -1.5), (9, -1.2), (14, -1.2)]
+    walls = _chain(left) + _chain(right) + [[[2, -1.2], [2, 1.2]], [[14, -1.2], [14, 1.2]]]
+    return scenario_from_mapping({
+        "name": "moulding_corridor", "seed": seed, "world": {"walls": walls},
+        "trajectory": {"waypoints": [[3.5, 0.3], [12.5, 0.3], [12.5, -0.3], [3.5, -0.3]],
+                       "speed": 0.5, "loops": 1, "dt": 0.1, "turn_gain": 2.0,
+                       "max_turn_deg": 60.0, "switch_distance": 1.0},
+        "robot": {"sigma_v": 0.05, "sigma_omega_deg": 1.0},
+        "sensors": [{"type": "laser", "model": "sick_lms", "resolution_deg": 0.5,
+                     "range_mode": "8m", "rate_hz": 10}],
+        "filter": {"linearization": "standard", "association": "jcbb"},
+    })
+
+
+def test_moulding_corridor_is_consistent():
+    """Short faces seen end-on next to corners (jambs, pilasters) and collinear walls
+    interrupted by recesses: the robot NEES stays in its 95 % bound on >= 90 % of the
+    steps of three seeds, every wall is mapped at most once, and nothing is paired with
+    a wall it does not lie on. (One run's NEES is strongly correlated over time -- the
+    heading error of the first steps, which fixes the map's orientation, lasts the whole
+    run -- so the steps of the three runs are pooled.)"""
+    inside, nees = [], []
+    for seed in (1, 2, 3):
+        res = simulate(_moulding_corridor(seed), record=False)
+        s = res.summary()
+        lines = line_map_summary(res)
+        assert lines["n_line_duplicates"] == 0, seed
+        assert s["ate_rmse_m"] < 0.1, seed
+        # collinear walls (one line, several wall pieces) may share a feature, but a
+        # feature paired with segments of another line (a pilaster face 10 cm in front
+        # of the wall) would be tilted: along its extent it stays within 6 cm of its wall
+        # (the whole map may be turned by the heading error of the first steps, 2-4 mrad)
+        for f in res.features:
+            rho, theta = true_line(res.world, f.label)
+            ends = np.asarray(f.extent if f.extent is not None else [], float).reshape(-1, 2)
+            off = ends @ np.array([np.cos(theta), np.sin(theta)]) - rho
+            assert np.all(np.abs(off) < 0.06), (seed, f.label, off)
+        k = np.isfinite(res.robot_nees)
+        inside.append(res.robot_nees[k] <= chi2_bound(3, 0.95))
+        nees.append(res.robot_nees[k])
+    assert np.mean(np.concatenate(inside)) >= 0.9
+    assert np.mean(np.concatenate(nees)) < 6.0  # 3 for a consistent filter

@@ -9,7 +9,7 @@ import pytest
 from cmlkernel import geometry as geo
 from cmlkernel.feature import feature_type_for, get_feature_type
 from cmlkernel.types import Measurement, MeasurementKind
-from features.line import LineFeature, LineFeatureConfig
+from features.line import LineExtent, LineFeature, LineFeatureConfig, extent_closed
 from tests.helpers import numeric_jacobian
 
 LINE = MeasurementKind.LINE
@@ -200,6 +200,66 @@ def test_pregate_requires_overlap():
     assert not ft.pregate(x, extent, _segment_measurement(s, (-4.0, 2.0), (-1.8, 2.0)), s)
     assert ft.pregate(x, None, _segment_measurement(s, (-4.0, 2.0), (-1.8, 2.0)), s)
     assert ft.pregate(x, extent, _meas([2.0, np.pi / 2]), s)
+
+
+def _seg_with_ends(sensor_pose, a, b, open_ends):
+    m = _segment_measurement(sensor_pose, a, b)
+    m.attrs["open_ends"] = open_ends
+    return m
+
+
+def test_extent_remembers_where_the_surface_ended():
+    # the wall y = 2 (rho = 2, theta = pi/2); along its direction (-1, 0) the extent runs
+    # from large x to small x
+    x = np.array([2.0, np.pi / 2])
+    s = np.array([0.0, 0.0, 0.0])
+    ft = LineFeature(LineFeatureConfig(overlap_tolerance=0.5))
+    # seen from x = 0 to 3: the end at x = 3 closed (the beam past it went farther)
+    ext = ft.new_extent(x, _seg_with_ends(s, (0.0, 2.0), (3.0, 2.0), (True, False)), s)
+    assert isinstance(ext, LineExtent)
+    np.testing.assert_allclose(np.asarray(ext), [[3.0, 2.0], [0.0, 2.0]], atol=1e-12)
+    assert ext.closed == (True, False)  # first endpoint (x = 3) along the line is closed
+    # seen again a little further out with that end open: stays closed
+    ext2 = ft.update_extent(ext, x, _seg_with_ends(s, (3.1, 2.0), (1.0, 2.0), (True, True)), s)
+    np.testing.assert_allclose(np.asarray(ext2)[0], [3.1, 2.0], atol=1e-12)
+    assert ext2.closed == (True, False)
+    # extended well past it (1 m): the wall went on after all, the end opens
+    ext3 = ft.update_extent(ext2, x, _seg_with_ends(s, (4.1, 2.0), (2.0, 2.0), (True, True)), s)
+    assert ext3.closed == (False, False)
+    # the far end closes when seen ending; an unflagged measurement leaves flags alone
+    ext4 = ft.update_extent(ext3, x, _seg_with_ends(s, (-1.0, 2.0), (1.0, 2.0), (True, False)), s)
+    assert ext4.closed == (False, False)  # x = -1 is its (open) first endpoint
+    ext5 = ft.update_extent(ext4, x, _seg_with_ends(s, (-1.2, 2.0), (1.0, 2.0), (False, True)), s)
+    assert ext5.closed == (False, True)
+    assert ft.update_extent(ext5, x, _meas([2.0, np.pi / 2]), s).closed == (False, True)
+    # a plain array reads as open ends
+    assert extent_closed(np.asarray(ext5)) == (False, False)
+
+
+def test_pregate_does_not_extend_a_surface_past_a_closed_end():
+    ft = LineFeature(LineFeatureConfig(overlap_tolerance=0.5))
+    x = np.array([2.0, np.pi / 2])
+    s = np.array([0.0, 0.0, 0.0])
+    # mapped between x = -1 and 3; a segment beyond x = 3, 1.5 m apart, whose end facing
+    # the extent is open
+    far = _seg_with_ends(s, (4.5, 2.0), (8.0, 2.0), (True, True))
+    both_open = LineExtent([[3.0, 2.0], [-1.0, 2.0]], (False, False))
+    assert ft.pregate(x, both_open, far, s)
+    # the mapped surface was seen ending at x = 3: a pilaster face, a wall before a
+    # recess; what lies beyond is another surface
+    assert not ft.pregate(x, LineExtent([[3.0, 2.0], [-1.0, 2.0]], (True, False)), far, s)
+    # closed at the other end only: still allowed on this side ...
+    other = LineExtent([[3.0, 2.0], [-1.0, 2.0]], (False, True))
+    assert ft.pregate(x, other, far, s)
+    # ... not on that one
+    assert not ft.pregate(x, other, _seg_with_ends(s, (-6.0, 2.0), (-2.5, 2.0),
+                                                   (True, True)), s)
+    # overlapping segments pass whatever the flags; the order of the stored endpoints
+    # does not matter (the line's direction may have turned since)
+    assert ft.pregate(x, LineExtent([[3.0, 2.0], [-1.0, 2.0]], (True, True)),
+                      _seg_with_ends(s, (2.5, 2.0), (5.0, 2.0), (True, True)), s)
+    flipped = LineExtent([[-1.0, 2.0], [3.0, 2.0]], (False, True))  # x = 3 closed
+    assert not ft.pregate(x, flipped, far, s)
 
 
 def test_in_view():

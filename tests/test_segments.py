@@ -239,3 +239,88 @@ def test_frontend_skips_trees_when_disabled():
     assert [m.kind for m in with_trees] == [MeasurementKind.RANGE_BEARING]
     without = LaserFrontEnd(LaserFrontEndConfig(trees=False)).measurements(s.scan)
     assert all(m.kind is MeasurementKind.LINE for m in without)
+
+
+# a door recess (1 m x 0.3 m) in a corridor wall and a pilaster (0.3 x 0.1 m) opposite:
+# their short faces are seen end-on, with a handful of points, next to corners
+RECESS = [((0.0, 1.2), (4.0, 1.2)), ((4.0, 1.2), (4.0, 1.5)), ((4.0, 1.5), (5.0, 1.5)),
+          ((5.0, 1.5), (5.0, 1.2)), ((5.0, 1.2), (10.0, 1.2)),
+          ((0.0, -1.2), (6.0, -1.2)), ((6.0, -1.2), (6.0, -1.1)), ((6.0, -1.1), (6.3, -1.1)),
+          ((6.3, -1.1), (6.3, -1.2)), ((6.3, -1.2), (10.0, -1.2))]
+
+
+def test_short_faces_next_to_corners_are_honest():
+    """Short faces (jambs, pilaster faces) seen from along the corridor are either dropped
+    or within the 99 % ellipse of their true line, as often as long walls: the
+    neighbouring wall's corner returns are not fitted with them, and faces too short for
+    a Gaussian ``(rho, theta)`` at their range are dropped."""
+    from scipy.stats import chi2
+
+    model = sick_lms()
+    world = GeometryWorld()
+    for j, (p, q) in enumerate(RECESS):
+        world.add_wall(f"w{j}", p, q)
+    walls = dict(zip(world.segment_labels.tolist(), RECESS, strict=True))
+    short = {lab for lab, (p, q) in walls.items() if np.hypot(q[0] - p[0], q[1] - p[1]) < 0.5}
+    sim = LaserSimulator(model)
+    ex = SegmentExtractor()
+    rng = np.random.default_rng(7)
+    lim = chi2.ppf(0.99, 2)
+    d2 = {True: [], False: []}
+    for pose in [(8.5, -0.41, np.pi), (10.5, -0.45, np.pi), (6.5, -0.3, np.pi),
+                 (1.5, 0.3, 0.0), (3.0, 0.3, 0.0)]:
+        sp = geo.compose(np.asarray(pose, float), model.sensor)
+        for _ in range(100):
+            s = sim.simulate(world, pose, 0.0, rng)
+            for g in ex.segments(s.scan, s.labels):
+                assert g.label in walls
+                rho, theta, _, _ = true_line(sp, *walls[g.label])
+                err = np.array([g.rho - rho, geo.wrap_angle(g.theta - theta)])
+                d2[g.label in short].append(err @ np.linalg.solve(g.cov, err))
+    faces, long_walls = np.array(d2[True]), np.array(d2[False])
+    assert long_walls.size >= 1000 and np.mean(long_walls < lim) >= 0.97
+    assert faces.size >= 30  # the near faces are kept
+    assert np.mean(faces < lim) >= 0.97, (np.mean(faces < lim), np.sort(faces)[-5:])
+    assert np.mean(faces) < 3.0  # 2 for an honest covariance
+
+
+@pytest.mark.parametrize("jamb,long_wall,pose", [
+    (((4.0, 1.2), (4.0, 1.6)), ((0.0, 1.2), (4.0, 1.2)), (6.5, -0.3, np.pi)),
+    (((4.0, 1.2), (4.0, 1.6)), ((4.0, 1.2), (8.0, 1.2)), (1.5, -0.3, 0.0)),
+    (((4.0, 1.6), (5.0, 1.6)), ((4.0, 1.2), (4.0, 1.6)), (8.0, -0.3, np.pi)),
+])
+def test_corner_point_goes_to_neither_wall(jamb, long_wall, pose):
+    """At an L corner seen obliquely, neither segment takes the other wall's returns but
+    those right at the corner (truth labels and noise-free hit points of its beams), and
+    the end at the corner stays within about a beam spacing of it."""
+    model = sick_lms()
+    world = GeometryWorld()
+    world.add_wall("jamb", *jamb)
+    world.add_wall("long", *long_wall)
+    lab_jamb, lab_long = world.segment_labels.tolist()
+    corner = np.array(sorted(set(jamb) & set(long_wall))[0])
+    sim = LaserSimulator(model)
+    ex = SegmentExtractor()
+    rng = np.random.default_rng(3)
+    sp = geo.compose(np.asarray(pose, float), model.sensor)
+    seen, gaps = 0, []
+    for _ in range(100):
+        s = sim.simulate(world, pose, 0.0, rng)
+        near = {}
+        for g in ex.segments(s.scan, s.labels):
+            # a return of the other wall is taken only right at the corner, where it lies
+            # on both lines (true hit point within 3 cm of the corner)
+            b = np.arange(g.beams[0], g.beams[1] + 1)
+            b = b[(s.labels[b] != g.label) & np.isfinite(s.true_ranges[b])]
+            ang = model.angles[b]
+            hits = geo.transform_point(sp, np.stack([s.true_ranges[b] * np.cos(ang),
+                                                     s.true_ranges[b] * np.sin(ang)], -1))
+            assert np.all(np.hypot(*(hits - corner).T) < 0.03), (g.label, hits)
+            ends = geo.transform_point(sp, g.endpoints)
+            d = float(np.min(np.hypot(*(ends - corner).T)))
+            near[g.label] = min(d, near.get(g.label, np.inf))
+        seen += lab_jamb in near
+        gaps.extend(near.values())
+    assert seen >= 80
+    # the end at the corner: within 5 cm (about a beam spacing there) nearly always
+    assert np.mean(np.array(gaps) < 0.05) >= 0.95 and np.max(gaps) < 0.15

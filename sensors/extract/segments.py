@@ -9,7 +9,8 @@ extractors. The steps, all in the sensor frame:
    return nearer or farther than both neighbours by many stds).
 2. **Split**: a piece is cut at the point farthest from the chord between its ends while
    that distance exceeds ``max(split_distance, split_sigmas * sigma_r)``. All pieces are
-   split at once, round after round (vectorized over the pieces).
+   split at once, round after round (vectorized over the pieces). The cut point, the
+   corner, goes to neither piece.
 3. **Merge**: adjacent pieces of one cluster are joined while one line explains both: the
    increase of the weighted residual from two lines to one (chi-square, 2 dof, when they
    are collinear) is below ``merge_chi2``. Pieces too short to be a segment (a noise spike
@@ -23,8 +24,16 @@ extractors. The steps, all in the sensor frame:
    and ``g_i = (-1, t_i)`` the derivative of point ``i``'s residual (``t_i`` its position
    along the line); with unit weights it is the Cramer-Rao bound ``A^-1``.
 6. **Endpoints**: each segment first grows over the unassigned points next to it that lie
-   on its line (a corner's last points, a dropped short piece); the first and last inlier
-   beams are then intersected with the fitted line and moved half a beam outwards.
+   on its line (a corner's last points, a dropped short piece) but not also on the line of
+   the piece they belong to; at a corner between two segments, the end points that lie
+   on both lines are left out of both (a corner return fitted with a short face seen
+   end-on tilts it by several stds). The first and last inlier beams are then
+   intersected with the fitted line and moved half a beam outwards (half way to the
+   other segment's first beam at a corner).
+7. **Gates**: too few inliers, a direction std above ``max_sigma_theta``, or a
+   ``(rho, theta)`` Gaussian too curved to be honest (``max_curvature``: a short face
+   far away, whose direction error moves ``rho`` by ``rho d^2 / 2`` beyond the linear
+   model) drop a segment.
 
 Each segment becomes a ``Measurement(kind=LINE, z=(rho, theta), R, attrs={"endpoints":
 (2, 2) sensor-frame array, "n_points": k})`` with ``rho >= 0``.
@@ -78,8 +87,23 @@ class SegmentExtractorConfig:
         min_points: fewest inlier points of a segment.
         extend_sigmas: a segment grows over neighbouring unassigned points of its cluster
             lying within this many normal stds of its line.
+        corner_sigmas: at a corner between two segments next to each other in the scan
+            (at most ``corner_gap`` beams apart), an end point of either that lies within
+            this many normal stds of the *other* segment's line is ambiguous and left out
+            of both (:meth:`SegmentExtractor._trim_corners`); 0 keeps them.
+        corner_gap: beams between the facing ends of two segments that still make a
+            corner (the split's corner point lies between them).
+        corner_max_trim: most points left out at one end.
         min_length: shortest segment (m), endpoint to endpoint.
         max_sigma_theta: segments whose direction std (rad) is larger are dropped.
+        max_curvature: segments whose ``(rho, theta)`` Gaussian is too curved to be
+            honest are dropped: a direction error ``d`` moves the line about the centroid
+            of its points, which changes ``rho`` by ``t d - rho d^2 / 2``; the second
+            term, at ``d = sigma_theta``, must stay below this fraction of the std of the
+            offset at the centroid (``sqrt(det C / C_theta_theta)``). Short segments
+            seen from afar (a door jamb at 5 m: ``sigma_theta`` 0.04 rad, offset std
+            5 mm) exceed it many times; their innovations then lie well off the linear
+            model. ``inf`` keeps them.
         tukey_c: Tukey biweight constant (in standardized residuals); 4.685 gives 95 %
             efficiency for Gaussian noise.
         robust_iterations: reweighting iterations of the final fit.
@@ -108,8 +132,12 @@ class SegmentExtractorConfig:
     split_residual_p: float = 0.99
     min_points: int = 5
     extend_sigmas: float = 3.0
+    corner_sigmas: float = 3.0
+    corner_gap: int = 2
+    corner_max_trim: int = 2
     min_length: float = 0.2
     max_sigma_theta: float = 0.05
+    max_curvature: float = 0.3
     tukey_c: float = 4.685
     robust_iterations: int = 3
     inlier_weight: float = 0.5
@@ -133,8 +161,12 @@ class SegmentExtractorConfig:
             "split_residual_p": 0 < self.split_residual_p < 1,
             "min_points": self.min_points >= 2,
             "extend_sigmas": self.extend_sigmas >= 0,
+            "corner_sigmas": self.corner_sigmas >= 0,
+            "corner_gap": self.corner_gap >= 0,
+            "corner_max_trim": self.corner_max_trim >= 0,
             "min_length": self.min_length >= 0,
             "max_sigma_theta": self.max_sigma_theta > 0,
+            "max_curvature": self.max_curvature > 0,
             "tukey_c": self.tukey_c > 0,
             "robust_iterations": self.robust_iterations >= 1,
             "inlier_weight": 0 <= self.inlier_weight < 1,
@@ -378,8 +410,15 @@ class SegmentExtractor:
         if not spans3:
             return []
         bounds = [(int(k[0]), int(k[-1]) + 1) for k in clusters]
-        spans = self._extend(spans3, inits, bounds, x, y, r, sig_r)
-        return self._fit(scan, idx, r, phi, x, y, sig_r, spans, inits, labels)
+        spans = self._extend(spans3, inits, bounds, pieces, x, y, r, sig_r)
+        spans, targets = self._trim_corners(spans, inits, idx, x, y, r, sig_r)
+        kept = [j for j, (a, b) in enumerate(spans) if b - a >= c.min_points]
+        if not kept:
+            return []
+        spans = [spans[j] for j in kept]
+        inits = [inits[j] for j in kept]
+        targets = [targets[j] for j in kept]
+        return self._fit(scan, idx, r, phi, x, y, sig_r, spans, inits, labels, targets)
 
     # ---- 2. split ----------------------------------------------------------------------
     def _split(self, pts: Array, phi: Array, sig_r: Array,
@@ -469,9 +508,11 @@ class SegmentExtractor:
                     done.append((*p, m_trim[j]))
                     continue
                 cut = int(ii[where[j]])
-                # the farthest point closes the left piece; keep both pieces non-empty
+                # the farthest point is the corner: it lies within the noise of both
+                # walls, so it goes to neither piece (a merge or the growth over a
+                # collinear neighbour takes it back); keep both pieces non-empty
                 cut = min(max(cut, p[0] + 1), p[1] - 2)
-                todo.append((p[0], cut + 1, p[2]))
+                todo.append((p[0], cut, p[2]))
                 todo.append((cut + 1, p[1], p[2]))
         done.sort(key=lambda p: p[0])
         return done
@@ -540,53 +581,184 @@ class SegmentExtractor:
         return spans, inits
 
     def _extend(self, spans: list[tuple[int, int, int]], inits: list[Array],
-                bounds: list[tuple[int, int]], x: Array, y: Array, r: Array,
-                sig_r: Array) -> list[tuple[int, int]]:
-        """Grow each span over the unassigned neighbouring points of its cluster (dropped
-        short pieces, a corner's last points) while they lie within ``extend_sigmas``
-        normal stds of the span's line."""
+                bounds: list[tuple[int, int]],
+                pieces: list[tuple[int, int, int, Array | None]], x: Array, y: Array,
+                r: Array, sig_r: Array) -> list[tuple[int, int]]:
+        """Grow each span over the unassigned neighbouring points of its cluster (a
+        short piece split off by noise, a corner's last points, a spike) while they lie
+        within ``extend_sigmas`` normal stds of the span's line.
+
+        A point that lies as well within the noise of another line -- the line of the
+        dropped piece it belongs to or, for the corner point the split left between two
+        pieces (:meth:`_split`), of the piece beyond it -- is where two walls meet, and the
+        growth stops before it: near a corner a few returns of the other wall lie within
+        the noise of this one, and on a short segment seen end-on one such point tilts the
+        fitted line by far more than its covariance allows. A piece collinear with the
+        span (its direction within the noise of both) is the same wall and does not stop
+        it."""
         c = self.config
         k_sig2 = c.extend_sigmas**2
         floor2 = c.sigma_floor**2
         rho, theta = _tls(np.stack(inits))
+        n = x.size
+        # the line of every piece: its span's, or its own fit when dropped (3+ points)
+        owner = np.full(n, -1, dtype=np.intp)  # piece of each point, -1 for cut points
+        for j, (a, b, _, _) in enumerate(pieces):
+            owner[a:b] = j
+        iso = np.vstack([np.zeros(6), np.cumsum(_moments(x, y, 1.0 / sig_r**2), axis=0)])
+        lines: list[tuple[float, float, float] | None] = []
+        for a, b, _, _ in pieces:
+            if b - a < 3:
+                lines.append(None)
+                continue
+            m = iso[b] - iso[a]
+            rp, tp = _tls(m)
+            Ap = _information(m, tp)
+            dp = float(Ap[0, 0] * Ap[1, 1] - Ap[0, 1] ** 2)
+            lines.append((float(rp), float(tp), float(Ap[0, 0]) / dp if dp > 0 else math.inf))
+        A = _information(np.stack(inits), theta)
+        det = A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] ** 2
+        var_th = np.where(det > 0, A[..., 0, 0] / np.where(det > 0, det, 1.0), np.inf)
+        for j, (s, e, _) in enumerate(spans):
+            line = (float(rho[j]), float(theta[j]), float(var_th[j]))
+            for pc in np.unique(owner[s:e]):
+                if pc >= 0:
+                    lines[pc] = line
+
+        def within(i: int, line: tuple[float, float, float]) -> bool:
+            ct, st = math.cos(line[1]), math.sin(line[1])
+            proj = float(x[i]) * ct + float(y[i]) * st
+            cos2 = (proj / float(r[i])) ** 2
+            var = float(sig_r[i]) ** 2 * cos2 + floor2
+            return (proj - line[0]) ** 2 <= k_sig2 * var
+
+        def other(i: int, step: int) -> tuple[float, float, float] | None:
+            """The other line point ``i`` may belong to (growing by ``step``)."""
+            pc = owner[i]
+            if pc < 0 and 0 <= i + step < n:
+                pc = owner[i + step]
+            return None if pc < 0 else lines[pc]
+
+        def collinear(u: tuple[float, float, float], v: tuple[float, float, float]) -> bool:
+            d = abs(float(geo.wrap_angle(u[1] - v[1])))
+            d = min(d, math.pi - d)
+            return d * d <= k_sig2 * (u[2] + v[2])
+
         out = [[s, e] for s, e, _ in spans]
         for j, (s, e, k) in enumerate(spans):
-            ct, st = math.cos(float(theta[j])), math.sin(float(theta[j]))
-            rj = float(rho[j])
+            own = (float(rho[j]), float(theta[j]), float(var_th[j]))
             lo = bounds[k][0] if j == 0 or spans[j - 1][2] != k else out[j - 1][1]
             hi = bounds[k][1] if j + 1 == len(spans) or spans[j + 1][2] != k else spans[j + 1][0]
 
-            def inlier(i: int, ct: float = ct, st: float = st, rj: float = rj) -> bool:
-                proj = float(x[i]) * ct + float(y[i]) * st
-                cos2 = (proj / float(r[i])) ** 2
-                var = float(sig_r[i]) ** 2 * cos2 + floor2
-                return (proj - rj) ** 2 <= k_sig2 * var
+            def takes(i: int, step: int, own: tuple[float, float, float] = own) -> bool:
+                if not within(i, own):
+                    return False
+                o = other(i, step)
+                return o is None or o is own or collinear(o, own) or not within(i, o)
 
-            # grow while the next point is an inlier, stepping over one outlier between
-            # inliers (the robust fit gives it no weight)
+            # grow while the next point is taken, stepping over one outlier between
+            # taken points (the robust fit gives it no weight)
             a = s
             while a > lo:
-                if inlier(a - 1):
+                if takes(a - 1, -1):
                     a -= 1
-                elif a - 1 > lo and inlier(a - 2):
+                elif a - 1 > lo and takes(a - 2, -1) and not within(a - 1, own):
                     a -= 2
                 else:
                     break
             b = e
             while b < hi:
-                if inlier(b):
+                if takes(b, 1):
                     b += 1
-                elif b + 1 < hi and inlier(b + 1):
+                elif b + 1 < hi and takes(b + 1, 1) and not within(b, own):
                     b += 2
                 else:
                     break
             out[j] = [a, b]
         return [(a, b) for a, b in out]
 
+    def _trim_corners(self, spans: list[tuple[int, int]], inits: list[Array],
+                      idx: IntArray, x: Array, y: Array, r: Array,
+                      sig_r: Array) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
+        """Leave out the end points that two neighbouring segments could share.
+
+        Near the corner where two walls meet (or where one wall ends in front of
+        another), a return of either wall lies within the noise of both lines: the split
+        cannot tell which wall it came from, and on a short segment (a door jamb or a
+        pilaster face seen end-on, a handful of points) one such point at the end, where
+        it weighs most on the direction, tilts the fit by several of its stds. For two
+        segments whose facing end beams are at most ``corner_gap`` beams apart and whose
+        lines are not parallel, up to ``corner_max_trim`` end points of each that lie
+        within ``corner_sigmas`` normal stds of the other's line are left out of both (a
+        segment left with too few points is then dropped by the fit). Collinear
+        neighbours (one wall seen either side of an occlusion) are left alone.
+
+        Args:
+            spans: ``[start, stop)`` ranges of the point arrays, in scan order.
+            inits: moments of each span's initial line (:meth:`_merge`).
+            idx: scan beam index of each point.
+            x, y, r, sig_r: sensor-frame points, ranges and range stds.
+
+        Returns:
+            The trimmed spans (possibly empty ranges) and, for each, the scan beams that its
+            start and its end move towards (:meth:`_endpoints`; -1 for the next beam out):
+            at a corner, the first beam kept by the other segment, since the corner lies
+            somewhere between the two.
+        """
+        c = self.config
+        targets = [(-1, -1)] * len(spans)
+        if c.corner_sigmas <= 0 or len(spans) < 2:
+            return spans, targets
+        rho, theta = _tls(np.stack(inits))
+        k2 = c.corner_sigmas**2
+        floor2 = c.sigma_floor**2
+        # lines that differ by less than the noise of their directions count as one wall
+        A = _information(np.stack(inits), theta)
+        det = A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] ** 2
+        var_th = np.where(det > 0, A[..., 0, 0] / np.where(det > 0, det, 1.0), np.inf)
+
+        def shared(i: int, j: int) -> bool:
+            """Point ``i`` lies within the noise of span ``j``'s line."""
+            ct, st = math.cos(float(theta[j])), math.sin(float(theta[j]))
+            proj = float(x[i]) * ct + float(y[i]) * st
+            cos2 = (proj / float(r[i])) ** 2
+            var = float(sig_r[i]) ** 2 * cos2 + floor2
+            return (proj - float(rho[j])) ** 2 <= k2 * var
+
+        out = [list(sp) for sp in spans]
+        tgt = [[-1, -1] for _ in spans]
+        for j in range(len(spans) - 1):
+            a0, b0 = spans[j]
+            a1, b1 = spans[j + 1]
+            if b0 <= a0 or b1 <= a1 or int(idx[a1]) - int(idx[b0 - 1]) - 1 > c.corner_gap:
+                continue
+            dth = abs(float(geo.wrap_angle(theta[j] - theta[j + 1])))
+            dth = min(dth, math.pi - dth)  # the normals may point either way
+            if dth**2 <= k2 * float(var_th[j] + var_th[j + 1]):
+                continue
+            n0 = 0  # points left out at the end of span j ...
+            while (n0 < c.corner_max_trim and b0 - n0 - 1 >= out[j][0]
+                   and shared(b0 - n0 - 1, j + 1)):
+                n0 += 1
+            n1 = 0  # ... and at the start of span j + 1
+            while (n1 < c.corner_max_trim and a1 + n1 < b1 and shared(a1 + n1, j)):
+                n1 += 1
+            out[j][1] = b0 - n0
+            out[j + 1][0] = a1 + n1
+            if a1 + n1 < b1:
+                tgt[j][1] = int(idx[a1 + n1])
+            if b0 - n0 > out[j][0]:
+                tgt[j + 1][0] = int(idx[b0 - n0 - 1])
+        return [(a, max(a, b)) for a, b in out], [(u, v) for u, v in tgt]
+
     # ---- 4-6. robust fit, covariance, endpoints ----------------------------------------
     def _fit(self, scan: Scan, idx: IntArray, r: Array, phi: Array, x: Array, y: Array,
              sig_r: Array, spans: list[tuple[int, int]], inits: list[Array],
-             labels: NDArray[np.int64] | None) -> list[LineSegment]:
+             labels: NDArray[np.int64] | None,
+             targets: list[tuple[int, int]] | None = None) -> list[LineSegment]:
+        """Robust fit, covariance, gates and endpoints of ``spans``; ``targets`` are the
+        beams each end moves towards at a corner (:meth:`_trim_corners`, -1: the next
+        beam out)."""
         c = self.config
         st = np.array([s for s, _ in spans])
         en = np.array([e for _, e in spans])
@@ -639,6 +811,10 @@ class SegmentExtractor:
         n_in = np.add.reduceat(inl, offs, dtype=np.intp)
         good = (det > 0) & (c11 > 0) & (c11 * c22 - c12 * c12 > 0)
         good &= (c22 <= c.max_sigma_theta**2) & (n_in >= c.min_points)
+        if math.isfinite(c.max_curvature):
+            # (rho c22 / 2)^2 <= k^2 det / c22: the bend of the line about its centroid at
+            # one std of direction, against the std of its offset there
+            good &= (0.5 * rho * c22) ** 2 * c22 <= c.max_curvature**2 * (c11 * c22 - c12 * c12)
         good &= n_in >= c.min_inlier_fraction * cnt  # a bend (two walls) leaves many out
         # first and last inlier of each segment, and its endpoints
         pos = np.arange(ii.size)
@@ -649,8 +825,16 @@ class SegmentExtractor:
             return []
         first, last = first[sel], last[sel]
         b0, b1 = idx[ii[first]], idx[ii[last]]
+        # the beams the ends move towards: the next one out, or the one beyond the corner
+        # points left out (the corner lies anywhere up to it, as far as the scan tells)
+        nb0, nb1 = b0 - 1, b1 + 1
+        if targets is not None:
+            t0 = np.array([targets[j][0] for j in sel], dtype=np.intp)
+            t1 = np.array([targets[j][1] for j in sel], dtype=np.intp)
+            nb0 = np.where(t0 >= 0, np.minimum(nb0, t0), nb0)
+            nb1 = np.where(t1 >= 0, np.maximum(nb1, t1), nb1)
         ends = self._endpoints(rho[sel], theta[sel], P[first], P[last], X[first], Y[first],
-                               X[last], Y[last], scan.angles, b0, b1)
+                               X[last], Y[last], scan.angles, nb0, nb1)
         length = np.hypot(ends[:, 1, 0] - ends[:, 0, 0], ends[:, 1, 1] - ends[:, 0, 1])
         open0 = self._open_end(scan, rho[sel], theta[sel], b0 - 1)
         open1 = self._open_end(scan, rho[sel], theta[sel], b1 + 1)
@@ -690,21 +874,21 @@ class SegmentExtractor:
         return ~beyond
 
     def _endpoints(self, rho: Array, theta: Array, phi0: Array, phi1: Array, x0: Array,
-                   y0: Array, x1: Array, y1: Array, angles: Array, b0: IntArray,
-                   b1: IntArray) -> Array:
+                   y0: Array, x1: Array, y1: Array, angles: Array, nb0: IntArray,
+                   nb1: IntArray) -> Array:
         """Endpoints ``(k, 2, 2)`` of ``k`` segments whose first and last inlier beams are at
-        ``phi0, phi1`` ``(k,)`` with points ``(x0, y0)``, ``(x1, y1)`` and beam indices
-        ``b0, b1`` in the scan.
+        ``phi0, phi1`` ``(k,)`` with points ``(x0, y0)``, ``(x1, y1)``; ``nb0, nb1`` are the
+        scan indices of the beams outwards of each end that the end moves towards.
 
         Each end beam is intersected with the line, or its point projected on the line when
-        the beam grazes it. With ``half_beam`` the end then moves half way towards where the
-        next beam outwards (``angles[b0 - 1]``, ``angles[b1 + 1]``), which missed the
-        segment, would have met the line: the true end lies anywhere between the two beams,
-        so the midpoint is unbiased."""
+        the beam grazes it. With ``half_beam`` the end then moves half way towards where
+        the beam outwards (``angles[nb0]``, ``angles[nb1]``: the next beam, which missed the
+        segment, or the one beyond corner points left out) would have met the line: the
+        true end lies anywhere between the two beams, so the midpoint is unbiased."""
         g = self.config.grazing_cos
         cn, sn = np.cos(theta), np.sin(theta)
         out = np.empty((rho.size, 2, 2))
-        for k, (phi, x, y, nb) in enumerate(((phi0, x0, y0, b0 - 1), (phi1, x1, y1, b1 + 1))):
+        for k, (phi, x, y, nb) in enumerate(((phi0, x0, y0, nb0), (phi1, x1, y1, nb1))):
             cos_i = np.cos(phi - theta)
             beam = cos_i > g
             t = rho / np.where(beam, cos_i, 1.0)
