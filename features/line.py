@@ -56,6 +56,17 @@ class LineFeatureConfig:
     Attributes:
         overlap_tolerance: an observed segment may miss the mapped extent by this much
             along the line (m) and still be paired with it.
+        init_max_curvature: a segment starts a new line only when the ``(rho, theta)``
+            Gaussian it gives would stay honest seen from anywhere within the scanner's
+            range (its ``attrs["max_range"]``, at least its own ``rho``): half that range
+            times its direction variance, the bend of ``rho`` at one std of direction, at
+            most this fraction of the std of its offset at the centroid. The EKF's
+            Jacobians at a line whose direction is poorly known are wrong by the
+            direction error times the lever arm to the sensor, and with a handful of such
+            lines in the map (door jambs and pilaster faces, 0.3 m, from a few metres:
+            direction std 0.02-0.05 rad) the robot's estimate becomes overconfident
+            within one pass. Poorer segments still update lines already mapped. ``inf``
+            lets any segment start a line.
         half_length: half length (m) of the drawn geometry of a line that has no extent.
         beam_margin_deg: a sonar return (RANGE with ``beam_width`` in its attrs) may come
             from the line when the line's normal from the transducer lies within half the
@@ -64,6 +75,7 @@ class LineFeatureConfig:
     """
 
     overlap_tolerance: float = 0.5
+    init_max_curvature: float = 0.3
     half_length: float = 5.0
     beam_margin_deg: float = 5.0
 
@@ -71,6 +83,9 @@ class LineFeatureConfig:
         if not self.overlap_tolerance >= 0:
             raise ConfigError(f"must be >= 0, got {self.overlap_tolerance}",
                               key="overlap_tolerance")
+        if not self.init_max_curvature > 0:
+            raise ConfigError(f"must be > 0, got {self.init_max_curvature}",
+                              key="init_max_curvature")
         if not self.half_length > 0:
             raise ConfigError(f"must be > 0, got {self.half_length}", key="half_length")
         if not 0 <= self.beam_margin_deg < 90:
@@ -253,8 +268,10 @@ class LineFeature(FeatureType):
     # ---- inverse model -----------------------------------------------------------------
     def invert(self, sensor_pose: Array, measurement: Measurement) -> Initialization | None:
         """World line from one sensor-frame line: ``theta = theta_r + phi``,
-        ``rho = rho_r + x cos theta + y sin theta`` (flipped to ``rho >= 0``)."""
-        if measurement.kind != _LINE:
+        ``rho = rho_r + x cos theta + y sin theta`` (flipped to ``rho >= 0``); None for a
+        segment whose direction is too uncertain to start a line
+        (:attr:`LineFeatureConfig.init_max_curvature`)."""
+        if measurement.kind != _LINE or not self.can_start_line(measurement):
             return None
         s = np.asarray(sensor_pose, dtype=float)
         rho_r, th_r = (float(v) for v in measurement.z)
@@ -269,6 +286,23 @@ class LineFeature(FeatureType):
             G_s[0] *= -1.0
             G_z[0] *= -1.0
         return Initialization(np.array([rho, float(geo.wrap_angle(th))]), (G_s,), (G_z,))
+
+    def can_start_line(self, measurement: Measurement) -> bool:
+        """Whether a LINE measurement's direction is determined well enough to start a
+        line (:attr:`LineFeatureConfig.init_max_curvature`): ``(R_ref R_tt / 2)^2 <=
+        k^2 det(R) / R_tt`` with ``R_ref`` the larger of its ``rho`` and its
+        ``attrs["max_range"]`` (when finite)."""
+        k = self.config.init_max_curvature
+        if not np.isfinite(k):
+            return True
+        R = np.asarray(measurement.R, dtype=float)
+        rtt = float(R[1, 1])
+        det = float(R[0, 0] * R[1, 1] - R[0, 1] ** 2)
+        ref = abs(float(measurement.z[0]))
+        far = float((measurement.attrs or {}).get("max_range", np.inf))
+        if np.isfinite(far):
+            ref = max(ref, far)
+        return (0.5 * ref * rtt) ** 2 * rtt <= k * k * det
 
     # ---- extent (SPMap) ----------------------------------------------------------------
     def new_extent(self, x: Array, measurement: Measurement, sensor_pose: Array) -> Any:

@@ -148,15 +148,11 @@ def test_moulding_corridor_is_consistent():
         lines = line_map_summary(res)
         assert lines["n_line_duplicates"] == 0, seed
         assert s["ate_rmse_m"] < 0.1, seed
-        # collinear walls (one line, several wall pieces) may share a feature, but a
-        # feature paired with segments of another line (a pilaster face 10 cm in front
-        # of the wall) would be tilted: along its extent it stays within 6 cm of its wall
-        # (the whole map may be turned by the heading error of the first steps, 2-4 mrad)
-        for f in res.features:
-            rho, theta = true_line(res.world, f.label)
-            ends = np.asarray(f.extent if f.extent is not None else [], float).reshape(-1, 2)
-            off = ends @ np.array([np.cos(theta), np.sin(theta)]) - rho
-            assert np.all(np.abs(off) < 0.06), (seed, f.label, off)
+        # collinear walls (one line, several wall pieces) may share a feature; a segment
+        # paired with a feature of another line (a pilaster face 10 cm in front of the
+        # wall) is a false pairing
+        assoc = s["association"]
+        assert assoc["false_pairings"] <= 0.002 * assoc["true_pairings"], (seed, assoc)
         k = np.isfinite(res.robot_nees)
         inside.append(res.robot_nees[k] <= chi2_bound(3, 0.95))
         nees.append(res.robot_nees[k])

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from cmlkernel import geometry as geo
+from cmlkernel.errors import ConfigError
 from cmlkernel.feature import feature_type_for, get_feature_type
 from cmlkernel.types import Measurement, MeasurementKind
 from features.line import LineExtent, LineFeature, LineFeatureConfig, extent_closed
@@ -260,6 +261,33 @@ def test_pregate_does_not_extend_a_surface_past_a_closed_end():
                       _seg_with_ends(s, (2.5, 2.0), (5.0, 2.0), (True, True)), s)
     flipped = LineExtent([[-1.0, 2.0], [3.0, 2.0]], (False, True))  # x = 3 closed
     assert not ft.pregate(x, flipped, far, s)
+
+
+def test_only_well_determined_segments_start_lines():
+    """A short face seen from afar (direction std 0.04 rad, offset std 5 mm at its
+    centroid) does not start a line; a long wall does; both would update one."""
+    s = np.zeros(3)
+
+    def cov(sd_rho_c, sd_theta, t):
+        # rho and theta of a line whose centroid is at along-line coordinate t
+        J = np.array([[1.0, t], [0.0, 1.0]])
+        return J @ np.diag([sd_rho_c**2, sd_theta**2]) @ J.T
+
+    face = Measurement(LINE, np.array([4.5, 0.0]), cov(0.005, 0.04, -1.8),
+                       attrs={"max_range": 8.0})
+    wall = Measurement(LINE, np.array([1.5, np.pi / 2]), cov(0.002, 0.001, 3.0),
+                       attrs={"max_range": 8.0})
+    ft = LineFeature()
+    assert not ft.can_start_line(face) and ft.invert(s, face) is None
+    assert ft.can_start_line(wall) and ft.invert(s, wall) is not None
+    # the bend at 8 m, 8 * 0.04^2 / 2 = 6.4 mm, is above 0.3 x the 5 mm offset std; seen
+    # with a 1 m scanner and a finer direction, the face passes
+    near = Measurement(LINE, np.array([0.5, 0.0]), cov(0.005, 0.01, -0.2),
+                       attrs={"max_range": 1.0})
+    assert ft.can_start_line(near)
+    assert LineFeature(LineFeatureConfig(init_max_curvature=np.inf)).can_start_line(face)
+    with pytest.raises(ConfigError):
+        LineFeatureConfig(init_max_curvature=0.0)
 
 
 def test_in_view():
