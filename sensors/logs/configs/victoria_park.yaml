@@ -16,7 +16,11 @@ filter:
   association_options:
     gate_probability: 0.95
     new_feature_probability: 0.99999
-    max_range: 80.0
+    # view pre-filter: the laser's field of view (180 deg, plus 1.7 deg each side) and
+    # the reader's max_range; features outside it are not candidates (faster; the
+    # figures barely change, see benchmarks/README.md)
+    fov: 3.2                # rad
+    max_range: 50.0         # m
     node_budget: 3000
     time_budget: 1.0        # s: the node budget binds, so runs do not depend on load
   initialization: immediate
