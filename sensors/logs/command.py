@@ -58,6 +58,7 @@ from cmlkernel.types import (
 from sensors.laser import Scan
 from sensors.logs.carmen import CarmenConfig, CarmenReader
 from sensors.logs.common import Event, PositionFix, resolve_data_dir
+from sensors.logs.scan_odometry import ScanOdometryConfig, with_odometry
 from sensors.logs.urg import UrgConfig, UrgReader
 from sensors.logs.utias import UtiasConfig, UtiasReader
 from sensors.logs.victoria_park import VictoriaParkConfig, VictoriaParkReader
@@ -173,6 +174,7 @@ class CarmenRun:
 
     reader: CarmenConfig = field(default_factory=CarmenConfig)
     frontend: ScanFrontEndConfig = field(default_factory=ScanFrontEndConfig)
+    odometry: ScanOdometryConfig = field(default_factory=ScanOdometryConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
     run: RunOptions = field(default_factory=RunOptions)
 
@@ -183,6 +185,7 @@ class UrgRun:
 
     reader: UrgConfig = field(default_factory=UrgConfig)
     frontend: ScanFrontEndConfig = field(default_factory=ScanFrontEndConfig)
+    odometry: ScanOdometryConfig = field(default_factory=ScanOdometryConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
     run: RunOptions = field(default_factory=RunOptions)
 
@@ -848,8 +851,9 @@ def execute(
             # laser scans only; sonar readings of CARMEN logs are not used by these runs
             return scan_measurements(ev, fe) if isinstance(ev, Scan) else None
 
+        events, scan_odo = with_odometry(reader.events(), cfg.odometry)
         res = run_events(
-            reader.events(),
+            events,
             cfg.filter,
             cfg.run,
             of,
@@ -859,7 +863,8 @@ def execute(
         res.reader_stats = reader.stats.as_dict()
         summary = (
             base_summary(dataset, res)
-            | {"file": str(args.file)}
+            | {"file": str(args.file), "odometry": cfg.odometry.source.value}
+            | ({"odometry_counts": dict(scan_odo.counts)} if scan_odo is not None else {})
             | rpe_figures(res)
             | {f"reference_{k}": v for k, v in truth_figures(res).items()}
         )

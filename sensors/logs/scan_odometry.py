@@ -1,0 +1,352 @@
+"""Scan-matched odometry: the motion between two laser scans measured by ICP.
+
+Wheel odometry between scans a few seconds apart (the Intel CARMEN log: 910 scans over
+2651 s) drifts by centimetres and degrees per step, more than a line map can absorb. A
+laser SLAM user then feeds the filter with scan-matched increments instead: each scan is
+registered against the previous one with the point-to-line ICP of
+:mod:`sensors.scanmatch.icp` (paper 002's comparison method), seeded by the wheel
+increment, and the registration becomes the :class:`~cmlkernel.types.Odometry` of the
+EKF prediction (the scan-to-scan chain of paper 002, eq. 4, used as a motion sensor).
+
+Covariance of a matched increment ``u`` (robot frame of the previous scan):
+
+- the Gauss-Newton covariance of the point-to-line fit, ``s2 H^-1`` with ``H = J^T J`` at
+  the converged pose and ``s2`` the residual variance (floored at ``residual_floor``),
+  times ``hessian_scale`` (the residuals of neighbouring returns on one wall are
+  correlated, so the plain Hessian is optimistic), plus
+- a fixed random-walk model scaled by the increment (``trans_per_m``, ``rot_per_rad``)
+  and floors (``trans_floor``, ``rot_floor``); then
+- fused with the wheel increment in information form when the match leaves some direction
+  unconstrained (:func:`degenerate`; or always, ``fuse_wheel``): where the scans
+  constrain little (a corridor's axis) the Hessian is nearly singular, and the fused
+  increment leans on the wheels in that direction.
+
+Fallback: the wheel increment is used unchanged, and the reason counted, when ICP is
+refused (too few points or correspondences, not converged, too few inliers), when its RMS
+inlier residual exceeds ``max_residual``, or when it moves further than
+``max_deviation_trans`` / ``max_deviation_rot`` from the wheel seed.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from enum import Enum, unique
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.linalg import LinAlgError, cho_factor, cho_solve
+
+from cmlkernel import geometry as geo
+from cmlkernel.ekf import motion_increment
+from cmlkernel.errors import ConfigError
+from cmlkernel.types import GroundTruth, Odometry, Velocity
+from sensors.laser import Scan
+from sensors.scanmatch.icp import IcpConfig, IcpMatcher, IcpReference, IcpVariant
+
+Array = NDArray[np.float64]
+
+
+@unique
+class OdometrySource(str, Enum):
+    """Motion input of the EKF between two scans."""
+
+    WHEEL = "wheel"  #: the log's wheel odometry
+    ICP = "icp"  #: scan-to-scan point-to-line ICP seeded by the wheel odometry
+
+
+@dataclass(frozen=True)
+class ScanOdometryConfig:
+    """Motion input of laser-log runs (``odometry:`` section of ``cml run`` configs).
+
+    Attributes:
+        source: wheel odometry or scan-matched (ICP) odometry.
+        icp: the ICP matcher (point-to-line needed for the Hessian covariance).
+        max_valid_range: returns at or beyond this range are not matched (m); None keeps
+            every valid return.
+        hessian_scale: variance inflation of the Gauss-Newton covariance ``s2 H^-1``.
+        residual_floor: ``s2`` is never taken below this squared (m): the scanner's range
+            noise, so that a near-perfect fit (or simulated data) keeps an honest Hessian
+            covariance, huge along directions the scans leave free.
+        trans_per_m: translation noise density added per increment (m per sqrt(m)).
+        rot_per_rad: heading noise density added per increment (rad per sqrt(rad)).
+        trans_floor: translation standard deviation added to every increment (m).
+        rot_floor: heading standard deviation added to every increment (rad).
+        fuse_wheel: always fuse the matched increment with the wheel increment
+            (information form). When False (the default: on the Intel log the wheel
+            covariance model is optimistic and fusing pulls the heading towards the wheels'
+            errors, and its 1 mm floor on a standing robot is far tighter than the
+            reference itself) they are fused only when the match is degenerate.
+        degenerate_ratio: a match whose weaker translation information (eigenvalue) is
+            below this fraction of the stronger is degenerate ...
+        degenerate_sigma_trans: ... as is one whose largest translation standard deviation
+            exceeds this is degenerate (m) ...
+        degenerate_sigma_rot: ... or whose heading standard deviation exceeds this (rad).
+        max_residual: RMS inlier residual above which the match is refused (m).
+        max_deviation_trans: match refused when it moves the wheel seed further (m) ...
+        max_deviation_rot: ... or turns it more than this (rad).
+    """
+
+    source: OdometrySource = OdometrySource.WHEEL
+    icp: IcpConfig = field(default_factory=IcpConfig)
+    max_valid_range: float | None = None
+    hessian_scale: float = 10.0
+    residual_floor: float = 0.01
+    trans_per_m: float = 0.02
+    rot_per_rad: float = 0.01
+    trans_floor: float = 0.02
+    rot_floor: float = float(np.deg2rad(0.3))
+    fuse_wheel: bool = False
+    degenerate_ratio: float = 0.02
+    degenerate_sigma_trans: float = 0.1
+    degenerate_sigma_rot: float = float(np.deg2rad(3.0))
+    max_residual: float = 0.05
+    max_deviation_trans: float = 0.5
+    max_deviation_rot: float = float(np.deg2rad(20.0))
+
+    def __post_init__(self) -> None:
+        try:
+            object.__setattr__(self, "source", OdometrySource(self.source))
+        except ValueError:
+            names = ", ".join(s.value for s in OdometrySource)
+            raise ConfigError(
+                f"unknown odometry source {self.source!r} (one of {names})", key="source"
+            ) from None
+        if self.icp.variant is not IcpVariant.POINT_TO_LINE:
+            raise ConfigError(
+                "scan odometry needs the point-to-line variant (its covariance comes from the "
+                "point-to-line Hessian)",
+                key="icp.variant",
+            )
+        for key in (
+            "hessian_scale",
+            "residual_floor",
+            "degenerate_ratio",
+            "degenerate_sigma_trans",
+            "degenerate_sigma_rot",
+            "max_residual", "max_deviation_trans", "max_deviation_rot"):
+            v = getattr(self, key)
+            if not (np.isfinite(v) and v > 0):
+                raise ConfigError(f"must be finite and > 0, got {v}", key=key)
+        for key in ("trans_per_m", "rot_per_rad", "trans_floor", "rot_floor"):
+            v = getattr(self, key)
+            if not (np.isfinite(v) and v >= 0):
+                raise ConfigError(f"must be finite and >= 0, got {v}", key=key)
+        if self.trans_floor == 0 or self.rot_floor == 0:
+            raise ConfigError("floors must be > 0 (the covariance must stay PD)", key="trans_floor")
+        if self.max_valid_range is not None and not self.max_valid_range > 0:
+            raise ConfigError(f"must be > 0, got {self.max_valid_range}", key="max_valid_range")
+
+
+def point_to_line_hessian(ref: IcpReference, current: Array, pose: Array, gate: float) -> tuple[
+    Array, float, int
+]:
+    """Gauss-Newton information of the point-to-line cost at ``pose``.
+
+    Residuals ``r_i = n_i . (pose (+) p_i - q_i)`` of the current points ``p_i`` paired
+    with their nearest line-like reference point ``q_i`` (normal ``n_i``) within ``gate``.
+
+    Args:
+        ref: prepared reference (points, k-d tree, normals; frame of the previous scan).
+        current: current points ``(k, 2)`` in their own frame (m).
+        pose: the converged pose ``(3,)`` of the current frame in the reference frame.
+        gate: largest pair distance (m).
+
+    Returns:
+        ``(H (3, 3), s2, n)``: ``J^T J`` over the pairs, the residual variance
+        ``sum r^2 / (n - 3)`` (m^2) and the number of pairs ``n``.
+    """
+    moved = geo.transform_point(pose, current)
+    dist, j = ref.tree.query(moved, k=1, distance_upper_bound=gate)
+    ok = np.isfinite(dist)
+    ok[ok] &= ref.line_ok[j[ok]]
+    jj = j[ok]
+    m, q, nrm = moved[ok], ref.points[jj], ref.normals[jj]
+    n = int(m.shape[0])
+    if n <= 3:
+        return np.zeros((3, 3)), float("nan"), n
+    r = np.einsum("ij,ij->i", nrm, m - q)
+    rp = m - pose[:2]  # R(theta) p
+    J = np.column_stack([nrm[:, 0], nrm[:, 1], nrm[:, 1] * rp[:, 0] - nrm[:, 0] * rp[:, 1]])
+    return J.T @ J, float(r @ r) / (n - 3), n
+
+
+def _spd_inverse(A: Array) -> Array:
+    """``A^-1`` of a symmetric positive definite ``(3, 3)`` by Cholesky."""
+    c = cho_factor(0.5 * (A + A.T))
+    out = cho_solve(c, np.eye(A.shape[0]))
+    return 0.5 * (out + out.T)
+
+
+def degenerate(H: Array, cov: Array, cfg: ScanOdometryConfig) -> bool:
+    """Whether a match leaves some direction (nearly) unconstrained, as a corridor does
+    along its axis: the smaller eigenvalue of the translation block of the point-to-line
+    information ``H`` ``(3, 3)`` is below ``degenerate_ratio`` times the larger, or the
+    matched covariance ``cov`` ``(3, 3)`` has a translation standard deviation above
+    ``degenerate_sigma_trans`` (m) or a heading one above ``degenerate_sigma_rot`` (rad)."""
+    lo, hi = np.linalg.eigvalsh(H[:2, :2])
+    return bool(
+        lo < cfg.degenerate_ratio * hi
+        or np.linalg.eigvalsh(cov[:2, :2])[-1] > cfg.degenerate_sigma_trans**2
+        or cov[2, 2] > cfg.degenerate_sigma_rot**2
+    )
+
+
+class ScanOdometry:
+    """Scan-to-scan ICP increments between successive scans of a log.
+
+    Args:
+        config: the matcher, covariance model and fallback rules.
+
+    Attributes:
+        counts: how each scan's increment was obtained (``icp``, ``wheel_first_scan`` and
+            ``fallback:<reason>``).
+    """
+
+    def __init__(self, config: ScanOdometryConfig | None = None):
+        self.config = config or ScanOdometryConfig()
+        self.matcher = IcpMatcher(self.config.icp)
+        self.counts: Counter[str] = Counter()
+        self._ref: IcpReference | None = None
+        self._started = False
+
+    def _points(self, scan: Scan) -> Array:
+        v = scan.valid.copy()  # type: ignore[union-attr]
+        if self.config.max_valid_range is not None:
+            v &= scan.ranges < self.config.max_valid_range
+        a, r = scan.angles[v], scan.ranges[v]
+        return geo.transform_point(scan.sensor, np.stack([r * np.cos(a), r * np.sin(a)], -1))
+
+    def increment(self, scan: Scan, wheel: Odometry | None) -> Odometry | None:
+        """The increment from the previous scan to ``scan``, and remember ``scan``.
+
+        Args:
+            scan: the new scan.
+            wheel: the wheel increment since the previous scan (robot frame of the
+                previous scan, with its covariance), None when none was measured.
+
+        Returns:
+            The matched :class:`Odometry` (time of ``scan``), or ``wheel`` (retimed to the
+            scan) when this is the first scan or the match is refused; None when there is
+            neither.
+        """
+        cfg = self.config
+        pts = self._points(scan)
+        prev, self._ref = self._ref, (
+            self.matcher.prepare(pts) if len(pts) >= cfg.icp.min_points else None
+        )
+        fallback = None if wheel is None else Odometry(wheel.delta, wheel.cov, float(scan.time))
+        if prev is None:
+            self.counts["fallback:no_reference" if self._started else "wheel_first_scan"] += 1
+            self._started = True
+            return fallback
+        seed = np.zeros(3) if wheel is None else np.asarray(wheel.delta, float)
+        res = self.matcher.match(prev, pts, seed)
+        if not res.ok:
+            self.counts[f"fallback:{res.status.value}"] += 1
+            return fallback
+        if not res.residual <= cfg.max_residual:
+            self.counts["fallback:residual"] += 1
+            return fallback
+        dev = geo.pose_difference(res.pose, seed)
+        if np.hypot(dev[0], dev[1]) > cfg.max_deviation_trans or abs(dev[2]) > cfg.max_deviation_rot:
+            self.counts["fallback:deviation"] += 1
+            return fallback
+        got = self.covariance(prev, pts, res.pose)
+        if got is None:
+            self.counts["fallback:degenerate"] += 1
+            return fallback
+        cov, weak = got
+        mean = res.pose.copy()
+        if wheel is not None and (cfg.fuse_wheel or weak):
+            try:
+                info_w = _spd_inverse(np.asarray(wheel.cov, float))
+                info_i = _spd_inverse(cov)
+            except LinAlgError:
+                info_w = None
+            if info_w is not None:
+                self.counts["icp_fused_with_wheel"] += 1
+                cov = _spd_inverse(info_i + info_w)
+                mean = mean + cov @ info_w @ geo.pose_difference(seed, mean)
+                mean[2] = float(geo.wrap_angle(mean[2]))
+        self.counts["icp"] += 1
+        return Odometry(delta=mean, cov=0.5 * (cov + cov.T), time=float(scan.time))
+
+    def covariance(
+        self, ref: IcpReference, pts: Array, pose: Array
+    ) -> tuple[Array, bool] | None:
+        """Covariance ``(3, 3)`` of a matched increment ``pose`` (see the module text) and
+        whether the match is degenerate (:func:`degenerate`); None when there are too few
+        pairs or the point-to-line information is not positive definite."""
+        cfg = self.config
+        H, s2, n = point_to_line_hessian(ref, pts, pose, cfg.icp.inlier_distance)
+        if n < cfg.icp.min_correspondences or not np.isfinite(s2):
+            return None
+        # the damping of the ICP step: keeps a corridor's free axis finite (and huge)
+        H = H + (1e-9 * np.trace(H) + 1e-12) * np.eye(3)
+        try:
+            cov = cfg.hessian_scale * max(s2, cfg.residual_floor**2) * _spd_inverse(H)
+        except LinAlgError:
+            return None
+        d = float(np.hypot(pose[0], pose[1]))
+        vt = cfg.trans_per_m**2 * d + cfg.trans_floor**2
+        vr = cfg.rot_per_rad**2 * abs(float(pose[2])) + cfg.rot_floor**2
+        cov = cov + np.diag([vt, vt, vr])
+        return cov, degenerate(H, cov, cfg)
+
+    def events(self, events: Iterator[object]) -> Iterator[object]:
+        """A reader's event stream with the wheel motion between scans replaced by one
+        matched increment per scan.
+
+        Wheel increments are compounded until the next scan; reference poses
+        (:class:`~cmlkernel.types.GroundTruth`) are held back and passed on after that
+        scan's increment (in CARMEN logs they carry the scan's own time stamp), then the
+        scan; any other event passes through unchanged. Motion after the last scan is
+        passed on as compounded wheel motion.
+        """
+        delta, cov, count = np.zeros(3), np.zeros((3, 3)), 0
+        held: list[object] = []
+
+        def take(time: float) -> Odometry | None:
+            nonlocal delta, cov, count
+            if count == 0:
+                return None
+            out = Odometry(delta=delta, cov=0.5 * (cov + cov.T), time=time)
+            delta, cov, count = np.zeros(3), np.zeros((3, 3)), 0
+            return out
+
+        last_time = 0.0
+        for ev in events:
+            if isinstance(ev, (Odometry, Velocity)):
+                u, Q = motion_increment(ev)
+                delta, J1, J2 = geo.compose(delta, u, jacobians=True)
+                cov = J1 @ cov @ J1.T + J2 @ Q @ J2.T
+                count += 1
+                last_time = float(ev.time)
+            elif isinstance(ev, GroundTruth):
+                held.append(ev)
+            elif isinstance(ev, Scan):
+                odo = self.increment(ev, take(float(ev.time)))
+                if odo is not None:
+                    yield odo
+                yield from held
+                held.clear()
+                yield ev
+            else:
+                yield ev
+        tail = take(last_time)
+        if tail is not None:
+            yield tail
+        yield from held
+
+
+def with_odometry(events: Iterator[object], config: ScanOdometryConfig) -> tuple[
+    Iterator[object], ScanOdometry | None
+]:
+    """``events`` with the configured motion input: unchanged for wheel odometry, through a
+    :class:`ScanOdometry` (returned, for its counts) for ICP."""
+    if config.source is OdometrySource.WHEEL:
+        return events, None
+    so = ScanOdometry(config)
+    return so.events(events), so
