@@ -125,7 +125,10 @@ class ScanOdometryConfig:
             "degenerate_ratio",
             "degenerate_sigma_trans",
             "degenerate_sigma_rot",
-            "max_residual", "max_deviation_trans", "max_deviation_rot"):
+            "max_residual",
+            "max_deviation_trans",
+            "max_deviation_rot",
+        ):
             v = getattr(self, key)
             if not (np.isfinite(v) and v > 0):
                 raise ConfigError(f"must be finite and > 0, got {v}", key=key)
@@ -139,9 +142,9 @@ class ScanOdometryConfig:
             raise ConfigError(f"must be > 0, got {self.max_valid_range}", key="max_valid_range")
 
 
-def point_to_line_hessian(ref: IcpReference, current: Array, pose: Array, gate: float) -> tuple[
-    Array, float, int
-]:
+def point_to_line_hessian(
+    ref: IcpReference, current: Array, pose: Array, gate: float
+) -> tuple[Array, float, int]:
     """Gauss-Newton information of the point-to-line cost at ``pose``.
 
     Residuals ``r_i = n_i . (pose (+) p_i - q_i)`` of the current points ``p_i`` paired
@@ -233,8 +236,9 @@ class ScanOdometry:
         """
         cfg = self.config
         pts = self._points(scan)
-        prev, self._ref = self._ref, (
-            self.matcher.prepare(pts) if len(pts) >= cfg.icp.min_points else None
+        prev, self._ref = (
+            self._ref,
+            (self.matcher.prepare(pts) if len(pts) >= cfg.icp.min_points else None),
         )
         fallback = None if wheel is None else Odometry(wheel.delta, wheel.cov, float(scan.time))
         if prev is None:
@@ -250,7 +254,8 @@ class ScanOdometry:
             self.counts["fallback:residual"] += 1
             return fallback
         dev = geo.pose_difference(res.pose, seed)
-        if np.hypot(dev[0], dev[1]) > cfg.max_deviation_trans or abs(dev[2]) > cfg.max_deviation_rot:
+        far = np.hypot(dev[0], dev[1]) > cfg.max_deviation_trans
+        if far or abs(dev[2]) > cfg.max_deviation_rot:
             self.counts["fallback:deviation"] += 1
             return fallback
         got = self.covariance(prev, pts, res.pose)
@@ -273,9 +278,7 @@ class ScanOdometry:
         self.counts["icp"] += 1
         return Odometry(delta=mean, cov=0.5 * (cov + cov.T), time=float(scan.time))
 
-    def covariance(
-        self, ref: IcpReference, pts: Array, pose: Array
-    ) -> tuple[Array, bool] | None:
+    def covariance(self, ref: IcpReference, pts: Array, pose: Array) -> tuple[Array, bool] | None:
         """Covariance ``(3, 3)`` of a matched increment ``pose`` (see the module text) and
         whether the match is degenerate (:func:`degenerate`); None when there are too few
         pairs or the point-to-line information is not positive definite."""
@@ -341,9 +344,9 @@ class ScanOdometry:
         yield from held
 
 
-def with_odometry(events: Iterator[object], config: ScanOdometryConfig) -> tuple[
-    Iterator[object], ScanOdometry | None
-]:
+def with_odometry(
+    events: Iterator[object], config: ScanOdometryConfig
+) -> tuple[Iterator[object], ScanOdometry | None]:
     """``events`` with the configured motion input: unchanged for wheel odometry, through a
     :class:`ScanOdometry` (returned, for its counts) for ICP."""
     if config.source is OdometrySource.WHEEL:
