@@ -24,6 +24,10 @@ filter:
     node_budget: 3000
     time_budget: 1.0        # s: the node budget binds, so runs do not depend on load
   initialization: immediate
+  # first-estimates Jacobians (Huang et al.): 1.66 m against 1.74 m with the standard
+  # linearization; 1.68 / 1.68 / 1.84 against 1.74 / 1.78 / 1.75 m under three small
+  # perturbations of the gate, new-feature gate and range (benchmarks/README.md)
+  linearization: fej
 run:
   provisional:              # trees not seen 4 times within 3 s are removed again
     min_observations: 4
