@@ -72,12 +72,22 @@ class LineFeatureConfig:
             from the line when the line's normal from the transducer lies within half the
             beam plus this margin (deg), unless the measurement's ``attrs["beam_margin"]``
             (rad) says otherwise.
+        one_sided: a mapped line is a surface seen from one side (the side of the
+            sensor that mapped it, :attr:`LineExtent.facing`): a segment seen from the
+            other side -- the back of a wall, or a parallel wall across the robot
+            explained through the innovation's opposite-normal branch -- is not paired
+            with it (:meth:`LineFeature.pregate`). A laser cannot see through a wall, so
+            both sides of one line are two surfaces.
+        side_sigmas: the side test applies only to segments whose sensor-frame ``rho``
+            exceeds this many of its stds (nearer, the reported normal is ambiguous).
     """
 
     overlap_tolerance: float = 0.5
     init_max_curvature: float = 0.3
     half_length: float = 5.0
     beam_margin_deg: float = 5.0
+    one_sided: bool = True
+    side_sigmas: float = 3.0
 
     def __post_init__(self) -> None:
         if not self.overlap_tolerance >= 0:
@@ -91,6 +101,8 @@ class LineFeatureConfig:
         if not 0 <= self.beam_margin_deg < 90:
             raise ConfigError(f"must be in [0, 90), got {self.beam_margin_deg}",
                               key="beam_margin_deg")
+        if not self.side_sigmas >= 0:
+            raise ConfigError(f"must be >= 0, got {self.side_sigmas}", key="side_sigmas")
 
 
 def _normal(theta: Array) -> Array:
@@ -120,21 +132,27 @@ class LineExtent(np.ndarray):
     the line when made, with ``closed`` ``(2,)``: whether a scan once showed the surface
     really ending at that endpoint (the beam past it hit something farther, see
     :attr:`sensors.extract.segments.LineSegment.open_ends`) rather than running on out of
-    sight (beyond range, occluded, grazing). A plain ``(2, 2)`` array reads as two open
-    ends; ``np.asarray`` gives the endpoints alone."""
+    sight (beyond range, occluded, grazing), and ``facing``: the world direction (rad)
+    from the surface towards the laser that mapped it (its front), or None when unknown
+    (a sonar-made line, a plain array). A plain ``(2, 2)`` array reads as two open ends;
+    ``np.asarray`` gives the endpoints alone."""
 
     closed: tuple[bool, bool]
+    facing: float | None
 
-    def __new__(cls, points: Array, closed: tuple[bool, bool] = (False, False)) -> LineExtent:
+    def __new__(cls, points: Array, closed: tuple[bool, bool] = (False, False),
+                facing: float | None = None) -> LineExtent:
         obj = np.array(points, dtype=float).view(cls)
         obj.closed = (bool(closed[0]), bool(closed[1]))
+        obj.facing = None if facing is None else float(facing)
         return obj
 
     def __array_finalize__(self, obj: Any) -> None:
         self.closed = getattr(obj, "closed", (False, False))
+        self.facing = getattr(obj, "facing", None)
 
     def __reduce__(self) -> Any:
-        return (LineExtent, (np.asarray(self), self.closed))
+        return (LineExtent, (np.asarray(self), self.closed, self.facing))
 
 
 def extent_closed(extent: Any) -> tuple[bool, bool]:
@@ -151,6 +169,15 @@ def _closed_ends(measurement: Measurement) -> tuple[bool, bool]:
     if open_ends is None:
         return (False, False)
     return (not bool(open_ends[0]), not bool(open_ends[1]))
+
+
+def observed_facing(measurement: Measurement, sensor_pose: Array) -> float | None:
+    """World direction (rad) from a LINE measurement's line towards the sensor at world
+    pose ``sensor_pose`` ``(3,)``: ``theta_r + phi + pi`` (the sensor-frame normal points
+    from the sensor to the line, ``rho_r >= 0``); None for other kinds."""
+    if measurement.kind != _LINE:
+        return None
+    return float(geo.wrap_angle(float(measurement.z[1]) + float(sensor_pose[2]) + np.pi))
 
 
 def observed_endpoints(measurement: Measurement, sensor_pose: Array) -> Array | None:
@@ -314,7 +341,8 @@ class LineFeature(FeatureType):
         if e is None:
             return None
         closed = np.array(_closed_ends(measurement)[:e.shape[0]], dtype=bool)
-        return self._span(x, project(x, e), closed)
+        return self._span(x, project(x, e), closed,
+                          observed_facing(measurement, np.asarray(sensor_pose, dtype=float)))
 
     def update_extent(self, extent: Any, x: Array, measurement: Measurement,
                       sensor_pose: Array) -> Any:
@@ -325,25 +353,29 @@ class LineFeature(FeatureType):
         seen again a few centimetres further out does not reopen it."""
         old = None if extent is None else np.asarray(extent, dtype=float)
         old_closed = np.array(extent_closed(extent), dtype=bool)
+        facing = getattr(extent, "facing", None)
+        if facing is None:
+            facing = observed_facing(measurement, np.asarray(sensor_pose, dtype=float))
         e = _observed_points(x, measurement, sensor_pose)
         if e is None:
-            return None if old is None else self._span(x, project(x, old), old_closed)
+            return None if old is None else self._span(x, project(x, old), old_closed, facing)
         new_closed = np.array(_closed_ends(measurement)[:e.shape[0]], dtype=bool)
         if old is None:
-            return self._span(x, project(x, e), new_closed)
+            return self._span(x, project(x, e), new_closed, facing)
         return self._span(x, project(x, np.vstack([old, e])),
-                          np.concatenate([old_closed, new_closed]))
+                          np.concatenate([old_closed, new_closed]), facing)
 
-    def _span(self, x: Array, pts: Array, closed: Array) -> LineExtent:
+    def _span(self, x: Array, pts: Array, closed: Array,
+              facing: float | None = None) -> LineExtent:
         """The two extreme points of ``pts`` ``(k, 2)`` (on the line) along its direction;
         each end is closed when one of the points within ``overlap_tolerance`` of it is
-        (``closed`` ``(k,)``)."""
+        (``closed`` ``(k,)``); ``facing`` is kept."""
         a = along(x, pts)
         lo, hi = int(np.argmin(a)), int(np.argmax(a))
         tol = self.config.overlap_tolerance
         return LineExtent(np.stack([pts[lo], pts[hi]]),
                           (bool(np.any(closed & (a <= a[lo] + tol))),
-                           bool(np.any(closed & (a >= a[hi] - tol)))))
+                           bool(np.any(closed & (a >= a[hi] - tol)))), facing)
 
     def pregate(self, x: Array, extent: Any, measurement: Measurement, sensor_pose: Array) -> bool:
         """Whether the observed segment may be the mapped one (before the Mahalanobis gate).
@@ -361,6 +393,12 @@ class LineFeature(FeatureType):
         it, a wall and the next one past a door recess), however well the lines agree.
         Always True without an extent or endpoints.
 
+        With :attr:`LineFeatureConfig.one_sided`, a segment seen from the back of the
+        mapped surface (its direction towards the sensor, :func:`observed_facing`, more
+        than 90 deg from the extent's ``facing``) is refused first, unless its ``rho`` is
+        within ``side_sigmas`` stds of zero. This uses the robot's heading only, not its
+        position.
+
         A sonar return (RANGE with ``attrs["beam_width"]``) passes when the direction of the
         line's normal from the transducer lies within half the beam plus the margin (a wall
         answers only near normal incidence); the extent is not tested (a wall is seen again
@@ -370,6 +408,8 @@ class LineFeature(FeatureType):
             return self._in_beam(x, measurement, sensor_pose)
         if extent is None:
             return True
+        if self.config.one_sided and not self._same_side(extent, measurement, sensor_pose):
+            return False
         e = observed_endpoints(measurement, sensor_pose)
         if e is None:
             return True
@@ -387,6 +427,19 @@ class LineFeature(FeatureType):
             return False
         facing = int(np.argmin(a)) if beyond_max else int(np.argmax(a))
         return bool(open_ends[facing])
+
+    def _same_side(self, extent: Any, measurement: Measurement, sensor_pose: Array) -> bool:
+        """Whether a LINE measurement sees the front of the extent's surface (see
+        :meth:`pregate`); True when either side is unknown or the segment's ``rho`` is
+        within ``side_sigmas`` stds of zero."""
+        facing = getattr(extent, "facing", None)
+        seen = observed_facing(measurement, np.asarray(sensor_pose, dtype=float))
+        if facing is None or seen is None:
+            return True
+        rho = float(measurement.z[0])
+        if rho <= self.config.side_sigmas * float(np.sqrt(measurement.R[0, 0])):
+            return True
+        return bool(np.cos(seen - facing) >= 0.0)
 
     def _in_beam(self, x: Array, measurement: Measurement, sensor_pose: Array) -> bool:
         attrs = measurement.attrs or {}

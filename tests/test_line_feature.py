@@ -263,6 +263,37 @@ def test_pregate_does_not_extend_a_surface_past_a_closed_end():
     assert not ft.pregate(x, flipped, far, s)
 
 
+def test_a_surface_is_paired_only_from_its_front():
+    """The wall y = 2 mapped from below is not paired with a segment of the same line seen
+    from above (the back of the wall, or a wall across the robot), whatever the robot's
+    position estimate; a segment through the sensor (rho within noise) passes."""
+    x = np.array([2.0, np.pi / 2])
+    below = np.array([0.5, 0.0, 0.4])
+    above = np.array([1.0, 4.0, -1.3])
+    ext = FT.new_extent(x, _segment_measurement(below, (3.0, 2.0), (-1.0, 2.0)), below)
+    # the front faces -y (towards the sensor that mapped it)
+    assert np.isclose(np.cos(ext.facing + np.pi / 2), 1.0)
+    again = _segment_measurement(np.array([-0.5, -1.0, 2.0]), (2.0, 2.0), (0.0, 2.0))
+    assert FT.pregate(x, ext, again, np.array([-0.5, -1.0, 2.0]))
+    back = _segment_measurement(above, (2.0, 2.0), (0.0, 2.0))
+    assert not FT.pregate(x, ext, back, above)
+    # the side is kept as the extent grows, and by a pickled copy
+    grown = FT.update_extent(ext, x, again, np.array([-0.5, -1.0, 2.0]))
+    assert grown.facing == ext.facing and not FT.pregate(x, grown, back, above)
+    import pickle
+    assert pickle.loads(pickle.dumps(grown)).facing == ext.facing
+    # without the rule, or without a known side (a plain array), the overlap decides
+    assert LineFeature(LineFeatureConfig(one_sided=False)).pregate(x, ext, back, above)
+    assert FT.pregate(x, np.asarray(ext), back, above)
+    # a segment whose rho is within 3 stds of zero reports either normal
+    on = np.array([1.0, 2.004, 0.0])
+    near = _segment_measurement(on, (2.0, 2.0), (0.0, 2.0))
+    near = Measurement(LINE, near.z, np.diag([0.002**2, 1e-4]), attrs=near.attrs)
+    assert FT.pregate(x, ext, near, on)
+    with pytest.raises(ConfigError):
+        LineFeatureConfig(side_sigmas=-1.0)
+
+
 def test_only_well_determined_segments_start_lines():
     """A short face seen from afar (direction std 0.04 rad, offset std 5 mm at its
     centroid) does not start a line; a long wall does; both would update one."""
