@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 from scipy.linalg import blas, cholesky, solve_triangular
 
 from cmlkernel import geometry as geo
-from cmlkernel.errors import CmlError, CovarianceError
+from cmlkernel.errors import CmlError, CovarianceError, ShapeError
 from cmlkernel.feature import FeatureType, get_feature_type
 from cmlkernel.state import ROBOT_ID, Entity, EntityKind, State
 from cmlkernel.types import Motion, Odometry, Pairing, Velocity
@@ -117,9 +117,24 @@ class Ekf:
 
         ``true_pose_before`` is the true robot pose at the start of the increment, needed
         (only) by ``ideal`` linearization.
+
+        With ``motion.extra_jacobians`` ``{b: G (3, d)}`` the increment is
+        ``u = delta + G x_b`` and, with ``G' = J_u G``, ``P_rr' = F P_rr F^T + F P_rb G'^T
+        + G' P_br F^T + G' P_bb G'^T + Q``, ``P_rx' = F P_rx + G' P_bx`` for every other
+        entity ``x`` (``b`` included).
         """
         s = self.state
         u, Qu = motion_increment(motion)
+        extra = motion.extra_jacobians if isinstance(motion, Odometry) else None
+        bidx: NDArray[np.intp] | None = None
+        if extra:
+            # the increment depends on other entities b: u(b) = delta + G b
+            ents = [s.entity(k) for k in extra]
+            bidx = np.concatenate([np.arange(e.offset, e.offset + e.dim) for e in ents])
+            Gb = np.concatenate([np.asarray(extra[e.id], dtype=float) for e in ents], axis=1)
+            if Gb.shape[1] != bidx.size:
+                raise CmlError("extra Jacobians do not match the entities' dimensions")
+            u = u + Gb @ s.mean[bidx]
         x_r = s.robot.copy()
         new, F, Ju = geo.compose(x_r, u, jacobians=True)
         lin = self.linearization
@@ -135,13 +150,31 @@ class Ekf:
         Q = Ju @ Qu @ Ju.T
         n = s.n
         P = s.cov
-        P[:3, 3:n] = F @ P[:3, 3:n]
-        P[3:n, :3] = P[:3, 3:n].T
-        Prr = F @ P[:3, :3] @ F.T + Q
+        if bidx is None:
+            P[:3, 3:n] = F @ P[:3, 3:n]
+            P[3:n, :3] = P[:3, 3:n].T
+            Prr = F @ P[:3, :3] @ F.T + Q
+        else:
+            # x_r' = f(x_r, u(b)): the robot rows are [F G'] applied to the (r, b) rows,
+            # G' = Ju G the pose's Jacobian w.r.t. b; still O(n)
+            Gw = Ju @ Gb
+            rows = F @ P[:3, :n] + Gw @ P[bidx, :n]  # new P_r* (old robot column aside)
+            Prr = rows[:, :3] @ F.T + rows[:, bidx] @ Gw.T + Q
+            P[:3, 3:n] = rows[:, 3:n]
+            P[3:n, :3] = rows[:, 3:n].T
         P[:3, :3] = 0.5 * (Prr + Prr.T)
         s.robot[:] = new
         self._prev_prior_xy = new[:2].copy()
         self.robot_prior = new.copy()
+
+    def diffuse(self, eid: int, Q: Array) -> None:
+        """Random-walk process noise on one entity: ``P_ee += Q`` (``Q`` ``(d, d)``,
+        symmetric positive semi-definite), e.g. a slowly drifting bias."""
+        ent = self.state.entity(eid)
+        Q = np.asarray(Q, dtype=float)
+        if Q.shape != (ent.dim, ent.dim):
+            raise ShapeError(f"diffuse: Q must be {ent.dim}x{ent.dim}, got {Q.shape}")
+        self.state.cov[ent.slice, ent.slice] += 0.5 * (Q + Q.T)
 
     def mark_prior(self) -> None:
         """Record the current robot estimate as this step's prior (FEJ) without predicting."""

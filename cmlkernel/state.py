@@ -35,6 +35,10 @@ class EntityKind(str, Enum):
     ROBOT = "robot"
     POSE = "pose"  #: a past trajectory pose (delayed mapping)
     FEATURE = "feature"
+    #: a model parameter (e.g. a sensor bias) estimated with the map: never measured
+    #: directly, never an association candidate; it enters through motion Jacobians
+    #: (``Odometry.extra_jacobians``). Its angle components are ``info["state_angles"]``.
+    PARAMETER = "parameter"
 
 
 @dataclass
@@ -72,7 +76,7 @@ class Entity:
     @property
     def angle_indices(self) -> tuple[int, ...]:
         """Offsets (within the block) of angle components."""
-        if self.kind is not EntityKind.FEATURE:
+        if self.kind in (EntityKind.ROBOT, EntityKind.POSE):
             return (2,)
         return tuple(self.info.get("state_angles", ()))
 
@@ -225,7 +229,7 @@ class State:
         """Augment the state with a new entity ``x_new = g(entities, z)``.
 
         Args:
-            kind: ``POSE`` or ``FEATURE``.
+            kind: ``POSE``, ``FEATURE`` or ``PARAMETER``.
             mean: the new block ``(d,)``.
             jacobians: ``{entity id: G_i (d, dim_i)}``, the Jacobians of the
                 initialization function w.r.t. the entities it reads (G_x).

@@ -115,11 +115,19 @@ class Odometry:
 
     ``delta`` is ``(dx m, dy m, dtheta rad)`` from the previous robot pose, ``cov`` its
     ``3 x 3`` covariance, ``time`` the time at the end of the increment.
+
+    ``extra_jacobians`` (optional) makes the increment depend on other state entities
+    (e.g. a steering or turn-rate bias of kind ``PARAMETER``): ``{entity id: G (3, d)}``,
+    the Jacobians of the increment with respect to them. ``delta`` is the increment with
+    those entities at zero; the filter predicts with ``delta + sum_k G_k x_k`` and
+    propagates the cross-covariances (:meth:`cmlkernel.ekf.Ekf.predict`). A producer that
+    does not know the entity's id yet may key by name and re-key before predicting.
     """
 
     delta: Array
     cov: Array
     time: float = 0.0
+    extra_jacobians: Mapping[Any, Array] | None = None
 
     def __post_init__(self) -> None:
         d = np.asarray(self.delta, dtype=float)
@@ -137,6 +145,18 @@ class Odometry:
             )
         object.__setattr__(self, "delta", d)
         object.__setattr__(self, "cov", c)
+        if self.extra_jacobians is not None:
+            ex = {}
+            for k, G in self.extra_jacobians.items():
+                G = np.asarray(G, dtype=float)
+                if G.ndim != 2 or G.shape[0] != 3:
+                    raise ShapeError(f"odometry at t={self.time}: extra Jacobian for {k!r} "
+                                     f"must have shape (3, d), got {G.shape}")
+                if not np.all(np.isfinite(G)):
+                    raise NonFiniteError(
+                        f"odometry at t={self.time}: non-finite extra Jacobian for {k!r}")
+                ex[k] = G
+            object.__setattr__(self, "extra_jacobians", ex)
 
 
 @dataclass(frozen=True, eq=False)
