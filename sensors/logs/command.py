@@ -29,7 +29,7 @@ import argparse
 import dataclasses
 import math
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import Enum, unique
 from importlib import resources
@@ -47,6 +47,7 @@ from cmlkernel.errors import CmlError, ConfigError
 from cmlkernel.metrics import align_rigid, ate_rmse, relative_pose_errors
 from cmlkernel.outputs import plot_map, write_json, write_tum
 from cmlkernel.pipeline import Cml, FilterConfig, ImmediateInitializer
+from cmlkernel.state import EntityKind, State
 from cmlkernel.types import (
     Detections,
     GroundTruth,
@@ -61,7 +62,12 @@ from sensors.logs.common import Event, PositionFix, resolve_data_dir
 from sensors.logs.scan_odometry import ScanOdometryConfig, with_odometry
 from sensors.logs.urg import UrgConfig, UrgReader
 from sensors.logs.utias import UtiasConfig, UtiasReader
-from sensors.logs.victoria_park import VictoriaParkConfig, VictoriaParkReader
+from sensors.logs.victoria_park import (
+    STEER_BIAS,
+    SteerBiasConfig,
+    VictoriaParkConfig,
+    VictoriaParkReader,
+)
 
 Array = NDArray[np.float64]
 
@@ -247,11 +253,15 @@ class MotionAccumulator:
     ``x (+) u1 (+) u2`` with ``cov = J1 cov J1^T + J2 Q2 J2^T``: one EKF prediction with
     the result equals the successive predictions (the robot block only depends on the
     increments).
+
+    Increments that carry ``extra_jacobians`` (dependence on parameters such as a
+    steering bias) compound them too: ``dD/db = J1 dD_acc/db + J2 du/db``.
     """
 
     def __init__(self) -> None:
         self.delta = np.zeros(3)
         self.cov = np.zeros((3, 3))
+        self.extra: dict[Any, Array] = {}
         self.time: float | None = None
         self.count = 0
 
@@ -259,25 +269,66 @@ class MotionAccumulator:
         u, Q = motion_increment(motion)
         new, J1, J2 = geo.compose(self.delta, u, jacobians=True)
         self.cov = J1 @ self.cov @ J1.T + J2 @ Q @ J2.T
+        ex = motion.extra_jacobians if isinstance(motion, Odometry) else None
+        if self.extra or ex:
+            ex = ex or {}
+            extra: dict[Any, Array] = {}
+            for k in {*self.extra, *ex}:
+                parts = ([J1 @ self.extra[k]] if k in self.extra else []) + (
+                    [J2 @ ex[k]] if k in ex else [])
+                extra[k] = sum(parts[1:], parts[0])
+            self.extra = extra
         self.delta = new
         self.time = motion.time
         self.count += 1
 
-    def take(self) -> Odometry | None:
-        """The compounded increment (``None`` when nothing was added), and reset."""
+    def take(self, ids: Mapping[Any, int] | None = None) -> Odometry | None:
+        """The compounded increment (``None`` when nothing was added), and reset.
+
+        Args:
+            ids: re-keys the extra Jacobians (parameter name -> state entity id).
+        """
         if self.count == 0:
             return None
+        ids = ids or {}
+        ex = {ids.get(k, k): G for k, G in self.extra.items()} or None
         out = Odometry(
-            delta=self.delta, cov=0.5 * (self.cov + self.cov.T), time=float(self.time or 0.0)
+            delta=self.delta, cov=0.5 * (self.cov + self.cov.T), time=float(self.time or 0.0),
+            extra_jacobians=ex,
         )
         self.__init__()  # type: ignore[misc]
         return out
 
-    def predicted(self, pose: Array, cov: Array) -> tuple[Array, Array]:
+    def predicted(self, pose: Array, cov: Array, state: State | None = None,
+                  ids: Mapping[Any, int] | None = None) -> tuple[Array, Array]:
         """The robot pose ``(3,)`` and covariance ``(3, 3)`` now, from the pose and
-        covariance after the last step."""
-        new, J1, J2 = geo.compose(pose, self.delta, jacobians=True)
+        covariance after the last step (with ``state`` and ``ids``, the increment
+        includes the parameters' current estimates; the covariance leaves them out)."""
+        delta = self.delta
+        if state is not None and ids:
+            for k, G in self.extra.items():
+                if k in ids:
+                    delta = delta + G @ state.x(ids[k])
+        new, J1, J2 = geo.compose(pose, delta, jacobians=True)
         return new, J1 @ cov @ J1.T + J2 @ self.cov @ J2.T
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """A model parameter estimated with the map (a state entity of kind ``PARAMETER``).
+
+    Attributes:
+        name: the key the reader's ``Odometry.extra_jacobians`` use for it.
+        mean: prior mean ``(d,)``.
+        cov: prior covariance ``(d, d)``.
+        random_walk: random-walk covariance density ``(d, d)`` (per second; zero for a
+            constant).
+    """
+
+    name: str
+    mean: Array
+    cov: Array
+    random_walk: Array
 
 
 class ProvisionalInitializer:
@@ -445,6 +496,7 @@ def run_events(
     initial_pose: Array | None = None,
     start_from_truth: bool = False,
     progress: bool = False,
+    parameters: Sequence[ParameterSpec] = (),
 ) -> RunResult:
     """Run CML over an event stream.
 
@@ -458,6 +510,8 @@ def run_events(
         start_from_truth: take the starting pose from the first GroundTruth event (which
             must come before any observation).
         progress: show a progress bar (log seconds).
+        parameters: model parameters added to the state when the filter starts; motion
+            events' extra Jacobians keyed by their names are re-keyed to them.
 
     Returns:
         The :class:`RunResult`.
@@ -486,13 +540,24 @@ def run_events(
     wall0 = time.perf_counter()
     cpu0 = time.process_time()
 
+    ids: dict[str, int] = {}
+    walks: dict[int, Array] = {}
+    t_state = -math.inf
+
     def make(pose: Array | None) -> Cml:
-        return Cml(
+        c = Cml(
             filter_config,
             pose if pose is not None else initial_pose,
             initializer=init,
             record=options.record,
         )
+        for spec in parameters:
+            eid = c.state.add(EntityKind.PARAMETER, spec.mean, {}, spec.cov,
+                              info={"name": spec.name})
+            ids[spec.name] = eid
+            if np.any(spec.random_walk):
+                walks[eid] = np.asarray(spec.random_walk, dtype=float)
+        return c
 
     for ev in events:
         t = float(ev.time)
@@ -514,7 +579,7 @@ def run_events(
                 continue
             if cml is None:
                 cml = make(None)
-            p, P = acc.predicted(cml.state.robot, cml.state.cov[:3, :3])
+            p, P = acc.predicted(cml.state.robot, cml.state.cov[:3, :3], cml.state, ids)
             t_truth.append(t)
             est_truth.append(p)
             truth.append(ev.pose)
@@ -523,7 +588,7 @@ def run_events(
         if isinstance(ev, PositionFix):
             if cml is None:
                 cml = make(None)
-            p, _ = acc.predicted(cml.state.robot, cml.state.cov[:3, :3])
+            p, _ = acc.predicted(cml.state.robot, cml.state.cov[:3, :3], cml.state, ids)
             t_fix.append(t)
             est_fix.append(p)
             fix_xy.append(ev.xy)
@@ -538,8 +603,11 @@ def run_events(
             cml = make(None)
         if t - last_step < options.min_step_interval:
             continue
-        rep = cml.step(acc.take(), ms, time_s=t)
-        last_step = t
+        if walks and t_state > -math.inf:
+            for eid, W in walks.items():
+                cml.ekf.diffuse(eid, W * (t - t_state))
+        rep = cml.step(acc.take(ids), ms, time_s=t)
+        last_step = t_state = t
         s = cml.state
         for pr in rep.pairings:
             fid = pr.feature_id
@@ -554,7 +622,7 @@ def run_events(
     if cml is None:
         raise CmlError("the log produced no events")
     # motion after the last observation
-    tail = acc.take()
+    tail = acc.take(ids)
     if tail is not None:
         cml.ekf.predict(tail)
         times.append(tail.time)
@@ -621,6 +689,20 @@ def base_summary(dataset: Dataset, res: RunResult) -> dict[str, Any]:
         "realtime_factor_cpu": res.duration / res.cpu if res.cpu > 0 else None,
         "reader": res.reader_stats,
     }
+
+
+def parameter_figures(res: RunResult) -> dict[str, Any]:
+    """Final estimates of the model parameters in the state (mean and standard
+    deviations per component)."""
+    s = res.cml.state
+    out = {}
+    for e in s.entities(EntityKind.PARAMETER):
+        sl = e.slice
+        out[str(e.info.get("name", e.id))] = {
+            "mean": s.mean[sl].tolist(),
+            "sigma": np.sqrt(np.clip(np.diag(s.cov[sl, sl]), 0.0, None)).tolist(),
+        }
+    return {"parameters": out} if out else {}
 
 
 def gps_figures(res: RunResult) -> dict[str, Any]:
@@ -816,9 +898,11 @@ def execute(
     extras: dict[str, Any] = {}
     if dataset is Dataset.VICTORIA_PARK:
         vp = VictoriaParkReader(resolve_data_dir(args.data_dir), cfg.reader, skip)
-        res = run_events(vp.events(), cfg.filter, cfg.run, _detections, progress=progress)
+        params = steer_bias_parameters(cfg.reader.steer_bias)
+        res = run_events(vp.events(), cfg.filter, cfg.run, _detections, progress=progress,
+                         parameters=params)
         res.reader_stats = vp.stats.as_dict()
-        summary = base_summary(dataset, res) | gps_figures(res)
+        summary = base_summary(dataset, res) | gps_figures(res) | parameter_figures(res)
         extras["fixes"] = res.fix_xy
     elif dataset is Dataset.UTIAS:
         if args.robot is None:
@@ -871,6 +955,18 @@ def execute(
     else:  # pragma: no cover - argparse restricts the choices
         raise ConfigError(f"unknown dataset {dataset}", "dataset")
     return summary, res, extras
+
+
+def steer_bias_parameters(sb: SteerBiasConfig) -> list[ParameterSpec]:
+    """The Victoria Park steering parameters to estimate (none unless ``estimate``):
+    offset (rad, random walk ``random_walk`` rad/sqrt(s)) and, with ``scale``, the
+    steering gain error (constant)."""
+    if not sb.estimate:
+        return []
+    sig = [sb.sigma0, sb.sigma_scale][: sb.dim]
+    walk = [sb.random_walk, 0.0][: sb.dim]
+    return [ParameterSpec(STEER_BIAS, np.zeros(sb.dim), np.diag(np.square(sig)),
+                          np.diag(np.square(walk)))]
 
 
 def _detections(ev: Event) -> Sequence[Measurement] | None:

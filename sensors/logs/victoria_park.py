@@ -121,6 +121,51 @@ class CarNoise:
                 raise ConfigError(f"must be >= 0, got {getattr(self, k)}", k)
 
 
+#: key of the steering-bias Jacobian in ``Odometry.extra_jacobians`` (re-keyed to the
+#: state entity's id by the run)
+STEER_BIAS = "steer_bias"
+
+
+@dataclass(frozen=True)
+class SteerBiasConfig:
+    """Estimation of the steering sensor's zero offset as a filter state.
+
+    When ``estimate`` is on, each odometry increment carries its Jacobian with respect to
+    an additive steering offset ``beta`` (on top of the fixed ``steer_offset``), and the
+    run adds ``beta`` to the state as a 1-dof parameter: the tree observations decide
+    how much of it to apply.
+
+    With ``scale`` the parameter is 2-dof, ``(beta, k)``: the steering angle is
+    ``s (1 + k) + steer_offset + beta`` (a steering gain error as well).
+
+    Attributes:
+        estimate: estimate the offset.
+        sigma0: prior standard deviation of ``beta`` (rad), mean zero.
+        random_walk: its random-walk density (rad / sqrt(s)); ``0``: a constant.
+        scale: also estimate the steering gain error ``k``.
+        sigma_scale: prior standard deviation of ``k`` (fraction), mean zero.
+    """
+
+    estimate: bool = False
+    sigma0: float = 0.005
+    random_walk: float = 0.0
+    scale: bool = False
+    sigma_scale: float = 0.05
+
+    @property
+    def dim(self) -> int:
+        """Size of the parameter entity."""
+        return 2 if self.scale else 1
+
+    def __post_init__(self) -> None:
+        if not self.sigma0 > 0:
+            raise ConfigError(f"must be > 0, got {self.sigma0}", "sigma0")
+        if not self.random_walk >= 0:
+            raise ConfigError(f"must be >= 0, got {self.random_walk}", "random_walk")
+        if not self.sigma_scale > 0:
+            raise ConfigError(f"must be > 0, got {self.sigma_scale}", "sigma_scale")
+
+
 @dataclass(frozen=True)
 class VictoriaParkConfig:
     """Options of the Victoria Park reader.
@@ -136,6 +181,7 @@ class VictoriaParkConfig:
             trunk's surface).
         steer_offset: added to the logged steering angle (rad): the steering sensor's
             zero offset.
+        steer_bias: estimation of a further steering offset in the filter.
         laser_time_offset: added to the scan time stamps (s): a scan taken
             ``-laser_time_offset`` seconds before it was stamped.
         min_range: detections closer than this are dropped (m).
@@ -154,6 +200,7 @@ class VictoriaParkConfig:
     bearing_offset: float = float(-np.pi / 2)
     range_to_centre: bool = False
     steer_offset: float = 0.0
+    steer_bias: SteerBiasConfig = field(default_factory=SteerBiasConfig)
     laser_time_offset: float = 0.0
     min_range: float = 0.0
     max_range: float = float("inf")
@@ -256,10 +303,12 @@ class VictoriaParkReader:
             if len(v) and clock.check(float(v[0]), lineno) is not None:
                 yield float(v[0]), float(v[1]), float(v[2])
 
-    def _input_blocks(self) -> Iterator[tuple[Array, Array, Array, Array]]:
+    def _input_blocks(self) -> Iterator[tuple[Array, Array, Array, Array, Array]]:
         """Blocks of held inputs: times ``(k+1,)`` (input ``i`` is held over
-        ``[times[i], times[i+1])``), encoder speeds ``(k,)``, robot-frame rates ``(k, 3)`` and
-        rate covariances ``(k, 3, 3)`` (``J Q J^T``, per second squared)."""
+        ``[times[i], times[i+1])``), encoder speeds ``(k,)``, robot-frame rates ``(k, 3)``,
+        rate covariances ``(k, 3, 3)`` (``J Q J^T``, per second squared) and the rates'
+        derivatives with respect to the steering parameters ``(k, 3, d)`` (offset: per
+        second per rad; gain error: per second, when ``steer_bias.scale``)."""
         cfg = self.config
         rows = self.inputs()
         prev: tuple[float, float, float] | None = next(rows, None)
@@ -281,7 +330,10 @@ class VictoriaParkReader:
             check_covariances(C, f"{self.folder / 'inputs.dat'} near t={arr[0, 0]}")
             if not np.all(np.isfinite(rate)):
                 raise NonFiniteError(f"car model: non-finite rate near t={arr[0, 0]}")
-            yield arr[:, 0], speed, rate, C
+            dpar = J[:, :, 1:2]
+            if cfg.steer_bias.scale:
+                dpar = np.concatenate([dpar, arr[:-1, 2, None, None] * dpar], axis=2)
+            yield arr[:, 0], speed, rate, C, dpar
             prev = block[-1]
 
     def motion(self, cut_times: Iterator[float] | None = None) -> Iterator[Odometry]:
@@ -289,12 +341,15 @@ class VictoriaParkReader:
         ``cut_times`` (sorted, s)."""
         cuts = iter(cut_times) if cut_times is not None else iter(())
         pending: list[float] = []
-        for times, _, rate, C in self._input_blocks():
+        bias = self.config.steer_bias.estimate
+        for times, _, rate, C, dsteer in self._input_blocks():
             starts, ends = times[:-1], times[1:]
             T = ends - starts
             for i, t0, t1 in split_at(starts, ends, cuts, pending):
                 h = t1 - t0
-                yield prevalidated(Odometry, delta=h * rate[i], cov=(h * T[i]) * C[i], time=t1)
+                ex = {STEER_BIAS: h * dsteer[i]} if bias else None
+                yield prevalidated(Odometry, delta=h * rate[i], cov=(h * T[i]) * C[i], time=t1,
+                                   extra_jacobians=ex)
 
     def compounded_motion(self, cut_times: Iterator[float]) -> Iterator[Odometry]:
         """The car's motion compounded from one cut time to the next: one
@@ -302,15 +357,18 @@ class VictoriaParkReader:
         for the motion after the last cut), equal to compounding the increments of
         :meth:`motion` one by one (as successive EKF predictions would), computed per
         block of inputs without a Python loop over them (see :func:`compound_segments`).
+        With ``steer_bias.estimate`` each carries its Jacobian ``(3, d)`` with respect to
+        the steering parameters (``sum_r J_r du_r/dp``, the same chain rule).
 
         Args:
             cut_times: sorted times (s) at which an increment must end (scans, fixes).
         """
         cuts = iter(cut_times)
         nxt = next(cuts, None)
-        carry: tuple[Array, Array] | None = None
+        carry: tuple[Array, Array, Array] | None = None
         t_last = None
-        for times, _, rate, C in self._input_blocks():
+        bias = self.config.steer_bias.estimate
+        for times, _, rate, C, dsteer in self._input_blocks():
             t_last = float(times[-1])
             inside = []
             while nxt is not None and nxt <= t_last:
@@ -324,19 +382,25 @@ class VictoriaParkReader:
             u = h[:, None] * rate[i]
             Q = (h * T[i])[:, None, None] * C[i]
             ends = np.isin(bounds[1:], inside)
-            deltas, covs, last_row = compound_segments(u, Q, ends)
+            du = h[:, None, None] * dsteer[i] if bias else None
+            deltas, covs, last_row, gs = _compound(u, Q, ends, du)
+            if gs is None:
+                gs = np.zeros((len(deltas), 3, 0))
             if carry is not None:  # the block's first segment continues the last one
                 d0, J1, J2 = geo.compose(carry[0], deltas[0], jacobians=True)
                 covs[0] = J1 @ carry[1] @ J1.T + J2 @ covs[0] @ J2.T
+                gs[0] = J1 @ carry[2] + J2 @ gs[0]
                 deltas[0] = d0
             end_times = bounds[1:][last_row]
             n_closed = int(ends.sum())
             for k in range(n_closed):
                 yield prevalidated(Odometry, delta=deltas[k], cov=covs[k],
-                                   time=float(end_times[k]))
-            carry = (deltas[-1], covs[-1]) if n_closed < len(deltas) else None
+                                   time=float(end_times[k]),
+                                   extra_jacobians={STEER_BIAS: gs[k]} if bias else None)
+            carry = (deltas[-1], covs[-1], gs[-1]) if n_closed < len(deltas) else None
         if carry is not None and t_last is not None:
-            yield prevalidated(Odometry, delta=carry[0], cov=carry[1], time=t_last)
+            yield prevalidated(Odometry, delta=carry[0], cov=carry[1], time=t_last,
+                               extra_jacobians={STEER_BIAS: carry[2]} if bias else None)
 
     def detections(self) -> Iterator[Detections]:
         """One :class:`Detections` per laser scan (lines sharing a time stamp)."""
@@ -449,6 +513,15 @@ def compound_segments(u: Array, Q: Array, ends: NDArray[np.bool_]) -> tuple[Arra
         the segment increments ``(s, 3)``, their covariances ``(s, 3, 3)`` (symmetric) and
         the last row of each segment ``(s,)``.
     """
+    D, cov, last, _ = _compound(u, Q, ends, None)
+    return D, cov, last
+
+
+def _compound(u: Array, Q: Array, ends: NDArray[np.bool_], du: Array | None
+              ) -> tuple[Array, Array, NDArray[np.intp], Array | None]:
+    """:func:`compound_segments`, plus the segments' Jacobians ``sum_r J_r du_r``
+    ``(s, 3, d)`` with respect to parameters when ``du`` ``(k, 3, d)`` (the increments'
+    own Jacobians) is given."""
     k = u.shape[0]
     theta = np.concatenate([[0.0], np.cumsum(u[:, 2])])
     step_xy = np.einsum("rij,rj->ri", geo.rotation(theta[:-1]), u[:, :2])
@@ -470,7 +543,8 @@ def compound_segments(u: Array, Q: Array, ends: NDArray[np.bool_]) -> tuple[Arra
     JQJ = J @ Q @ np.swapaxes(J, -1, -2)
     cov = np.add.reduceat(JQJ, first, axis=0)
     cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
-    return D, cov, last
+    gs = None if du is None else np.add.reduceat(J @ du, first, axis=0)
+    return D, cov, last, gs
 
 
 def _folder(data_dir: str | os.PathLike[str] | None) -> Path:
