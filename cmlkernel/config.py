@@ -27,6 +27,19 @@ from typing import Any, TypeVar, Union, get_args, get_origin
 from cmlkernel.errors import ConfigError
 
 T = TypeVar("T")
+E = TypeVar("E", bound=enum.Enum)
+
+
+def coerce_enum(cls: type[E], value: Any, key: str, what: str | None = None) -> E:
+    """``value`` as a member of the enum ``cls`` (members pass through), or
+    :class:`ConfigError` for ``key`` listing the valid values; ``what`` names the choice in
+    the message (default: the key's last part)."""
+    try:
+        return cls(value)
+    except ValueError:
+        names = ", ".join(str(m.value) for m in cls)
+        label = what or key.rsplit(".", 1)[-1]
+        raise ConfigError(f"unknown {label} {value!r} (one of {names})", key=key) from None
 
 
 def require(condition: bool, key: str, message: str) -> None:

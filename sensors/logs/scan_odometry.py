@@ -39,6 +39,7 @@ from numpy.typing import NDArray
 from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
 from cmlkernel import geometry as geo
+from cmlkernel.config import coerce_enum
 from cmlkernel.ekf import motion_increment
 from cmlkernel.errors import ConfigError
 from cmlkernel.types import GroundTruth, Odometry, Velocity
@@ -106,13 +107,8 @@ class ScanOdometryConfig:
     max_deviation_rot: float = float(np.deg2rad(20.0))
 
     def __post_init__(self) -> None:
-        try:
-            object.__setattr__(self, "source", OdometrySource(self.source))
-        except ValueError:
-            names = ", ".join(s.value for s in OdometrySource)
-            raise ConfigError(
-                f"unknown odometry source {self.source!r} (one of {names})", key="source"
-            ) from None
+        object.__setattr__(self, "source", coerce_enum(OdometrySource, self.source, "source",
+                                                       "odometry source"))
         if self.icp.variant is not IcpVariant.POINT_TO_LINE:
             raise ConfigError(
                 "scan odometry needs the point-to-line variant (its covariance comes from the "

@@ -29,7 +29,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cmlkernel import geometry as geo
-from cmlkernel.errors import ConfigError, ShapeError
+from cmlkernel.config import coerce_enum
+from cmlkernel.errors import ShapeError
 from sensors.laser import Scan
 
 Array = NDArray[np.float64]
@@ -63,13 +64,8 @@ class PredictionConfig:
     forward_threshold: float = 0.0
 
     def __post_init__(self) -> None:
-        try:
-            object.__setattr__(self, "mode", PredictionMode(self.mode))
-        except ValueError:
-            names = ", ".join(m.value for m in PredictionMode)
-            raise ConfigError(
-                f"unknown mode {self.mode!r} (one of {names})", key="prediction.mode"
-            ) from None
+        object.__setattr__(self, "mode", coerce_enum(PredictionMode, self.mode,
+                                                     "prediction.mode"))
 
 
 @dataclass(frozen=True)

@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cmlkernel import geometry as geo
+from cmlkernel.config import coerce_enum
 from cmlkernel.errors import ConfigError, ShapeError
 from cmlkernel.types import Odometry
 from sensors.laser import Scan
@@ -113,13 +114,7 @@ class ScanMatchConfig:
     view_range: float | None = None
 
     def __post_init__(self) -> None:
-        try:
-            object.__setattr__(self, "method", Method(self.method))
-        except ValueError:
-            names = ", ".join(m.value for m in Method)
-            raise ConfigError(
-                f"unknown method {self.method!r} (one of {names})", key="method"
-            ) from None
+        object.__setattr__(self, "method", coerce_enum(Method, self.method, "method"))
 
 
 @dataclass(frozen=True)
