@@ -72,7 +72,7 @@ from scipy.linalg import cholesky, solve_triangular
 from cmlkernel import geometry as geo
 from cmlkernel.association.base import ChiSquareTable
 from cmlkernel.config import require
-from cmlkernel.ekf import Ekf, Linearization, Linearized, UpdateResult
+from cmlkernel.ekf import Ekf, Linearization, Linearized, UpdateResult, linearize_pairings
 from cmlkernel.errors import UnknownFeatureTypeError
 from cmlkernel.feature import FeatureType, Initialization, get_feature_type
 from cmlkernel.multiview import (
@@ -81,7 +81,7 @@ from cmlkernel.multiview import (
     conditioning,
     least_squares_initialization,
 )
-from cmlkernel.state import ROBOT_ID, State
+from cmlkernel.state import State
 from cmlkernel.types import Measurement, Pairing
 
 if TYPE_CHECKING:
@@ -1369,70 +1369,14 @@ def _linearize_at(ekf: Ekf, pairings: Sequence[Pairing], x_bar: Array, x_i: Arra
     ``z - h(x_i) - H (x_bar - x_i)``; the state mean is ``x_bar`` again on return."""
     s = ekf.state
     if x_i is x_bar:
-        lin = linearize_batched(s, pairings)
+        lin = linearize_pairings(s, pairings)
         return lin, lin.nu
     s.mean[:] = x_i
     try:
-        lin = linearize_batched(s, pairings)
+        lin = linearize_pairings(s, pairings)
     finally:
         s.mean[:] = x_bar
     diff = x_bar[lin.cols] - x_i[lin.cols]
     a = angle[lin.cols]
     diff[a] = geo.wrap_angle(diff[a])
     return lin, lin.nu - lin.H @ diff
-
-
-def linearize_batched(state: State, pairings: Sequence[Pairing]) -> Linearized:
-    """:meth:`cmlkernel.ekf.Ekf.linearize` at the current estimate (standard
-    linearization) with one batched ``predict`` per feature type, measurement kind and
-    sensor mounting across *all* pose entities -- a batch update pairs a new feature with
-    measurements from many trajectory states, one each.
-
-    Returns:
-        the :class:`~cmlkernel.ekf.Linearized` of ``pairings`` (columns: each pose and
-        feature entity once, in order of first use).
-    """
-    order: dict[int, int] = {}
-    col_parts: list[NDArray[np.intp]] = []
-    width = 0
-    starts = []
-    M = 0
-    groups: dict[tuple[Any, ...], list[int]] = {}
-    pose_of = []
-    for i, p in enumerate(pairings):
-        pe = state.entity(ROBOT_ID if p.pose_id is None else p.pose_id)
-        fe = state.entity(p.feature_id)
-        pose_of.append(pe)
-        for e in (pe, fe):
-            if e.id not in order:
-                order[e.id] = width
-                col_parts.append(np.arange(e.offset, e.offset + e.dim))
-                width += e.dim
-        m = p.measurement
-        starts.append(M)
-        M += m.dim
-        groups.setdefault((fe.ftype, m.kind, m.dim, m.sensor.tobytes()), []).append(i)
-    H = np.zeros((M, width))
-    nu = np.zeros(M)
-    R = np.zeros((M, M))
-    for (ftype, kind, k, _), idx in groups.items():
-        ft = get_feature_type(ftype)
-        fents = [state.entity(pairings[i].feature_id) for i in idx]
-        pents = [pose_of[i] for i in idx]
-        meas = [pairings[i].measurement for i in idx]
-        d = fents[0].dim
-        X = state.mean[np.array([e.offset for e in fents])[:, None] + np.arange(d)]
-        poses = state.mean[np.array([e.offset for e in pents])[:, None] + np.arange(3)]
-        est = ft.predict(poses, X, kind, meas[0].sensor)
-        g = len(idx)
-        rows = np.array([starts[i] for i in idx])[:, None] + np.arange(k)  # (g, k)
-        nu[rows] = ft.innovation(np.stack([m.z for m in meas]), est.z, kind)
-        cp = np.array([order[e.id] for e in pents])[:, None] + np.arange(3)  # (g, 3)
-        cf = np.array([order[e.id] for e in fents])[:, None] + np.arange(d)  # (g, d)
-        H[rows[:, :, None], cp[:, None, :]] = np.broadcast_to(est.H_pose, (g, k, 3))
-        H[rows[:, :, None], cf[:, None, :]] = np.broadcast_to(est.H_feature, (g, k, d))
-        for r, m in zip(rows, meas, strict=True):
-            R[r[0] : r[0] + k, r[0] : r[0] + k] = m.R
-    cols = np.concatenate(col_parts) if col_parts else np.zeros(0, dtype=np.intp)
-    slices = [slice(st, st + p.measurement.dim) for st, p in zip(starts, pairings, strict=True)]
-    return Linearized(nu, H, cols, R, slices)

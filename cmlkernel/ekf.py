@@ -22,6 +22,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from enum import Enum, unique
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -206,62 +207,10 @@ class Ekf:
 
     def linearize(self, pairings: Sequence[Pairing]) -> Linearized:
         """Innovations and the block-sparse Jacobian of ``pairings`` at the configured
-        linearization point (innovations always at the current estimate).
-
-        Pairings of one feature type, measurement kind, pose entity and sensor mounting are
-        predicted in one batched call of the feature type.
-        """
-        s = self.state
-        order: dict[int, int] = {}
-        col_parts: list[NDArray[np.intp]] = []
-        width = 0
-        M = 0
-        starts = []
-        groups: dict[tuple, list[int]] = {}
-        for i, p in enumerate(pairings):
-            pose_ent = s.entity(ROBOT_ID if p.pose_id is None else p.pose_id)
-            feat_ent = s.entity(p.feature_id)
-            for e in (pose_ent, feat_ent):
-                if e.id not in order:
-                    order[e.id] = width
-                    col_parts.append(np.arange(e.offset, e.offset + e.dim))
-                    width += e.dim
-            m = p.measurement
-            starts.append(M)
-            M += m.dim
-            key = (feat_ent.ftype, m.kind, pose_ent.id, m.sensor.tobytes())
-            groups.setdefault(key, []).append(i)
-        H = np.zeros((M, width))
-        nu = np.zeros(M)
-        R = np.zeros((M, M))
+        linearization point (innovations always at the current estimate); see
+        :func:`linearize_pairings`."""
         standard = self.linearization is Linearization.STANDARD
-        for (ftype, kind, pose_id, _), idx in groups.items():
-            pe = s.entity(pose_id)
-            ft = get_feature_type(ftype)  # type: ignore[arg-type]
-            fents = [s.entity(pairings[i].feature_id) for i in idx]
-            meas = [pairings[i].measurement for i in idx]
-            sensor = meas[0].sensor
-            X = np.stack([s.x(e.id) for e in fents])
-            est = ft.predict(s.x(pe.id), X, kind, sensor)
-            if standard:
-                jac = est
-            else:
-                Xl = np.stack([self._lin_point(e) for e in fents])
-                jac = ft.predict(self._lin_point(pe), Xl, kind, sensor)
-            k = meas[0].dim
-            rows = np.array([starts[i] for i in idx])[:, None] + np.arange(k)  # (g, k)
-            Z = np.stack([m.z for m in meas])
-            nu[rows] = ft.innovation(Z, est.z, kind)
-            cp = order[pe.id] + np.arange(3)
-            H[rows[:, :, None], cp[None, None, :]] = jac.H_pose
-            d = fents[0].dim
-            cf = np.array([order[e.id] for e in fents])[:, None] + np.arange(d)  # (g, d)
-            H[rows[:, :, None], cf[:, None, :]] = jac.H_feature
-            for r, m in zip(rows, meas):
-                R[r[0] : r[0] + k, r[0] : r[0] + k] = m.R
-        cols = np.concatenate(col_parts) if col_parts else np.zeros(0, dtype=np.intp)
-        slices = [slice(st, st + p.measurement.dim) for st, p in zip(starts, pairings)]
-        return Linearized(nu, H, cols, R, slices)
+        return linearize_pairings(self.state, pairings, None if standard else self._lin_point)
 
     def innovation_covariance(self, lin: Linearized) -> tuple[Array, Array]:
         """``P H^T`` ``(n, M)`` and ``S = H P H^T + R`` ``(M, M)`` for a linearization."""
@@ -317,6 +266,71 @@ class Ekf:
 #: stays in cache, so the update is one pass over P instead of an n x n temporary.
 UPDATE_BLOCK_ROWS = 192
 
+
+
+def linearize_pairings(state: State, pairings: Sequence[Pairing],
+                       lin_point: Callable[[Entity], Array] | None = None) -> Linearized:
+    """Innovations (at the current estimate) and the block-sparse Jacobian of ``pairings``.
+
+    Columns: each pose and feature entity once, in order of first use. Pairings of one
+    feature type, measurement kind and sensor mounting are predicted in one batched call
+    of the feature type, across all their pose entities (a batch update pairs a new
+    feature with measurements from many trajectory states).
+
+    Args:
+        state: the state.
+        pairings: the pairings ``(measurement, feature_id, pose_id)``.
+        lin_point: where to evaluate the Jacobians, per entity (FEJ, ideal); None: at the
+            current estimate.
+    """
+    order: dict[int, int] = {}
+    col_parts: list[NDArray[np.intp]] = []
+    width = 0
+    starts = []
+    M = 0
+    groups: dict[tuple[Any, ...], list[int]] = {}
+    pose_of = []
+    for i, p in enumerate(pairings):
+        pe = state.entity(ROBOT_ID if p.pose_id is None else p.pose_id)
+        fe = state.entity(p.feature_id)
+        pose_of.append(pe)
+        for e in (pe, fe):
+            if e.id not in order:
+                order[e.id] = width
+                col_parts.append(np.arange(e.offset, e.offset + e.dim))
+                width += e.dim
+        m = p.measurement
+        starts.append(M)
+        M += m.dim
+        groups.setdefault((fe.ftype, m.kind, m.dim, m.sensor.tobytes()), []).append(i)
+    H = np.zeros((M, width))
+    nu = np.zeros(M)
+    R = np.zeros((M, M))
+    for (ftype, kind, k, _), idx in groups.items():
+        ft = get_feature_type(ftype)
+        fents = [state.entity(pairings[i].feature_id) for i in idx]
+        pents = [pose_of[i] for i in idx]
+        meas = [pairings[i].measurement for i in idx]
+        sensor = meas[0].sensor
+        d = fents[0].dim
+        X = state.mean[np.array([e.offset for e in fents])[:, None] + np.arange(d)]
+        poses = state.mean[np.array([e.offset for e in pents])[:, None] + np.arange(3)]
+        est = ft.predict(poses, X, kind, sensor)
+        jac = est if lin_point is None else ft.predict(
+            np.stack([lin_point(e) for e in pents]), np.stack([lin_point(e) for e in fents]),
+            kind, sensor)
+        g = len(idx)
+        rows = np.array([starts[i] for i in idx])[:, None] + np.arange(k)  # (g, k)
+        nu[rows] = ft.innovation(np.stack([m.z for m in meas]), est.z, kind)
+        cp = np.array([order[e.id] for e in pents])[:, None] + np.arange(3)  # (g, 3)
+        cf = np.array([order[e.id] for e in fents])[:, None] + np.arange(d)  # (g, d)
+        H[rows[:, :, None], cp[:, None, :]] = np.broadcast_to(jac.H_pose, (g, k, 3))
+        H[rows[:, :, None], cf[:, None, :]] = np.broadcast_to(jac.H_feature, (g, k, d))
+        for r, m in zip(rows, meas, strict=True):
+            R[r[0] : r[0] + k, r[0] : r[0] + k] = m.R
+    cols = np.concatenate(col_parts) if col_parts else np.zeros(0, dtype=np.intp)
+    slices = [slice(st, st + p.measurement.dim) for st, p in zip(starts, pairings, strict=True)]
+    return Linearized(nu, H, cols, R, slices)
 
 def subtract_outer(P: Array, W: Array, block: int = UPDATE_BLOCK_ROWS) -> None:
     """``P -= W W^T`` in place, by row blocks (``P`` ``(n, n)``, ``W`` ``(n, M)``).

@@ -31,6 +31,20 @@ def atomic_write(path: str | Path, data: str | bytes) -> Path:
     return path
 
 
+def save_figure(fig: Any, path: str | Path, dpi: int = 110,
+                bbox_inches: str | None = "tight") -> Path:
+    """Save a matplotlib figure to ``path`` through a temporary file and an atomic rename
+    (a reader never sees half a PNG), then close it."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.part{path.suffix}")
+    fig.savefig(tmp, dpi=dpi, bbox_inches=bbox_inches)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
 def _jsonable(obj: Any) -> Any:
     if isinstance(obj, dict):
         return {str(k): _jsonable(v) for k, v in obj.items()}
@@ -147,12 +161,7 @@ def plot_map(
         ax.set_title(title)
     ax.legend(loc="best", fontsize=8)
     ax.grid(True, lw=0.3)
-    path = Path(path)
-    tmp = path.with_name(f".{path.stem}.part.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return save_figure(fig, path, dpi=110)
 
 
 def _geom_xy(geom: Any) -> tuple[list[Any], list[Any]]:

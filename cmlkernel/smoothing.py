@@ -85,6 +85,7 @@ from cmlkernel.errors import (
 from cmlkernel.feature import FeatureType, get_feature_type
 from cmlkernel.g2o import EdgeSE2, EdgeSE2XY, G2oGraph, PriorSE2, write_g2o
 from cmlkernel.metrics import ate_rmse
+from cmlkernel.outputs import save_figure
 from cmlkernel.record import RecordedMeasurement, RunRecord
 from cmlkernel.types import Measurement, MeasurementKind, check_covariance
 
@@ -1209,7 +1210,6 @@ def write_cross_check(check: CrossCheck, out: str | Path, plot: bool = True) -> 
 def plot_cross_check(path: str | Path, check: CrossCheck) -> Path:
     """Two panels: trajectories and maps of the EKF and the smoother (with truth), and a
     close-up of the final pose with the EKF's and the smoother's ellipses."""
-    import os
 
     import matplotlib
 
@@ -1272,12 +1272,7 @@ def plot_cross_check(path: str | Path, check: CrossCheck) -> Path:
     az.set_xlabel("x [m]")
     az.grid(True, lw=0.3)
     az.legend(loc="best", fontsize=8)
-    path = Path(path)
-    tmp = path.with_name(f".{path.stem}.part.png")
-    fig.savefig(tmp, dpi=100, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return save_figure(fig, path, dpi=100)
 
 
 #: figures of ``smoothing.json`` repeated in a run's ``summary.json``

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cmlkernel.outputs import atomic_write, ellipse_points, write_json
+from cmlkernel.outputs import atomic_write, ellipse_points, save_figure, write_json
 from features.region import RegionDrawConfig, RegionFeature, RegionShape
 from sensors.regionmap import ChangeRecord, Region, RegionMap
 
@@ -120,14 +120,7 @@ def plot_regions(
     if trajectory is not None or estimate is not None:
         ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.part.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    import os
-
-    os.replace(tmp, path)
-    return path
+    return save_figure(fig, path, dpi=110, bbox_inches=None)
 
 
 __all__ = ["atomic_write", "plot_regions", "region_geometry", "regions_json", "write_changes",

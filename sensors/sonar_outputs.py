@@ -9,7 +9,6 @@ tells -- are coloured by the type of that feature; the others are grey.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -18,6 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cmlkernel import geometry as geo
+from cmlkernel.outputs import save_figure
 from cmlkernel.record import RecordedMeasurement, RunRecord
 from sensors.extract.sonar_frontend import RingRecord
 
@@ -157,9 +157,4 @@ def plot_sonar_returns(
         ax.set_ylim(lo[1] - 1.0, hi[1] + 1.0)
     axes[0].set_ylabel("y [m]")
     axes[0].legend(loc="upper right", fontsize=7, markerscale=6)
-    path = Path(path)
-    tmp = path.with_name(f".{path.stem}.part.png")
-    fig.savefig(tmp, dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return save_figure(fig, path, dpi=120)

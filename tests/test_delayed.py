@@ -551,9 +551,36 @@ def test_geometric_grouping_maps_unlabeled_bearings_without_spurious_features():
     assert len(cml.initializer.trajectory_states) <= cml.config.delayed.window
 
 
-def test_batched_linearization_equals_the_ekf_linearization():
-    from cmlkernel.delayed import linearize_batched
+def _linearize_one_by_one(s: State, ps: list[Pairing]):
+    """Reference: every pairing predicted alone, columns in order of first use."""
+    from cmlkernel.ekf import Linearized
 
+    order: dict[int, int] = {}
+    cols: list[int] = []
+    for p in ps:
+        for eid in (ROBOT_ID if p.pose_id is None else p.pose_id, p.feature_id):
+            if eid not in order:
+                e = s.entity(eid)
+                order[eid] = len(cols)
+                cols.extend(range(e.offset, e.offset + e.dim))
+    M = sum(p.measurement.dim for p in ps)
+    H, nu, R, rows, r0 = np.zeros((M, len(cols))), np.zeros(M), np.zeros((M, M)), [], 0
+    for p in ps:
+        pid = ROBOT_ID if p.pose_id is None else p.pose_id
+        m, fe = p.measurement, s.entity(p.feature_id)
+        ft = get_feature_type(fe.ftype)
+        est = ft.predict(s.x(pid), s.x(p.feature_id), m.kind, m.sensor)
+        k = m.dim
+        nu[r0:r0 + k] = ft.innovation(m.z, est.z, m.kind)
+        H[r0:r0 + k, order[pid]:order[pid] + 3] = est.H_pose
+        H[r0:r0 + k, order[fe.id]:order[fe.id] + fe.dim] = est.H_feature
+        R[r0:r0 + k, r0:r0 + k] = m.R
+        rows.append(slice(r0, r0 + k))
+        r0 += k
+    return Linearized(nu, H, np.array(cols, dtype=np.intp), R, rows)
+
+
+def test_batched_linearization_equals_the_ekf_linearization():
     rng = np.random.default_rng(8)
     s = _random_state(rng)
     poses = []
@@ -570,7 +597,7 @@ def test_batched_linearization_equals_the_ekf_linearization():
             m = make(pose, s.x(fid) + rng.normal(0, 0.1, 2), mount if j else None)
             ps.append(Pairing(m, fid, pid))
     rng.shuffle(ps)
-    a, b = linearize_batched(s, ps), Ekf(s).linearize(ps)
+    a, b = _linearize_one_by_one(s, ps), Ekf(s).linearize(ps)
     assert np.array_equal(a.cols, b.cols)
     assert np.allclose(a.nu, b.nu, atol=1e-12) and np.allclose(a.H, b.H, atol=1e-12)
     assert np.array_equal(a.R, b.R) and a.rows == b.rows

@@ -58,13 +58,14 @@ from __future__ import annotations
 import logging
 from collections import Counter
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from cmlkernel import geometry as geo
+from cmlkernel.association.compatibility import joint_nis
 from cmlkernel.config import require
 from cmlkernel.errors import ConfigError
 from cmlkernel.feature import get_feature_type
@@ -184,7 +185,8 @@ class SonarFrontEnd:
         self._states_seen: set[int] = set()
         self._new_states = 0
         self._chained: Any = None
-        self._path: list[Array] = []  # estimated robot positions, one per step
+        self._path = np.empty((256, 2))  # estimated robot positions, one per step
+        self._n_path = 0
         self._checked: dict[int, Array | None] = {}  # extent when last tested on the path
 
     # ---- returns -----------------------------------------------------------------------
@@ -302,37 +304,48 @@ class SonarFrontEnd:
     def prune_free_space(self, cml: Cml) -> list[int]:
         """Remove the features that the robot's estimated path runs through (see the
         module); returns their ids."""
-        self._path.append(cml.state.robot[:2].copy())
-        path = np.asarray(self._path)
-        if path.shape[0] < 2:
+        state = cml.state
+        if self._n_path == self._path.shape[0]:  # grow the path buffer by doubling
+            self._path = np.concatenate([self._path, np.empty_like(self._path)])
+        self._path[self._n_path] = state.robot[:2]
+        self._n_path += 1
+        if self._n_path < 2:
             return []
+        path = self._path[:self._n_path]
+        whole = (path[:-1], path[1:])
+        newest = (path[-2:-1], path[-1:])
         rad = self.model.radius
-        gone = []
+        gone: list[tuple[int, str]] = []
         checked: dict[int, Array | None] = {}
-        for e in cml.state.features():
-            if e.ftype not in ("line", "point") or (e.ftype == "line" and e.extent is None):
+        points = [e for e in state.features() if e.ftype == "point"]
+        if points:
+            X = state.mean[np.array([e.offset for e in points])[:, None] + np.arange(2)]
+            near = _point_segment_distance(X, path[-2], path[-1]) < rad
+            for e, x, hit in zip(points, X, near, strict=True):
+                if not hit and e.id not in self._checked:  # new: the whole path so far
+                    hit = bool(np.any(_point_segment_distance(x, *whole) < rad))
+                if hit:
+                    gone.append((e.id, "point"))
+                else:
+                    checked[e.id] = None
+        for e in state.features():
+            if e.ftype != "line" or e.extent is None:
                 continue
-            ext = None if e.extent is None else np.asarray(e.extent, dtype=float)
-            seen = self._checked.get(e.id, False)
-            fresh = seen is False or (ext is not None and (
-                seen is None or not np.array_equal(seen, ext)))
-            a, b = (path[:-1], path[1:]) if fresh else (path[-2:-1], path[-1:])
-            x = cml.state.x(e.id)
-            if e.ftype == "line":
-                p, q = ext
-                d = q - p
-                n = float(np.hypot(d[0], d[1]))
-                u = d / n if n > 0 else np.array([-np.sin(x[1]), np.cos(x[1])])
-                hit = bool(np.any(_segments_cross(a, b, p - rad * u, q + rad * u)))
-            else:
-                hit = bool(np.any(_point_segment_distance(x[:2], a, b) < rad))
-            if hit:
-                gone.append((e.id, e.ftype))
+            ext = np.asarray(e.extent, dtype=float)
+            seen = self._checked.get(e.id)
+            a, b = newest if seen is not None and np.array_equal(seen, ext) else whole
+            p, q = ext
+            d = q - p
+            n = float(np.hypot(d[0], d[1]))
+            th = float(state.mean[e.offset + 1])
+            u = d / n if n > 0 else np.array([-np.sin(th), np.cos(th)])
+            if np.any(_segments_cross(a, b, p - rad * u, q + rad * u)):
+                gone.append((e.id, "line"))
             else:
                 checked[e.id] = ext
         self._checked = checked
         if gone:
-            cml.state.remove(*[fid for fid, _ in gone])
+            state.remove(*[fid for fid, _ in gone])
             for _, kind in gone:
                 self.stats.pruned[kind] += 1
             log.debug("free space: removed features %s", [fid for fid, _ in gone])
@@ -404,16 +417,12 @@ class FirstEchoAssociator:
 
     def associate(self, ekf: Any, measurements: Sequence[Measurement],
                   candidates: Sequence[int] | None = None) -> Any:
-        import dataclasses
-
-        from cmlkernel.association.compatibility import joint_nis
-
         hyp = self.inner.associate(ekf, measurements, candidates)
         state = ekf.state
         pts = [e for e in state.features() if e.ftype == "point"]
         if len(pts) < 2 or not hyp.pairings:
             return hyp
-        P = np.stack([state.x(e.id)[:2] for e in pts])
+        P = state.mean[np.array([e.offset for e in pts])[:, None] + np.arange(2)]
         row = {e.id: k for k, e in enumerate(pts)}
         robot = state.robot
         keep, hidden = [], []
@@ -440,7 +449,7 @@ class FirstEchoAssociator:
         index = {id(m): i for i, m in enumerate(measurements)}
         gone = {index[id(p.measurement)] for p in hidden}
         nis, dof = joint_nis(ekf, keep) if keep else (0.0, 0)
-        return dataclasses.replace(
+        return replace(
             hyp, pairings=tuple(keep), unpaired=tuple(sorted(set(hyp.unpaired) | gone)),
             joint_nis=float(nis), dof=int(dof))
 
@@ -458,13 +467,13 @@ def _segments_cross(a: Array, b: Array, p: Array, q: Array) -> NDArray[np.bool_]
 
 
 def _point_segment_distance(x: Array, a: Array, b: Array) -> Array:
-    """Distances (m) ``(k,)`` from the point ``x`` ``(2,)`` to the segments ``a``-``b``
-    (endpoints ``(k, 2)``)."""
+    """Distances (m) from points ``x`` to segments ``a``-``b``, all ``(..., 2)`` broadcast
+    against each other (one point against many segments, many points against one)."""
     d = b - a
-    dd = np.einsum("ij,ij->i", d, d)
-    t = np.clip(np.einsum("ij,ij->i", x - a, d) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
-    e = x - (a + t[:, None] * d)
-    return np.hypot(e[:, 0], e[:, 1])
+    dd = np.sum(d * d, axis=-1)
+    s = np.clip(np.sum((x - a) * d, axis=-1) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
+    e = x - (a + s[..., None] * d)
+    return np.hypot(e[..., 0], e[..., 1])
 
 
 def _along(line: Array, pts: Array) -> Array:

@@ -40,7 +40,7 @@ from cmlkernel import geometry as geo
 from cmlkernel.config import from_mapping, read_mapping, save_yaml
 from cmlkernel.errors import ConfigError, DataFormatError
 from cmlkernel.metrics import relative_pose_errors
-from cmlkernel.outputs import atomic_write, write_json, write_tum
+from cmlkernel.outputs import atomic_write, save_figure, write_json, write_tum
 from cmlkernel.types import GroundTruth, Odometry
 from sensors.laser import Scan
 from sensors.scanmatch.evaluation import all_pair_errors, overlap_residuals
@@ -420,10 +420,7 @@ def plot_overlay(path: Path, grid: OccupancyGrid, runs: dict[str, ScanMatchSlam]
     ax.set_ylabel("y [m]")
     ax.set_title(f"{data.path.name}: trajectories over the {map_run.replace('_', ' ')} map")
     ax.legend(loc="best", fontsize=8)
-    tmp = path.with_name(f".{path.stem}.part.png")
-    fig.savefig(tmp, dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    tmp.replace(path)
+    save_figure(fig, path, dpi=120)
 
 
 def _one_line(s: dict[str, Any]) -> str:

@@ -25,7 +25,7 @@ the point truth for scoring and the ideal linearization) and the sonar figures o
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -91,11 +91,9 @@ class SonarRingSensorConfig(SensorConfig):
 
     def model(self) -> SonarRingModel:
         """The ring model of this entry (transducer poses relative to ``mount``)."""
-        return SonarRingModel(count=self.count, radius=self.radius,
-                              beam_width_deg=self.beam_width_deg, min_range=self.min_range,
-                              max_range=self.max_range, sigma_range_frac=self.sigma_range_frac,
-                              sigma_range_min=self.sigma_range_min,
-                              first_angle_deg=self.first_angle_deg, clockwise=self.clockwise)
+        # the ring keys of this entry are the model's fields, by name
+        return SonarRingModel(**{f.name: getattr(self, f.name)
+                                 for f in fields(SonarRingModel)})
 
     def sim_config(self) -> SonarSimConfig:
         return SonarSimConfig(incidence_tol_deg=self.incidence_tol_deg,
