@@ -16,6 +16,7 @@ from cmlkernel.types import Odometry
 from sensors.logs.command import Dataset, MotionAccumulator, load_run_config
 from sensors.logs.victoria_park import (
     STEER_BIAS,
+    CarModel,
     SteerBiasConfig,
     VictoriaParkConfig,
     VictoriaParkReader,
@@ -43,9 +44,10 @@ def _synthetic_log(folder: Path, seed: int = 0, gain: float = 1.0) -> Path:
 
 
 def _odometry(folder: Path, offset: float, estimate: bool, compound: bool, block: int,
-              scale: bool = False):
-    cfg = VictoriaParkConfig(steer_offset=offset, block=block,
-                             steer_bias=SteerBiasConfig(estimate=estimate, scale=scale))
+              scale: bool = False, lateral: bool = False, b: float = 0.5):
+    cfg = VictoriaParkConfig(steer_offset=offset, block=block, car=CarModel(b=b),
+                             steer_bias=SteerBiasConfig(estimate=estimate, scale=scale,
+                                                        lateral=lateral))
     return [e for e in VictoriaParkReader(folder, cfg).events(compound=compound)
             if isinstance(e, Odometry)]
 
@@ -85,6 +87,34 @@ def test_steer_gain_jacobian_matches_finite_differences(tmp_path, compound):
         assert G.shape == (3, 2)
         num = geo.pose_difference(p.delta, m.delta) / (2 * eps)
         np.testing.assert_allclose(G[:, 1], num, rtol=1e-4, atol=1e-8)
+
+
+@pytest.mark.parametrize("compound", [True, False])
+@pytest.mark.parametrize("scale", [True, False])
+def test_lateral_offset_jacobian_matches_finite_differences(tmp_path, compound, scale):
+    eps = 1e-5
+    folder = _synthetic_log(tmp_path / "vp")
+    odo = _odometry(folder, 0.01, True, compound, 7, scale=scale, lateral=True)
+    plus = _odometry(folder, 0.01, False, compound, 7, b=0.5 + eps)
+    minus = _odometry(folder, 0.01, False, compound, 7, b=0.5 - eps)
+    steer_only = _odometry(folder, 0.01, True, compound, 7, scale=scale)
+    for o, p, m, s in zip(odo, plus, minus, steer_only, strict=True):
+        G = o.extra_jacobians[STEER_BIAS]
+        assert G.shape == (3, 3 if scale else 2)
+        num = geo.pose_difference(p.delta, m.delta) / (2 * eps)
+        np.testing.assert_allclose(G[:, -1], num, rtol=1e-5, atol=1e-9)
+        # the steering columns come first and are unchanged
+        np.testing.assert_allclose(G[:, :-1], s.extra_jacobians[STEER_BIAS], rtol=1e-12,
+                                   atol=1e-15)
+    # a turning car: the lateral offset moves the laser point along its heading
+    assert max(abs(o.extra_jacobians[STEER_BIAS][0, -1]) for o in odo) > 1e-3
+
+
+def test_lateral_offset_needs_the_laser_origin():
+    with pytest.raises(ConfigError, match="origin 'laser'") as e:
+        VictoriaParkConfig(origin="rear_axle", steer_bias=SteerBiasConfig(estimate=True,
+                                                                          lateral=True))
+    assert e.value.key == "steer_bias.lateral"
 
 
 def test_accumulated_jacobians_match_finite_differences():

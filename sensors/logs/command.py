@@ -958,13 +958,13 @@ def execute(
 
 
 def steer_bias_parameters(sb: SteerBiasConfig) -> list[ParameterSpec]:
-    """The Victoria Park steering parameters to estimate (none unless ``estimate``):
-    offset (rad, random walk ``random_walk`` rad/sqrt(s)) and, with ``scale``, the
-    steering gain error (constant)."""
+    """The Victoria Park car parameters to estimate (none unless ``estimate``): the
+    steering offset (rad, random walk ``random_walk`` rad/sqrt(s)) and, with ``scale`` and
+    ``lateral``, the steering gain error and the laser's lateral offset error (m), both
+    constant."""
     if not sb.estimate:
         return []
-    sig = [sb.sigma0, sb.sigma_scale][: sb.dim]
-    walk = [sb.random_walk, 0.0][: sb.dim]
+    sig, walk = sb.prior()
     return [ParameterSpec(STEER_BIAS, np.zeros(sb.dim), np.diag(np.square(sig)),
                           np.diag(np.square(walk)))]
 

@@ -135,8 +135,12 @@ class SteerBiasConfig:
     run adds ``beta`` to the state as a 1-dof parameter: the tree observations decide
     how much of it to apply.
 
-    With ``scale`` the parameter is 2-dof, ``(beta, k)``: the steering angle is
-    ``s (1 + k) + steer_offset + beta`` (a steering gain error as well).
+    With ``scale`` the parameter gains the steering gain error ``k``: the steering angle is
+    ``s (1 + k) + steer_offset + beta``. With ``lateral`` it gains ``db``, an error of the
+    laser's lateral offset ``car.b`` (the state is the laser's position, so ``b`` enters
+    the motion only, through the laser point's forward rate ``v_c - b w``; to first order
+    together with the encoder's offset ``H`` as ``(H - b) w``). The order is
+    ``(beta, k, db)`` with the components switched off left out.
 
     Attributes:
         estimate: estimate the offset.
@@ -144,6 +148,8 @@ class SteerBiasConfig:
         random_walk: its random-walk density (rad / sqrt(s)); ``0``: a constant.
         scale: also estimate the steering gain error ``k``.
         sigma_scale: prior standard deviation of ``k`` (fraction), mean zero.
+        lateral: also estimate the lateral offset error ``db``.
+        sigma_lateral: prior standard deviation of ``db`` (m), mean zero.
     """
 
     estimate: bool = False
@@ -151,11 +157,21 @@ class SteerBiasConfig:
     random_walk: float = 0.0
     scale: bool = False
     sigma_scale: float = 0.05
+    lateral: bool = False
+    sigma_lateral: float = 0.5
 
     @property
     def dim(self) -> int:
         """Size of the parameter entity."""
-        return 2 if self.scale else 1
+        return 1 + int(self.scale) + int(self.lateral)
+
+    def prior(self) -> tuple[Array, Array]:
+        """Prior standard deviations and random-walk densities ``(dim,)`` of the
+        components (only the offset walks)."""
+        sig = [self.sigma0] + [self.sigma_scale] * self.scale + [self.sigma_lateral] * self.lateral
+        walk = np.zeros(self.dim)
+        walk[0] = self.random_walk
+        return np.array(sig), walk
 
     def __post_init__(self) -> None:
         if not self.sigma0 > 0:
@@ -164,6 +180,8 @@ class SteerBiasConfig:
             raise ConfigError(f"must be >= 0, got {self.random_walk}", "random_walk")
         if not self.sigma_scale > 0:
             raise ConfigError(f"must be > 0, got {self.sigma_scale}", "sigma_scale")
+        if not self.sigma_lateral > 0:
+            raise ConfigError(f"must be > 0, got {self.sigma_lateral}", "sigma_lateral")
 
 
 @dataclass(frozen=True)
@@ -214,6 +232,9 @@ class VictoriaParkConfig:
         if self.block < 1:
             raise ConfigError(f"must be >= 1, got {self.block}", "block")
         object.__setattr__(self, "origin", VehicleOrigin(self.origin))
+        if self.steer_bias.lateral and self.origin is not VehicleOrigin.LASER:
+            raise ConfigError("the lateral offset is estimated only with origin 'laser' (it "
+                              "enters the motion of the laser point)", "steer_bias.lateral")
 
     def sensor_pose(self) -> Array:
         """Pose ``(3,)`` of the laser in the robot frame of the state."""
@@ -330,10 +351,15 @@ class VictoriaParkReader:
             check_covariances(C, f"{self.folder / 'inputs.dat'} near t={arr[0, 0]}")
             if not np.all(np.isfinite(rate)):
                 raise NonFiniteError(f"car model: non-finite rate near t={arr[0, 0]}")
-            dpar = J[:, :, 1:2]
+            dsteer = J[:, :, 1:2]
+            dpar = [dsteer]
             if cfg.steer_bias.scale:
-                dpar = np.concatenate([dpar, arr[:-1, 2, None, None] * dpar], axis=2)
-            yield arr[:, 0], speed, rate, C, dpar
+                dpar.append(arr[:-1, 2, None, None] * dsteer)
+            if cfg.steer_bias.lateral:
+                db = np.zeros_like(dsteer)
+                db[:, 0, 0] = -rate[:, 2]
+                dpar.append(db)
+            yield arr[:, 0], speed, rate, C, np.concatenate(dpar, axis=2)
             prev = block[-1]
 
     def motion(self, cut_times: Iterator[float] | None = None) -> Iterator[Odometry]:
