@@ -132,8 +132,8 @@ def _convert(value: Any, tp: Any, path: str) -> Any:
         try:
             return tp(value)
         except ValueError:
-            allowed = ", ".join(str(m.value) for m in tp)
-            raise ConfigError(f"must be one of {allowed}; got {value!r}", path) from None
+            names = ", ".join(str(m.value) for m in tp)
+            raise ConfigError(f"must be one of {names}; got {value!r}", path) from None
     if tp is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"expected true or false, got {value!r}", path)
@@ -178,10 +178,12 @@ def from_mapping(cls: type[T], data: Any, path: str = "") -> T:
     if isinstance(reg, Registry):
         if "type" not in data:
             raise ConfigError(f"missing key 'type' (one of {', '.join(reg.names())})", path or None)
-        cls = reg.get(data["type"], _join(path, "type"))  # type: ignore[assignment]
+        cls = reg.get(data["type"], _join(path, "type"))
         data = {k: v for k, v in data.items() if k != "type"}
+    if not dataclasses.is_dataclass(cls):
+        raise TypeError(f"from_mapping() needs a dataclass type, got {cls!r}")
     hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     for key in data:
         if key not in fields:
             known = ", ".join(sorted(fields))

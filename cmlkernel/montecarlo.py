@@ -189,9 +189,9 @@ class ResultStore:
                 return None
             return RunOutcome(task, values, elapsed_s=float(info.get("elapsed_s", 0.0)),
                               cached=True)
-        e = self.error_path(task)
-        if e.exists():
-            info = json.loads(e.read_text())
+        err = self.error_path(task)
+        if err.exists():
+            info = json.loads(err.read_text())
             if info.get("seed") != task.seed:
                 return None
             return RunOutcome(task, None, info.get("error", "unknown error"),
@@ -209,7 +209,10 @@ class ResultStore:
             p.parent.mkdir(parents=True, exist_ok=True)
             tmp = p.with_name(f".{p.name}.part")
             with open(tmp, "wb") as f:
-                np.savez(f, __meta__=np.array(json.dumps(meta)), **(outcome.values or {}))
+                # no pickles, as load() reads them (allow_pickle given by name, so a run's
+                # arrays cannot supply it)
+                np.savez(f, allow_pickle=False, __meta__=np.array(json.dumps(meta)),
+                         **(outcome.values or {}))
             os.replace(tmp, p)
             self.error_path(t).unlink(missing_ok=True)
         else:

@@ -115,7 +115,7 @@ class State:
             ROBOT_ID: Entity(ROBOT_ID, EntityKind.ROBOT, 3, 0, first_estimate=self._x[:3].copy())
         }
         self._next_id = 1
-        self._angles: Array | None = None
+        self._angles: NDArray[np.intp] | None = None
         self.reallocations = 0
 
     # ---- views -------------------------------------------------------------------------

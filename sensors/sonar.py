@@ -163,7 +163,8 @@ class SonarRing:
         out = []
         for k, i in enumerate(idx):
             lab = None if self.labels is None else self.labels[i]
-            out.append(Measurement(MeasurementKind.RANGE, [self.ranges[i]], [[sig[k] ** 2]],
+            out.append(Measurement(MeasurementKind.RANGE, np.array([self.ranges[i]], dtype=float),
+                                   np.array([[sig[k] ** 2]], dtype=float),
                                    time=self.time, sensor=poses[i], label=lab,
                                    sensor_id=self.sensor_id,
                                    attrs={**attrs, "transducer": int(i)}))

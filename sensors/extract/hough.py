@@ -159,8 +159,9 @@ class _Table:
         self.neigh = neigh
 
     def counts(self, alive: NDArray[np.bool_]) -> Array:
+        # weighted, so float64 (the stubs type every bincount as integer); no copy made
         return np.bincount(self.vote_cell, weights=alive[self.owner],
-                           minlength=self.cells.size)
+                           minlength=self.cells.size).astype(np.float64, copy=False)
 
     def members(self, ci: int, alive: NDArray[np.bool_]) -> NDArray[np.intp]:
         """Alive returns voting in cell ``ci`` or its 3 x 3 neighbourhood."""
@@ -366,7 +367,8 @@ def hough_group(
 
     while alive.sum() >= min(cfg.line_votes, cfg.point_votes):
         # stage 1 for the strongest cells of both tables, in table order
-        cands = []
+        cands: list[tuple[int, HypothesisKind, int, tuple[HypothesisKind, int],
+                          tuple[Array, NDArray[np.intp]]]] = []
         for kind, (table, need) in tables.items():
             counts = table.counts(alive)
             top = min(cfg.candidates, counts.size)
@@ -384,19 +386,19 @@ def hough_group(
         # the earlier candidate (table order, then votes)
         best = None
         best_rank = (0, 0)
-        for order, kind, need, key, g in sorted(cands, key=lambda c: -c[4][1].size):
+        for seq, kind, need, key, g in sorted(cands, key=lambda c: -c[4][1].size):
             x0, mem0 = g
-            if best is not None and (mem0.size, -order) <= best_rank:
+            if best is not None and (mem0.size, -seq) <= best_rank:
                 break
             hit = scored.get(key)
             if hit is None or hit[0] is not g:
                 hit = (g, score(kind, need, x0, mem0))
                 scored[key] = hit
             res = hit[1]
-            if res is None or (best is not None and (res[1], -order) <= best_rank):
+            if res is None or (best is not None and (res[1], -seq) <= best_rank):
                 continue
             best = (kind, res[0], res[1], res[2])
-            best_rank = (res[1], -order)
+            best_rank = (res[1], -seq)
         if best is None:
             break
         kind, x, n_in, members = best

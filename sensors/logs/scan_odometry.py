@@ -33,6 +33,7 @@ from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from enum import Enum, unique
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -47,6 +48,8 @@ from sensors.laser import Scan
 from sensors.scanmatch.icp import IcpConfig, IcpMatcher, IcpReference, IcpVariant
 
 Array = NDArray[np.float64]
+#: the type of a reader's events (passed through unchanged)
+EventT = TypeVar("EventT")
 
 
 @unique
@@ -294,7 +297,7 @@ class ScanOdometry:
         cov = cov + np.diag([vt, vt, vr])
         return cov, degenerate(H, cov, cfg)
 
-    def events(self, events: Iterator[object]) -> Iterator[object]:
+    def events(self, events: Iterator[EventT]) -> Iterator[EventT | Odometry]:
         """A reader's event stream with the wheel motion between scans replaced by one
         matched increment per scan.
 
@@ -305,7 +308,7 @@ class ScanOdometry:
         passed on as compounded wheel motion.
         """
         delta, cov, count = np.zeros(3), np.zeros((3, 3)), 0
-        held: list[object] = []
+        held: list[EventT] = []
 
         def take(time: float) -> Odometry | None:
             nonlocal delta, cov, count
@@ -341,8 +344,8 @@ class ScanOdometry:
 
 
 def with_odometry(
-    events: Iterator[object], config: ScanOdometryConfig
-) -> tuple[Iterator[object], ScanOdometry | None]:
+    events: Iterator[EventT], config: ScanOdometryConfig
+) -> tuple[Iterator[EventT | Odometry], ScanOdometry | None]:
     """``events`` with the configured motion input: unchanged for wheel odometry, through a
     :class:`ScanOdometry` (returned, for its counts) for ICP."""
     if config.source is OdometrySource.WHEEL:

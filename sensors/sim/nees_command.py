@@ -333,7 +333,7 @@ def write_report(out: Path, meta: dict[str, Any], stats: dict[str, Any]) -> None
 
 
 def _time_axis(n: int, dt: float) -> Array:
-    return np.arange(n) * dt
+    return np.arange(n, dtype=np.float64) * dt
 
 
 def plain_log_axis(ax: Any) -> None:

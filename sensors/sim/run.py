@@ -280,7 +280,8 @@ def simulate(
         cml.record.landmarks_true = {int(i): p.tolist() for i, p in enumerate(world.landmarks)}
         cml.record.meta = {"scenario": scenario.name, "seed": scenario.seed}
         cml.finish_record()
-    return SimulationResult(scenario, world, traj, np.arange(K + 1) * dt, est, cov, nees,
+    times = np.arange(K + 1, dtype=np.float64) * dt
+    return SimulationResult(scenario, world, traj, times, est, cov, nees,
                             step_ms, cml.map(), counts, nis_log, cml if keep_cml else None,
                             extra=initializer_summary(cml))
 

@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 from cmlkernel import geometry as geo
 from cmlkernel.config import Registry, require
 from cmlkernel.types import Measurement, MeasurementKind
+from sensors.sim.world import World
 
 Array = NDArray[np.float64]
 
@@ -67,7 +68,10 @@ class _PointSensorConfig(SensorConfig):
         raise NotImplementedError
 
     def make(self, world: object) -> PointSensor:
-        return PointSensor(self, np.asarray(world.landmarks, dtype=float))
+        if not isinstance(world, World):
+            raise TypeError(f"a point sensor observes a World's landmarks, "
+                            f"got {type(world).__name__}")
+        return PointSensor(self, np.asarray(world.landmarks, dtype=np.float64))
 
 
 @SensorConfig.registry.register("range_bearing")
@@ -124,6 +128,8 @@ class BearingOnlyConfig(_PointSensorConfig):
 
 class PointSensor(SimulatedSensor):
     """Range/bearing observations of point landmarks ``(N, 2)`` (labels = indices)."""
+
+    config: _PointSensorConfig
 
     def __init__(self, config: _PointSensorConfig, landmarks: Array):
         self.config = config

@@ -192,16 +192,16 @@ class SonarSimulator:
         hits = cast_rays(s[:2], np.array(rays), segs, circ, max_range=m.max_range)
         best, label = np.inf, None
         n_seg = segs.shape[0]
-        for k, (kind, j, expect) in enumerate(want):
+        for k, (kind, obj, expect) in enumerate(want):
             t, idx = hits.ranges[k], int(hits.index[k])
             if not np.isfinite(t):
                 continue
-            if kind == "seg" and idx == j:
-                lab = int(world.segment_labels[j])
-            elif kind == "circle" and idx == n_seg + j:
-                lab = int(world.circle_labels[j])
+            if kind == "seg" and idx == obj:
+                lab = int(world.segment_labels[obj])
+            elif kind == "circle" and idx == n_seg + obj:
+                lab = int(world.circle_labels[obj])
             elif kind == "vertex" and abs(t - expect) < 1e-6 * max(1.0, expect) + 1e-6:
-                lab = VERTEX_LABEL_BASE + j
+                lab = VERTEX_LABEL_BASE + obj
             else:
                 continue  # occluded, or the ray met something else first
             if t < best:
@@ -221,7 +221,13 @@ class SonarSimulator:
         segs = world.segments
         circ = world.circles
         n_seg = segs.shape[0]
-        owner, ang, kind, obj, expect = [], [], [], [], []  # candidate rays
+        # candidate rays: transducer, world angle, kind (0 segment, 1 vertex, 2 circle),
+        # object index, expected distance (nan unless a vertex)
+        owner: list[NDArray[np.intp]] = []
+        ang: list[Array] = []
+        kind: list[Array] = []
+        obj: list[NDArray[np.intp]] = []
+        expect: list[Array] = []
         if n_seg:
             p, q = segs[:, 0], segs[:, 1]
             e = q - p
@@ -234,8 +240,11 @@ class SonarSimulator:
             off = geo.wrap_angle(phi - S[:, 2:3])
             alpha = np.clip(off, -half, half)
             i, j = np.nonzero((np.abs(off - alpha) <= tol) & (np.abs(dist) > 1e-9))
-            owner.append(i), ang.append(S[i, 2] + alpha[i, j]), kind.append(np.zeros(i.size))
-            obj.append(j), expect.append(np.full(i.size, np.nan))
+            owner.append(i)
+            ang.append(S[i, 2] + alpha[i, j])
+            kind.append(np.zeros(i.size))
+            obj.append(j)
+            expect.append(np.full(i.size, np.nan))
         if c.vertices_answer:
             verts = self.vertices(world)
             if verts.shape[0]:
@@ -244,15 +253,21 @@ class SonarSimulator:
                 r = np.hypot(dx, dy)
                 b = geo.wrap_angle(np.arctan2(dy, dx) - S[:, 2:3])
                 i, j = np.nonzero((np.abs(b) <= half) & (r <= m.max_range))
-                owner.append(i), ang.append(S[i, 2] + b[i, j]), kind.append(np.ones(i.size))
-                obj.append(j), expect.append(r[i, j])
+                owner.append(i)
+                ang.append(S[i, 2] + b[i, j])
+                kind.append(np.ones(i.size))
+                obj.append(j)
+                expect.append(r[i, j])
         if circ.shape[0]:
             dx = circ[None, :, 0] - S[:, None, 0]
             dy = circ[None, :, 1] - S[:, None, 1]
             b = geo.wrap_angle(np.arctan2(dy, dx) - S[:, 2:3])
             i, j = np.nonzero(np.abs(b) <= half)
-            owner.append(i), ang.append(S[i, 2] + b[i, j]), kind.append(np.full(i.size, 2.0))
-            obj.append(j), expect.append(np.full(i.size, np.nan))
+            owner.append(i)
+            ang.append(S[i, 2] + b[i, j])
+            kind.append(np.full(i.size, 2.0))
+            obj.append(j)
+            expect.append(np.full(i.size, np.nan))
         ranges = np.full(n, np.inf)
         labels: list[int | None] = [None] * n
         if not owner:
@@ -271,12 +286,12 @@ class SonarSimulator:
             | ((kd == 1) & (np.abs(t - ex) < 1e-6 * np.maximum(1.0, ex) + 1e-6)))
         seg_lab, circ_lab = world.segment_labels, world.circle_labels
         for k in np.flatnonzero(ok)[np.argsort(-t[ok], kind="stable")]:  # nearest last
-            i = int(own[k])
-            if t[k] <= ranges[i]:
-                ranges[i] = float(t[k])
-                j = int(ob[k])
-                labels[i] = (int(seg_lab[j]) if kd[k] == 0 else VERTEX_LABEL_BASE + j
-                             if kd[k] == 1 else int(circ_lab[j]))
+            tr = int(own[k])
+            if t[k] <= ranges[tr]:
+                ranges[tr] = float(t[k])
+                oj = int(ob[k])
+                labels[tr] = (int(seg_lab[oj]) if kd[k] == 0 else VERTEX_LABEL_BASE + oj
+                              if kd[k] == 1 else int(circ_lab[oj]))
         return ranges, labels
 
     def fire(self, world: GeometryWorld, pose: ArrayLike, time: float,

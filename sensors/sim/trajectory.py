@@ -71,7 +71,7 @@ class Trajectory:
 
     @property
     def times(self) -> Array:
-        return np.arange(self.poses.shape[0]) * self.dt
+        return np.arange(self.poses.shape[0], dtype=np.float64) * self.dt
 
 
 def generate(config: TrajectoryConfig) -> Trajectory:
@@ -95,7 +95,8 @@ def generate(config: TrajectoryConfig) -> Trajectory:
         limit = min(limit, config.max_steps)
     target, laps = 1, 0.0
     max_w = np.deg2rad(config.max_turn_deg)
-    poses, controls = [pose], []
+    pose_list: list[Array] = [pose]
+    control_list: list[Array] = []
     n_wp = len(wp)
     for _ in range(limit):
         d = wp[target] - pose[:2]
@@ -109,9 +110,9 @@ def generate(config: TrajectoryConfig) -> Trajectory:
         w = float(np.clip(config.turn_gain * err, -max_w, max_w))
         u = np.array([config.speed, w])
         pose = geo.compose(pose, geo.unicycle_increment(u[0], u[1], dt))
-        poses.append(pose)
-        controls.append(u)
-    return Trajectory(np.array(poses), np.array(controls).reshape(-1, 2), dt)
+        pose_list.append(pose)
+        control_list.append(u)
+    return Trajectory(np.array(pose_list), np.array(control_list).reshape(-1, 2), dt)
 
 
 def _integrate(start: Array, controls: Array, dt: float) -> Trajectory:
