@@ -72,7 +72,7 @@ from numpy.typing import NDArray
 from scipy.stats import chi2
 
 from cmlkernel import geometry as geo
-from cmlkernel.config import require
+from cmlkernel.config import coerce_enum, require
 from cmlkernel.consistency import mahalanobis2
 from cmlkernel.errors import (
     CmlError,
@@ -102,6 +102,15 @@ class PoseSelection(str, Enum):
 
     KEYFRAMES = "keyframes"  #: steps with measurements, the first and the last
     EVERY_STEP = "every_step"  #: every recorded step (with motion)
+
+
+@unique
+class RobustKernel(str, Enum):
+    """M-estimator on the measurement factors (GTSAM ``noiseModel.mEstimator``)."""
+
+    NONE = "none"  #: Gaussian: the filter's own model
+    HUBER = "huber"  #: quadratic up to the threshold, linear beyond
+    CAUCHY = "cauchy"  #: logarithmic: large residuals barely count
 
 
 @unique
@@ -145,6 +154,10 @@ class SmoothingConfig:
             inside the smoother's ellipse and at most this share of its features are
             outside theirs.
         marginal_chunk: keys per joint-marginal computation (:func:`block_marginals`).
+        robust: :class:`RobustKernel` on the measurement factors, to see how much a few
+            wrong pairings of the filter pull the solution. With a kernel the factor errors
+            are no longer chi-square, so the residual test is not run.
+        robust_threshold: the kernel's threshold in whitened units (standard deviations).
     """
 
     poses: PoseSelection = PoseSelection.KEYFRAMES
@@ -161,9 +174,13 @@ class SmoothingConfig:
     residual_test: bool = True
     max_fraction_outside: float = 0.05
     marginal_chunk: int = 128
+    robust: RobustKernel = RobustKernel.NONE
+    robust_threshold: float = 1.345
 
     def __post_init__(self) -> None:
         self.poses = PoseSelection(self.poses)
+        self.robust = coerce_enum(RobustKernel, self.robust, "robust", "robust kernel")
+        require(self.robust_threshold > 0, "robust_threshold", "must be > 0")
         require(self.min_variance > 0, "min_variance", "must be > 0")
         require(0 <= self.min_relative_variance < 1, "min_relative_variance",
                 "must be in [0, 1)")
@@ -242,6 +259,7 @@ class SmoothingProblem:
         landmarks_true: true landmark positions by label (simulation).
         n_regularized: number of covariances raised to the eigenvalue floor.
         source: where the record came from (for messages).
+        robust: the measurement factors' kernel and its threshold (from the config).
     """
 
     poses: list[GraphPose]
@@ -253,6 +271,7 @@ class SmoothingProblem:
     landmarks_true: dict[int, Array] = field(default_factory=dict)
     n_regularized: int = 0
     source: str = "run record"
+    robust: tuple[RobustKernel, float] = (RobustKernel.NONE, 1.345)
 
     @staticmethod
     def pose_key(i: int) -> int:
@@ -507,7 +526,7 @@ def build_problem(
             lm.label = f.label
     lm_truth = {int(k): np.asarray(v, dtype=float) for k, v in record.landmarks_true.items()}
     return SmoothingProblem(poses, prior_mean, prior_cov, odometry, measurements, landmarks,
-                            lm_truth, n_reg, where)
+                            lm_truth, n_reg, where, (cfg.robust, cfg.robust_threshold))
 
 
 def _check_kind(ft: FeatureType, kind: Hashable, what: str, where: str) -> None:
@@ -545,7 +564,8 @@ def _is_point_range_bearing(name: str) -> bool:
 
 
 def custom_measurement_factor(
-    ft: FeatureType, measurement: Measurement, pose_key: int, feature_key: int
+    ft: FeatureType, measurement: Measurement, pose_key: int, feature_key: int,
+    config: SmoothingConfig | None = None,
 ) -> Any:
     """A ``gtsam.CustomFactor`` for ``measurement`` of a feature of type ``ft``.
 
@@ -559,6 +579,7 @@ def custom_measurement_factor(
         measurement: the measurement (kind, z, R, sensor pose on the robot).
         pose_key: key of the ``Pose2`` it was taken from.
         feature_key: key of the feature's vector ``(dim,)``.
+        config: its robust kernel (none by default).
     """
     z = np.asarray(measurement.z, dtype=float)
     kind = measurement.kind
@@ -575,26 +596,36 @@ def custom_measurement_factor(
             jacobians[1] = np.asarray(pred.H_feature, dtype=float)
         return e
 
-    noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(measurement.R, dtype=float))
+    noise = _measurement_noise(np.asarray(measurement.R, dtype=float), config)
     return gtsam.CustomFactor(noise, [pose_key, feature_key], error)
+
+
+def _measurement_noise(R: Array, config: SmoothingConfig | None) -> Any:
+    noise = gtsam.noiseModel.Gaussian.Covariance(R)
+    if config is None or config.robust is RobustKernel.NONE:
+        return noise
+    m = gtsam.noiseModel.mEstimator
+    est: Any = m.Huber if config.robust is RobustKernel.HUBER else m.Cauchy
+    return gtsam.noiseModel.Robust.Create(est.Create(config.robust_threshold), noise)
 
 
 _SWAP = np.array([[0.0, 1.0], [1.0, 0.0]])
 
 
 def measurement_factor(
-    ft: FeatureType, measurement: Measurement, pose_key: int, feature_key: int
+    ft: FeatureType, measurement: Measurement, pose_key: int, feature_key: int,
+    config: SmoothingConfig | None = None,
 ) -> Any:
     """The GTSAM factor of one measurement: ``BearingRangeFactor2D`` for a range-bearing
     measurement of a point-state type from an unmounted sensor, else a
-    :func:`custom_measurement_factor`."""
+    :func:`custom_measurement_factor`; with ``config``'s robust kernel, if any."""
     if (measurement.kind == MeasurementKind.RANGE_BEARING and not np.any(measurement.sensor)
             and _is_point_range_bearing(ft.name)):
         r, b = measurement.z
-        noise = gtsam.noiseModel.Gaussian.Covariance(_SWAP @ measurement.R @ _SWAP)
+        noise = _measurement_noise(_SWAP @ measurement.R @ _SWAP, config)
         return gtsam.BearingRangeFactor2D(pose_key, feature_key, gtsam.Rot2(float(b)), float(r),
                                           noise)
-    return custom_measurement_factor(ft, measurement, pose_key, feature_key)
+    return custom_measurement_factor(ft, measurement, pose_key, feature_key, config)
 
 
 def _pose_noise(cov: Array, theta: float) -> Any:
@@ -620,6 +651,7 @@ def _batches(problem: SmoothingProblem) -> list[_Batch]:
     P = problem
     X, L = P.pose_key, P.landmark_key
     out: dict[int, _Batch] = {}
+    robust = SmoothingConfig(robust=P.robust[0], robust_threshold=P.robust[1])
 
     def batch(step: int) -> _Batch:
         b = out.get(step)
@@ -644,7 +676,7 @@ def _batches(problem: SmoothingProblem) -> list[_Batch]:
     for mf in P.measurements:
         ft = get_feature_type(mf.ftype)
         batch(mf.step).factors.append((measurement_factor(ft, mf.measurement, X(mf.pose),
-                                                          L(mf.feature_id)),
+                                                          L(mf.feature_id), robust),
                                        FactorGroup.MEASUREMENT))
     last = 0
     ordered = [out[k] for k in sorted(out)]
@@ -917,6 +949,27 @@ class CrossCheck:
     figures: dict[str, Any]
 
 
+def smoothed_at(check: CrossCheck, times: Array, ekf_at: Array) -> Array:
+    """The smoother's poses ``(q, 3)`` at any ``times`` ``(q,)``, given the filter's
+    estimates ``ekf_at`` ``(q, 3)`` at them (e.g. at GPS fixes or reference poses, which
+    need not be graph poses).
+
+    Each time takes the last graph pose ``k`` at or before it (the first for earlier
+    times) and carries the smoother's pose on by the filter's motion since then,
+    ``s_k (+) ((-)e_k (+) e(t))``. Graph poses include every step with a pairing or an
+    initialization, so between two of them the filter only predicted and that motion is
+    the compounded odometry the smoother's factor between them holds. A rigid
+    displacement of the whole trajectory carries over exactly.
+    """
+    t = np.asarray(times, dtype=float)
+    e = np.asarray(ekf_at, dtype=float).reshape(-1, 3)
+    if t.shape != (e.shape[0],):
+        raise ShapeError(f"times {t.shape} and estimates {e.shape} do not match")
+    tk = np.array([p.time for p in check.problem.poses])
+    k = np.clip(np.searchsorted(tk, t, side="right") - 1, 0, tk.size - 1)
+    return geo.compose(check.smoother_poses[k], geo.relative(check.ekf_poses[k], e))
+
+
 def _poses_of(problem: SmoothingProblem, values: Any) -> Array:
     return np.stack([_pose_array(values.atPose2(problem.pose_key(p.index)))
                      for p in problem.poses])
@@ -980,7 +1033,7 @@ def cross_check(
     marginals_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     tests = None
-    if cfg.residual_test:
+    if cfg.residual_test and cfg.robust is RobustKernel.NONE:
         n = 3 * len(P) + sum(get_feature_type(lm.ftype).dim for lm in problem.landmarks.values())
         joints = pair_marginals(marg, [X(p.index) for p in P], cfg.marginal_chunk)
         tests = residual_tests(graph, groups, batch.values, marg, n, cfg.probability, joints)

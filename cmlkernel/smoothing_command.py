@@ -40,15 +40,23 @@ def add_options(p: argparse.ArgumentParser) -> None:
                    help="cross-check: a pose per step instead of per keyframe")
     p.add_argument("--no-isam2", action="store_true",
                    help="cross-check: skip the incremental iSAM2 run")
+    p.add_argument("--robust", choices=["none", "huber", "cauchy"], default="none",
+                   help="cross-check: robust kernel on the measurement factors (no residual "
+                   "test then)")
+    p.add_argument("--robust-threshold", type=float, default=1.345,
+                   help="cross-check: the kernel's threshold in standard deviations")
 
 
-def _config(args: argparse.Namespace) -> Any:
-    from cmlkernel.smoothing import PoseSelection, SmoothingConfig
+def smoothing_config(args: argparse.Namespace) -> Any:
+    """The :class:`~cmlkernel.smoothing.SmoothingConfig` of the command-line options."""
+    from cmlkernel.smoothing import PoseSelection, RobustKernel, SmoothingConfig
 
     return SmoothingConfig(
         poses=PoseSelection.EVERY_STEP if getattr(args, "every_step", False)
         else PoseSelection.KEYFRAMES,
-        isam2=not getattr(args, "no_isam2", False))
+        isam2=not getattr(args, "no_isam2", False),
+        robust=RobustKernel(getattr(args, "robust", "none")),
+        robust_threshold=getattr(args, "robust_threshold", 1.345))
 
 
 def format_figures(figures: dict[str, Any]) -> str:
@@ -71,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
         raise DataFormatError("no such run record", str(path))
     record = RunRecord.load(path)
     out = args.out or path.parent
-    check = cross_check(record, _config(args), source=str(path))
+    check = cross_check(record, smoothing_config(args), source=str(path))
     write_cross_check(check, out, plot=not getattr(args, "no_plot", False))
     print(format_figures(check.figures))
     print(f"smoothing cross-check in {out}/")
@@ -92,7 +100,7 @@ def simulation_hook(result: Any, out: Path, args: argparse.Namespace) -> dict[st
     record = None if cml is None else cml.record
     if record is None:
         raise DataFormatError("the run kept no record to cross-check", str(out))
-    check = cross_check(record, _config(args), source=str(Path(out) / "record.jsonl"),
+    check = cross_check(record, smoothing_config(args), source=str(Path(out) / "record.jsonl"),
                         ekf_step_ms=getattr(result, "step_ms", None))
     write_cross_check(check, out, plot=not getattr(args, "no_plot", False))
     print("smoothing cross-check:")

@@ -18,7 +18,12 @@ from scipy.stats import chi2
 
 from cmlkernel import geometry as geo
 from cmlkernel.cli import main
-from cmlkernel.errors import CovarianceError, DataFormatError, UnknownFeatureTypeError
+from cmlkernel.errors import (
+    ConfigError,
+    CovarianceError,
+    DataFormatError,
+    UnknownFeatureTypeError,
+)
 from cmlkernel.feature import (
     FeatureType,
     Initialization,
@@ -33,12 +38,15 @@ from cmlkernel.pipeline import Cml, FilterConfig
 from cmlkernel.record import RecordedMeasurement, RecordedPairing, RunRecord
 from cmlkernel.smoothing import (
     PoseSelection,
+    RobustKernel,
     SmoothingConfig,
+    build_graph,
     build_problem,
     cross_check,
     custom_measurement_factor,
     measurement_factor,
     regularize_covariance,
+    solve_batch,
     tangent_to_world,
     write_cross_check,
 )
@@ -237,6 +245,44 @@ def test_simulated_loop_smoother_vs_ekf(small_runs):
     assert np.all(np.linalg.eigvalsh(check.final_cov) > 0)
     ratio = np.asarray(f["final_pose_sigma_ekf"]) / np.asarray(f["final_pose_sigma_smoother"])
     assert np.all((ratio > 0.7) & (ratio < 1.3))
+
+
+@pytest.mark.parametrize("kernel", [RobustKernel.HUBER, RobustKernel.CAUCHY])
+def test_robust_kernel_resists_a_wrong_pairing(small_runs, kernel):
+    """Two returns of one step paired 4 m off (a gross association error) pull the
+    Gaussian smoother's trajectory; a robust kernel on the measurement factors keeps it
+    near the clean solution, and leaves a clean record's solution nearly unchanged."""
+    res, _ = small_runs["consistent"]
+    clean = res.cml.record
+    bad = copy.deepcopy(clean)
+    step = next(st for st in bad.steps[len(bad.steps) // 2:] if len(st.pairings) >= 2)
+    for p in step.pairings[:2]:
+        p.measurement.z[0] += 4.0
+
+    def poses(record, cfg):
+        problem = build_problem(record, cfg)
+        graph, values, _ = build_graph(problem)
+        sol = solve_batch(graph, values, cfg)
+        return np.stack([sol.values.atPose2(problem.pose_key(q.index)).translation()
+                         for q in problem.poses])
+
+    gauss = SmoothingConfig(isam2=False)
+    robust = SmoothingConfig(isam2=False, robust=kernel)
+    ref = poses(clean, gauss)
+    pull_gauss = np.abs(poses(bad, gauss) - ref).max()
+    pull_robust = np.abs(poses(bad, robust) - ref).max()
+    assert pull_gauss > 0.05
+    assert pull_robust < 0.3 * pull_gauss
+    assert np.abs(poses(clean, robust) - ref).max() < 0.5 * pull_gauss
+    # the factor errors are no longer chi-square: no residual test, no consistency verdict
+    f = cross_check(clean, robust).figures
+    assert "noise_model_consistent" not in f
+
+
+def test_robust_kernel_names_the_key():
+    with pytest.raises(ConfigError, match="unknown robust kernel 'tukey'") as e:
+        SmoothingConfig(robust="tukey")
+    assert e.value.key == "robust"
 
 
 def test_understated_noise_is_flagged(small_runs):

@@ -47,6 +47,7 @@ from cmlkernel.errors import CmlError, ConfigError
 from cmlkernel.metrics import align_rigid, ate_rmse, relative_pose_errors
 from cmlkernel.outputs import plot_map, write_json, write_tum
 from cmlkernel.pipeline import Cml, FilterConfig, ImmediateInitializer
+from cmlkernel.smoothing_command import add_options as add_smoothing_options
 from cmlkernel.state import EntityKind, State
 from cmlkernel.types import (
     Detections,
@@ -851,6 +852,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-plot", action="store_true", help="skip map.png")
+    p.add_argument(
+        "--smoothing-check",
+        action="store_true",
+        help="cross-check the run with GTSAM smoothing (smoothing.json) and score the "
+        "smoother's trajectory against the log's reference",
+    )
+    add_smoothing_options(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -858,6 +866,12 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_run_config(dataset, args.config)
     if args.max_time is not None:
         cfg = _replace_run(cfg, max_time=args.max_time)
+    smoothing = bool(getattr(args, "smoothing_check", False))
+    if smoothing:
+        if dataset is Dataset.VICTORIA_PARK and cfg.reader.steer_bias.estimate:
+            raise ConfigError("--smoothing-check: the smoother does not model parameter "
+                              "states; turn the estimate off", "reader.steer_bias.estimate")
+        cfg = _replace_run(cfg, record=True)
     out = args.out or Path("out") / (
         dataset.value if args.robot is None else f"{dataset.value}-robot{args.robot}"
     )
@@ -877,10 +891,51 @@ def run(args: argparse.Namespace) -> int:
         res.cml.record.save(out / "record.jsonl")
     if not args.no_plot:
         _plot(out / "map.png", dataset, res, extras)
+    if smoothing:
+        summary["smoothing"] = smoothing_figures(dataset, res, out, args)
     write_json(out / "summary.json", summary)
     print(format_summary(summary))
     print(f"outputs in {out}/")
     return 0
+
+
+def smoothing_figures(
+    dataset: Dataset, res: RunResult, out: Path, args: argparse.Namespace
+) -> dict[str, Any]:
+    """Cross-check the run with GTSAM smoothing (:func:`cmlkernel.smoothing.cross_check`,
+    outputs beside the run's) and score the smoother's trajectory as the filter's is
+    scored: against GPS (Victoria Park), Vicon (UTIAS, without NEES) or the corrected poses
+    (CARMEN). The smoother's poses at the reference times come from
+    :func:`cmlkernel.smoothing.smoothed_at`."""
+    from cmlkernel.smoothing import cross_check, smoothed_at, summary_figures, write_cross_check
+    from cmlkernel.smoothing_command import format_figures
+    from cmlkernel.smoothing_command import smoothing_config as config_of
+
+    if res.cml.record is None:  # pragma: no cover - run() turns the record on
+        raise ConfigError("the run kept no record to cross-check", "run.record")
+    check = cross_check(res.cml.record, config_of(args), source=str(out / "record.jsonl"))
+    write_cross_check(check, out, plot=not getattr(args, "no_plot", False))
+    print("smoothing cross-check:")
+    print(format_figures(check.figures))
+    sm = res
+    if res.fix_times.size:
+        sm = dataclasses.replace(sm, fix_est=smoothed_at(check, res.fix_times, res.fix_est))
+    if res.truth_times.size:
+        sm = dataclasses.replace(
+            sm,
+            truth_est=smoothed_at(check, res.truth_times, res.truth_est),
+            truth_nees=np.full(res.truth_times.size, np.nan),
+        )
+    figures = summary_figures(check)
+    if dataset is Dataset.VICTORIA_PARK:
+        figures |= {k: v for k, v in gps_figures(sm).items() if k.startswith("ate")}
+    elif dataset is Dataset.UTIAS:
+        figures |= {k: v for k, v in truth_figures(sm).items() if "nees" not in k}
+    elif dataset is Dataset.CARMEN:
+        figures |= rpe_figures(sm) | {
+            f"reference_{k}": v for k, v in truth_figures(sm).items() if "nees" not in k
+        }
+    return figures
 
 
 def _replace_run(cfg: Any, **kw: Any) -> Any:
