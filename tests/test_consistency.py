@@ -60,11 +60,13 @@ def test_ideal_ekf_robot_nees_is_consistent():
     N = np.array([r.robot_nees[1:K] for r in runs])
     per_step = N[np.isfinite(N)]
     assert np.mean(per_step <= chi2_bound(3)) >= 0.90
-    anees = np.nanmean(N, axis=0)
+    # NEES is undefined while the covariance is singular (the first unicycle step of an
+    # anchored start): those steps are left out, and must be few
+    defined = np.isfinite(N).any(axis=0)
+    assert defined.sum() > 0.9 * defined.size
+    anees = np.nanmean(N[:, defined], axis=0)
     lo, hi = anees_bounds(len(runs), 3)
-    finite = np.isfinite(anees)
-    assert finite.sum() > 0.9 * anees.size
-    assert np.mean((anees[finite] >= lo) & (anees[finite] <= hi)) >= 0.90
+    assert np.mean((anees >= lo) & (anees <= hi)) >= 0.90
     assert max(r.summary()["ate_rmse_m"] for r in runs) < 1.0
 
 
