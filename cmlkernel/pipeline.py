@@ -106,7 +106,11 @@ class StepTruth:
 
 @dataclass
 class StepReport:
-    """Diagnostics of one step."""
+    """Diagnostics of one step.
+
+    ``pairings`` are the association's; ``batch_pairings`` the ones an initializer updated
+    with after it (delayed mapping pairs buffered measurements with each new feature).
+    """
 
     step: int
     time: float
@@ -116,6 +120,7 @@ class StepReport:
     update: UpdateResult | None
     hypothesis: Any
     timings_ms: dict[str, float]
+    batch_pairings: tuple[Pairing, ...] = ()
 
 
 class Cml:
@@ -156,6 +161,8 @@ class Cml:
         self.time = 0.0
         self.record = RunRecord(pose.tolist(), cov.tolist()) if record else None
         self._step_record: StepRecord | None = None
+        #: pairings the initializer updates with during a step (collected by update())
+        self._batch_pairings: list[Pairing] | None = None
 
     # ---- the algorithm ---------------------------------------------------------------
     def step(
@@ -187,14 +194,16 @@ class Cml:
         unpaired = [i for i in hyp.unpaired if i not in hyp.gated]
         if getattr(self.initializer, "buffers_ambiguous", False):  # delayed: keep them too
             unpaired = list(hyp.unpaired)
+        self._batch_pairings = []
         new = self.initializer.initialize(self, measurements, unpaired)
+        batch, self._batch_pairings = tuple(self._batch_pairings), None
         t.lap("initialize")
         # 5. prune: release what nobody needs any more (trajectory states, ...)
         self.initializer.prune(self)
         t.lap("prune")
         self._end_record()
         return StepReport(self.step_index, self.time, len(measurements), tuple(hyp.pairings),
-                          tuple(new), result, hyp, t.laps)
+                          tuple(new), result, hyp, t.laps, batch)
 
     # ---- stages ----------------------------------------------------------------------
     def update(
@@ -206,6 +215,8 @@ class Cml:
         ``ekf_update`` replaces the plain ``Ekf.update`` (the iterated batch update of
         delayed mapping, :func:`cmlkernel.delayed.iterated_update`)."""
         result = (ekf_update or self.ekf.update)(pairings)
+        if self._batch_pairings is not None:
+            self._batch_pairings.extend(pairings)
         s = self.state
         for p in pairings:
             ent = s.entity(p.feature_id)

@@ -74,6 +74,13 @@ def test_range_only_loop_maps_every_landmark(runs):
         assert s["n_features_mapped"] == 30 and s["n_features_mapped_true"] == 30
         assert s["features_initialized_delayed"] == 30
         assert s["association"]["false_pairings"] == 0
+        # the batch updates' pairings are scored too: all of them, all true
+        a = s["association"]
+        assert a["batch_true_pairings"] == s["batch_updated_measurements"] > 30
+        assert a["batch_false_pairings"] == 0
+    for _, rb, _ in results:  # immediate initialization makes no batch pairings
+        a = rb.summary()["association"]
+        assert a["batch_true_pairings"] == a["batch_false_pairings"] == 0
 
 
 def test_range_only_ate_within_twice_the_range_bearing_run(runs):

@@ -23,7 +23,7 @@ from cmlkernel.feature import get_feature_type
 from cmlkernel.metrics import ate_rmse, heading_rmse
 from cmlkernel.pipeline import Cml, MappedFeature, StepReport, StepTruth
 from cmlkernel.state import Entity
-from cmlkernel.types import Measurement
+from cmlkernel.types import Measurement, Pairing
 from sensors.sim.scenario import Scenario
 from sensors.sim.trajectory import Trajectory, generate
 from sensors.sim.world import World
@@ -71,6 +71,10 @@ class AssociationCounts:
     the feature's type coincide -- collinear wall edges are one infinite line, so a line
     feature made from one door recess's back wall is rightly paired with the returns from
     the next. ``world`` None compares labels only.
+
+    The association's pairings are counted in ``true_pairings`` / ``false_pairings``; the
+    buffered measurements a delayed initializer pairs with each new feature, in
+    ``batch_true_pairings`` / ``batch_false_pairings``.
     """
 
     true_pairings: int = 0
@@ -78,6 +82,8 @@ class AssociationCounts:
     missed_pairings: int = 0
     spurious_as_features: int = 0
     budget_hits: int = 0
+    batch_true_pairings: int = 0
+    batch_false_pairings: int = 0
     world: World | None = field(default=None, repr=False, compare=False)
     _keys: dict[tuple[str, int], object] = field(default_factory=dict, repr=False,
                                                  compare=False)
@@ -107,16 +113,16 @@ class AssociationCounts:
             mapped_before: dict[int, tuple[str, int | None]]) -> None:
         paired = set()
         for p in report.pairings:
-            if p.feature_id in cml.state:
-                ent = cml.state.entity(p.feature_id)
-                ft, lab = ent.ftype or "", ent.label
-            else:
-                ft, lab = mapped_before[p.feature_id]
-            ok = (p.measurement.label is not None and lab is not None
-                  and self.feature_key(ft, p.measurement.label) == self.feature_key(ft, lab))
+            ok = self._true(cml, p, mapped_before)
             self.true_pairings += ok
             self.false_pairings += not ok
             paired.add(id(p.measurement))
+        for p in report.batch_pairings:
+            if p.feature_id not in cml.state:  # a new feature removed in the same step
+                continue
+            ok = self._true(cml, p, mapped_before)
+            self.batch_true_pairings += ok
+            self.batch_false_pairings += not ok
         keys = {(ft, self.feature_key(ft, lab)) for ft, lab in mapped_before.values()
                 if lab is not None}
         types = {ft for ft, _ in keys}
@@ -130,12 +136,24 @@ class AssociationCounts:
                 self.spurious_as_features += 1
         self.budget_hits += bool(getattr(report.hypothesis, "budget_hit", False))
 
+    def _true(self, cml: Cml, p: Pairing, mapped_before: dict[int, tuple[str, int | None]]
+              ) -> bool:
+        if p.feature_id in cml.state:
+            ent = cml.state.entity(p.feature_id)
+            ft, lab = ent.ftype or "", ent.label
+        else:
+            ft, lab = mapped_before[p.feature_id]
+        return (p.measurement.label is not None and lab is not None
+                and self.feature_key(ft, p.measurement.label) == self.feature_key(ft, lab))
+
     def as_dict(self) -> dict[str, int]:
         """The counts, as ``summary.json``'s ``association`` object."""
         return {"true_pairings": self.true_pairings, "false_pairings": self.false_pairings,
                 "missed_pairings": self.missed_pairings,
                 "spurious_as_features": self.spurious_as_features,
-                "budget_hits": self.budget_hits}
+                "budget_hits": self.budget_hits,
+                "batch_true_pairings": self.batch_true_pairings,
+                "batch_false_pairings": self.batch_false_pairings}
 
 
 @dataclass
