@@ -4,8 +4,9 @@ Prediction compounds an odometry increment (or a unicycle ``(v, omega)`` arc) on
 robot pose and touches only the robot's rows and columns: O(n). The update takes a list of
 pairings, builds the Jacobian only over the entities involved (block-sparse: never a dense
 ``m x n`` matrix of zeros), factors the innovation covariance with Cholesky and updates the
-covariance in place as ``P -= W W^T`` with ``W = P H^T L^{-T}``, which keeps it exactly
-symmetric. An optional Joseph form is available for ill-conditioned problems.
+covariance in place as ``P -= W W^T`` with ``W = P H^T L^{-T}``, which keeps it symmetric
+(exactly up to 192 states, to round-off beyond: see :func:`subtract_outer`). An optional
+Joseph form is available for ill-conditioned problems.
 
 Linearization points (``Linearization``):
 
@@ -335,8 +336,10 @@ def linearize_pairings(state: State, pairings: Sequence[Pairing],
 def subtract_outer(P: Array, W: Array, block: int = UPDATE_BLOCK_ROWS) -> None:
     """``P -= W W^T`` in place, by row blocks (``P`` ``(n, n)``, ``W`` ``(n, M)``).
 
-    Each block of ``W W^T`` is computed from the same ``W`` rows and columns, so the result
-    stays exactly symmetric.
+    Up to ``block`` rows numpy forms ``W W^T`` as a symmetric rank-M product, exactly
+    symmetric. By row blocks, entries ``(i, j)`` and ``(j, i)`` come from different matrix
+    product tiles and agree to round-off (1e-16 relative per update; :meth:`State.check`
+    allows 1e-9), the price of never holding an ``n x n`` temporary.
     """
     n = P.shape[0]
     Wt = W.T
