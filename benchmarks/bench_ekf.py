@@ -26,7 +26,8 @@ from cmlkernel.types import Measurement, MeasurementKind, Odometry, Pairing
 
 
 def build(n_features: int, rng: np.random.Generator) -> State:
-    s = State(np.zeros(3), np.diag([0.01, 0.01, 0.001]), capacity=3 + 2 * n_features)
+    # grown feature by feature from the default capacity, as in a run (storage padding)
+    s = State(np.zeros(3), np.diag([0.01, 0.01, 0.001]))
     pt = get_feature_type("point")
     R = np.diag([0.01, 1e-4])
     for _ in range(n_features):

@@ -80,7 +80,7 @@ def main() -> None:
         rows = [timed_check(base, args.repeat)]
         if not args.quick:
             rows.append(timed_check(with_landmarks(base, 500), args.repeat))
-        print("\ncross-check cost (s, median of %d)" % args.repeat)
+        print(f"\ncross-check cost (s, median of {args.repeat})")
         print("| run | steps | poses | landmarks | factors | build | LM | marginals | residual "
               "test | iSAM2 | total | LM iters |")
         print("|---|---|---|---|---|---|---|---|---|---|---|---|")

@@ -5,7 +5,7 @@ robot pose and touches only the robot's rows and columns: O(n). The update takes
 pairings, builds the Jacobian only over the entities involved (block-sparse: never a dense
 ``m x n`` matrix of zeros), factors the innovation covariance with Cholesky and updates the
 covariance in place as ``P -= W W^T`` with ``W = P H^T L^{-T}``, which keeps it symmetric
-(exactly up to 192 states, to round-off beyond: see :func:`subtract_outer`). An optional
+(exactly up to 192 states, to round-off beyond: see :meth:`State.subtract_outer`). An optional
 Joseph form is available for ill-conditioned problems.
 
 Linearization points (``Linearization``):
@@ -250,7 +250,7 @@ class Ekf:
         s.wrap_angles()
         P = s.cov
         if not self.joseph:
-            subtract_outer(P, W)
+            s.subtract_outer(W)
         else:
             # Joseph form (I - K H) P (I - K H)^T + K R K^T with the sparse H:
             # P - K (H P) - (P H^T) K^T + K (H P H^T + R) K^T, each term a low-rank product.
@@ -263,9 +263,6 @@ class Ekf:
         return UpdateResult(lin.nu, S, nis, lin.nu.size, tuple(pairings))
 
 
-#: rows per block of the in-place covariance update: the block's temporary (block x n)
-#: stays in cache, so the update is one pass over P instead of an n x n temporary.
-UPDATE_BLOCK_ROWS = 192
 
 
 
@@ -333,18 +330,3 @@ def linearize_pairings(state: State, pairings: Sequence[Pairing],
     slices = [slice(st, st + p.measurement.dim) for st, p in zip(starts, pairings, strict=True)]
     return Linearized(nu, H, cols, R, slices)
 
-def subtract_outer(P: Array, W: Array, block: int = UPDATE_BLOCK_ROWS) -> None:
-    """``P -= W W^T`` in place, by row blocks (``P`` ``(n, n)``, ``W`` ``(n, M)``).
-
-    Up to ``block`` rows numpy forms ``W W^T`` as a symmetric rank-M product, exactly
-    symmetric. By row blocks, entries ``(i, j)`` and ``(j, i)`` come from different matrix
-    product tiles and agree to round-off (1e-16 relative per update; :meth:`State.check`
-    allows 1e-9), the price of never holding an ``n x n`` temporary.
-    """
-    n = P.shape[0]
-    Wt = W.T
-    if n <= block:
-        P -= W @ Wt
-        return
-    for r in range(0, n, block):
-        P[r : r + block] -= W[r : r + block] @ Wt

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg import blas
 
 from cmlkernel import geometry as geo
 from cmlkernel.errors import CovarianceError, NonFiniteError, ShapeError, UnknownEntityError
@@ -96,7 +97,8 @@ class State:
     Args:
         robot_pose: initial robot pose ``(3,)`` (x m, y m, theta rad).
         robot_cov: its covariance ``(3, 3)``, symmetric positive semi-definite.
-        capacity: initial storage size (grows by doubling).
+        capacity: initial storage size (grows by a quarter, at least 16: the storage's
+            padding is work for :meth:`subtract_outer`).
     """
 
     def __init__(self, robot_pose: Array, robot_cov: Array, capacity: int = 64):
@@ -199,12 +201,43 @@ class State:
         idx = self.angle_indices
         self._x[idx] = geo.wrap_angle(self._x[idx])
 
+    def subtract_outer(self, W: Array, block: int = 192) -> None:
+        """``P -= W W^T`` in place, ``W`` ``(n, M)`` (the EKF's covariance update).
+
+        Up to ``block`` states numpy forms ``W W^T`` as a symmetric rank-M product, exactly
+        symmetric. Beyond, by blocks of storage rows: a block of whole rows of the storage
+        is contiguous memory, and numpy's in-place arithmetic runs 2-3x faster on that than
+        on the strided ``(n, n)`` view. The product is taken against ``W`` padded with zero
+        rows to the storage width, so the padding columns are left as they are; entries
+        ``(i, j)`` and ``(j, i)`` come from different product tiles and agree to round-off
+        (1e-16 relative per update; :meth:`check` allows 1e-9). No ``n x n`` temporary is
+        held.
+        """
+        n = self._n
+        if W.shape[0] != n:
+            raise ShapeError(f"W must have {n} rows, got {W.shape}")
+        if n <= block:
+            self.cov[:] -= W @ W.T
+            return
+        rows = self._P[:n]  # (n, capacity), C-contiguous
+        Wp = np.zeros((rows.shape[1], W.shape[1]), order="F")
+        Wp[:n] = W
+        Wb = np.ascontiguousarray(W)
+        for r in range(0, n, block):
+            # the block's transpose is Fortran-ordered: BLAS updates it in place,
+            # rows^T -= Wp W_r^T (no temporary)
+            c = rows[r : r + block].T
+            out = blas.dgemm(-1.0, Wp, Wb[r : r + block], beta=1.0, c=c, trans_b=1,
+                             overwrite_c=1)
+            if out is not c and not np.shares_memory(out, c):  # pragma: no cover
+                c[...] = out
+
     # ---- augmentation ------------------------------------------------------------------
     def _reserve(self, extra: int) -> None:
         need = self._n + extra
         if need <= self.capacity:
             return
-        cap = max(2 * self.capacity, need)
+        cap = max(self.capacity + max(self.capacity // 4, 16), need)
         x = np.zeros(cap)
         P = np.zeros((cap, cap))
         x[: self._n] = self._x[: self._n]

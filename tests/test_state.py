@@ -80,7 +80,8 @@ def test_random_add_remove_matches_reference(seed):
         assert order == [b[0] for b in ref.blocks]
         np.testing.assert_allclose(s.mean, ref.x, atol=1e-10)
         np.testing.assert_allclose(s.cov, ref.P, atol=1e-8)
-    assert s.reallocations <= int(np.ceil(np.log2(max(s.capacity, 4)))) + 1
+    # storage grows geometrically (by a quarter, at least 16), not per entity
+    assert s.reallocations <= int(np.ceil(np.log(s.capacity / 16) / np.log(1.25))) + 2
 
 
 def test_marginal_and_multi_remove():
@@ -138,3 +139,27 @@ def test_snapshot_is_independent():
     s.mean[:] += 1
     s.remove(f)
     assert snap.n == 5 and np.allclose(snap.mean, [0, 0, 0, 1, 1])
+
+
+@pytest.mark.parametrize("n_features,capacity", [(40, 100), (150, 400), (150, 303)])
+def test_subtract_outer_equals_the_dense_update(n_features, capacity):
+    """``P -= W W^T`` through the storage rows (above 192 states: whole padded rows) equals
+    the dense product, leaves the padding alone and keeps P symmetric."""
+    rng = np.random.default_rng(n_features)
+    s = State(np.zeros(3), np.eye(3) * 0.1, capacity=capacity)
+    for _ in range(n_features):
+        s.add(EntityKind.FEATURE, rng.normal(size=2), {ROBOT_ID: rng.normal(size=(2, 3))},
+              np.eye(2))
+    n = s.n
+    s._P[:n, n:] = 7.0  # padding: must stay as it is
+    W = rng.normal(size=(n, 5)) * 0.01
+    ref = s.cov - W @ W.T
+    s.subtract_outer(W)
+    np.testing.assert_allclose(s.cov, ref, rtol=0, atol=1e-12)
+    assert np.all(s._P[:n, n:] == 7.0)
+    if n <= 192:
+        np.testing.assert_array_equal(s.cov, s.cov.T)
+    else:
+        np.testing.assert_allclose(s.cov, s.cov.T, rtol=0, atol=1e-13)
+    with pytest.raises(ShapeError):
+        s.subtract_outer(W[:-1])
