@@ -61,6 +61,12 @@ def test_utias_fixture_with_smoothing_check(tmp_path):
     for k in ("ate_rmse_m", "heading_rmse_deg", "motion_chi2_per_dof", "consistent"):
         assert k in sm
     assert not any("nees" in k for k in sm)  # the smoother's trajectory has no NEES here
+    # the record holds the filter's final map: the smoother's map is compared with it and
+    # scored against the surveyed landmarks like the filter's
+    full = json.loads((out / "smoothing.json").read_text())
+    assert full["landmarks_compared"] == s["n_features_mapped"] > 0
+    assert np.isfinite(sm["landmark_mahalanobis_median"])
+    assert np.isfinite(sm["landmark_error_median_m"]) and "landmark_error_median_m" in s
     for f in ("record.jsonl", "smoothing.json", "smoothing_trajectory.tum"):
         assert (out / f).stat().st_size > 0
 

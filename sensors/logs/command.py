@@ -628,6 +628,7 @@ def run_events(
         cml.ekf.predict(tail)
         times.append(tail.time)
         poses.append(cml.state.robot.copy())
+    cml.finish_record()  # the final map, for a smoothing cross-check
 
     def arr(x: list[Any], shape: tuple[int, ...]) -> Array:
         return np.array(x, dtype=float).reshape((-1,) + shape)
@@ -892,7 +893,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_plot:
         _plot(out / "map.png", dataset, res, extras)
     if smoothing:
-        summary["smoothing"] = smoothing_figures(dataset, res, out, args)
+        summary["smoothing"] = smoothing_figures(dataset, res, out, args,
+                                                 extras.get("landmark_truth"))
     write_json(out / "summary.json", summary)
     print(format_summary(summary))
     print(f"outputs in {out}/")
@@ -900,12 +902,14 @@ def run(args: argparse.Namespace) -> int:
 
 
 def smoothing_figures(
-    dataset: Dataset, res: RunResult, out: Path, args: argparse.Namespace
+    dataset: Dataset, res: RunResult, out: Path, args: argparse.Namespace,
+    truth: dict[int, Array] | None = None,
 ) -> dict[str, Any]:
     """Cross-check the run with GTSAM smoothing (:func:`cmlkernel.smoothing.cross_check`,
     outputs beside the run's) and score the smoother's trajectory as the filter's is
     scored: against GPS (Victoria Park), Vicon (UTIAS, without NEES) or the corrected poses
-    (CARMEN). The smoother's poses at the reference times come from
+    (CARMEN), and with the surveyed landmarks ``truth`` its map as the filter's is. The
+    smoother's poses at the reference times come from
     :func:`cmlkernel.smoothing.smoothed_at`."""
     from cmlkernel.smoothing import cross_check, smoothed_at, summary_figures, write_cross_check
     from cmlkernel.smoothing_command import format_figures
@@ -931,11 +935,31 @@ def smoothing_figures(
         figures |= {k: v for k, v in gps_figures(sm).items() if k.startswith("ate")}
     elif dataset is Dataset.UTIAS:
         figures |= {k: v for k, v in truth_figures(sm).items() if "nees" not in k}
+        if truth:
+            figures |= smoothed_landmark_figures(check, sm, truth)
     elif dataset is Dataset.CARMEN:
         figures |= rpe_figures(sm) | {
             f"reference_{k}": v for k, v in truth_figures(sm).items() if "nees" not in k
         }
     return figures
+
+
+def smoothed_landmark_figures(check: Any, sm: RunResult, truth: dict[int, Array]
+                              ) -> dict[str, Any]:
+    """:func:`landmark_figures` of the smoother's map: the features of the filter's final
+    map (by the label each was created with), at the smoother's estimate, after the
+    smoothed trajectory's rigid alignment."""
+    align = truth_alignment(sm)
+    errs = []
+    for fid, lm in check.problem.landmarks.items():
+        if lm.ekf is None or lm.label is None or lm.label not in truth:
+            continue  # pruned before the end, or no surveyed landmark
+        p = geo.transform_point(align, check.landmarks[fid][0][:2])
+        errs.append(float(np.hypot(*(p - truth[lm.label]))))
+    if not errs:
+        return {}
+    return {"landmark_error_median_m": float(np.median(errs)),
+            "landmark_error_max_m": float(np.max(errs))}
 
 
 def _replace_run(cfg: Any, **kw: Any) -> Any:
@@ -976,6 +1000,7 @@ def execute(
             | association_figures(res, lm)
         )
         extras["landmarks"] = np.array(list(lm.values()))
+        extras["landmark_truth"] = lm
     elif dataset in (Dataset.CARMEN, Dataset.URG):
         if args.file is None:
             raise ConfigError(f"the {dataset.value} dataset needs the log FILE", "file")
