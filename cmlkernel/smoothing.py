@@ -954,9 +954,11 @@ def smoothed_at(check: CrossCheck, times: Array, ekf_at: Array) -> Array:
     estimates ``ekf_at`` ``(q, 3)`` at them (e.g. at GPS fixes or reference poses, which
     need not be graph poses).
 
-    Each time takes the last graph pose ``k`` at or before it (the first for earlier
+    Each time takes the last graph pose ``k`` strictly before it (the first for earlier
     times) and carries the smoother's pose on by the filter's motion since then,
-    ``s_k (+) ((-)e_k (+) e(t))``. Graph poses include every step with a pairing or an
+    ``s_k (+) ((-)e_k (+) e(t))``. Strictly: at equal times a log run sees the reference
+    before the observations (:func:`sensors.logs.common.merge_by_time`), so an estimate at
+    a step's own time is the one before that step's update. Graph poses include every step with a pairing or an
     initialization, so between two of them the filter only predicted and that motion is
     the compounded odometry the smoother's factor between them holds. A rigid
     displacement of the whole trajectory carries over exactly.
@@ -966,7 +968,7 @@ def smoothed_at(check: CrossCheck, times: Array, ekf_at: Array) -> Array:
     if t.shape != (e.shape[0],):
         raise ShapeError(f"times {t.shape} and estimates {e.shape} do not match")
     tk = np.array([p.time for p in check.problem.poses])
-    k = np.clip(np.searchsorted(tk, t, side="right") - 1, 0, tk.size - 1)
+    k = np.clip(np.searchsorted(tk, t, side="left") - 1, 0, tk.size - 1)
     return geo.compose(check.smoother_poses[k], geo.relative(check.ekf_poses[k], e))
 
 

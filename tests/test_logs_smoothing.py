@@ -47,6 +47,10 @@ def test_smoothed_at_moves_on_from_the_last_graph_pose():
     # pose there faces +y, so the motion goes up
     out = smoothed_at(check, np.array([0.5, 1.5]), np.array([[0.5, 0, 0], [2.0, 0, 0]]))
     np.testing.assert_allclose(out, [[0.5, 0, 0], [1.0, 1.5, np.pi / 2]], atol=1e-12)
+    # at a graph pose's own time the reference saw the estimate before that step's update
+    # (here 0.3 m short of it): it is carried from the pose before
+    pre = np.array([[0.7, 0.0, 0.0]])
+    np.testing.assert_allclose(smoothed_at(check, np.array([1.0]), pre), pre, atol=1e-12)
     with pytest.raises(ShapeError):
         smoothed_at(check, np.array([0.5]), np.zeros((2, 3)))
 
