@@ -259,7 +259,8 @@ class SmoothingProblem:
         landmarks_true: true landmark positions by label (simulation).
         n_regularized: number of covariances raised to the eigenvalue floor.
         source: where the record came from (for messages).
-        robust: the measurement factors' kernel and its threshold (from the config).
+        robust: the measurement factors' :class:`RobustKernel` (from the config).
+        robust_threshold: its threshold (standard deviations).
     """
 
     poses: list[GraphPose]
@@ -271,7 +272,8 @@ class SmoothingProblem:
     landmarks_true: dict[int, Array] = field(default_factory=dict)
     n_regularized: int = 0
     source: str = "run record"
-    robust: tuple[RobustKernel, float] = (RobustKernel.NONE, 1.345)
+    robust: RobustKernel = RobustKernel.NONE
+    robust_threshold: float = 1.345
 
     @staticmethod
     def pose_key(i: int) -> int:
@@ -526,7 +528,7 @@ def build_problem(
             lm.label = f.label
     lm_truth = {int(k): np.asarray(v, dtype=float) for k, v in record.landmarks_true.items()}
     return SmoothingProblem(poses, prior_mean, prior_cov, odometry, measurements, landmarks,
-                            lm_truth, n_reg, where, (cfg.robust, cfg.robust_threshold))
+                            lm_truth, n_reg, where, cfg.robust, cfg.robust_threshold)
 
 
 def _check_kind(ft: FeatureType, kind: Hashable, what: str, where: str) -> None:
@@ -565,7 +567,7 @@ def _is_point_range_bearing(name: str) -> bool:
 
 def custom_measurement_factor(
     ft: FeatureType, measurement: Measurement, pose_key: int, feature_key: int,
-    config: SmoothingConfig | None = None,
+    robust: RobustKernel = RobustKernel.NONE, threshold: float = 1.345,
 ) -> Any:
     """A ``gtsam.CustomFactor`` for ``measurement`` of a feature of type ``ft``.
 
@@ -579,7 +581,8 @@ def custom_measurement_factor(
         measurement: the measurement (kind, z, R, sensor pose on the robot).
         pose_key: key of the ``Pose2`` it was taken from.
         feature_key: key of the feature's vector ``(dim,)``.
-        config: its robust kernel (none by default).
+        robust, threshold: an M-estimator on the factor and its threshold (standard
+            deviations).
     """
     z = np.asarray(measurement.z, dtype=float)
     kind = measurement.kind
@@ -596,17 +599,17 @@ def custom_measurement_factor(
             jacobians[1] = np.asarray(pred.H_feature, dtype=float)
         return e
 
-    noise = _measurement_noise(np.asarray(measurement.R, dtype=float), config)
+    noise = _measurement_noise(np.asarray(measurement.R, dtype=float), robust, threshold)
     return gtsam.CustomFactor(noise, [pose_key, feature_key], error)
 
 
-def _measurement_noise(R: Array, config: SmoothingConfig | None) -> Any:
+def _measurement_noise(R: Array, robust: RobustKernel, threshold: float) -> Any:
     noise = gtsam.noiseModel.Gaussian.Covariance(R)
-    if config is None or config.robust is RobustKernel.NONE:
+    if robust is RobustKernel.NONE:
         return noise
     m = gtsam.noiseModel.mEstimator
-    est: Any = m.Huber if config.robust is RobustKernel.HUBER else m.Cauchy
-    return gtsam.noiseModel.Robust.Create(est.Create(config.robust_threshold), noise)
+    est: Any = m.Huber if robust is RobustKernel.HUBER else m.Cauchy
+    return gtsam.noiseModel.Robust.Create(est.Create(threshold), noise)
 
 
 _SWAP = np.array([[0.0, 1.0], [1.0, 0.0]])
@@ -614,18 +617,19 @@ _SWAP = np.array([[0.0, 1.0], [1.0, 0.0]])
 
 def measurement_factor(
     ft: FeatureType, measurement: Measurement, pose_key: int, feature_key: int,
-    config: SmoothingConfig | None = None,
+    robust: RobustKernel = RobustKernel.NONE, threshold: float = 1.345,
 ) -> Any:
     """The GTSAM factor of one measurement: ``BearingRangeFactor2D`` for a range-bearing
     measurement of a point-state type from an unmounted sensor, else a
-    :func:`custom_measurement_factor`; with ``config``'s robust kernel, if any."""
+    :func:`custom_measurement_factor`; with the M-estimator ``robust``, if any."""
     if (measurement.kind == MeasurementKind.RANGE_BEARING and not np.any(measurement.sensor)
             and _is_point_range_bearing(ft.name)):
         r, b = measurement.z
-        noise = _measurement_noise(_SWAP @ measurement.R @ _SWAP, config)
+        noise = _measurement_noise(_SWAP @ measurement.R @ _SWAP, robust, threshold)
         return gtsam.BearingRangeFactor2D(pose_key, feature_key, gtsam.Rot2(float(b)), float(r),
                                           noise)
-    return custom_measurement_factor(ft, measurement, pose_key, feature_key, config)
+    return custom_measurement_factor(ft, measurement, pose_key, feature_key, robust,
+                                     threshold)
 
 
 def _pose_noise(cov: Array, theta: float) -> Any:
@@ -651,7 +655,6 @@ def _batches(problem: SmoothingProblem) -> list[_Batch]:
     P = problem
     X, L = P.pose_key, P.landmark_key
     out: dict[int, _Batch] = {}
-    robust = SmoothingConfig(robust=P.robust[0], robust_threshold=P.robust[1])
 
     def batch(step: int) -> _Batch:
         b = out.get(step)
@@ -676,7 +679,8 @@ def _batches(problem: SmoothingProblem) -> list[_Batch]:
     for mf in P.measurements:
         ft = get_feature_type(mf.ftype)
         batch(mf.step).factors.append((measurement_factor(ft, mf.measurement, X(mf.pose),
-                                                          L(mf.feature_id), robust),
+                                                          L(mf.feature_id), P.robust,
+                                                          P.robust_threshold),
                                        FactorGroup.MEASUREMENT))
     last = 0
     ordered = [out[k] for k in sorted(out)]
@@ -958,9 +962,10 @@ def smoothed_at(check: CrossCheck, times: Array, ekf_at: Array) -> Array:
     times) and carries the smoother's pose on by the filter's motion since then,
     ``s_k (+) ((-)e_k (+) e(t))``. Strictly: at equal times a log run sees the reference
     before the observations (:func:`sensors.logs.common.merge_by_time`), so an estimate at
-    a step's own time is the one before that step's update. Graph poses include every step with a pairing or an
-    initialization, so between two of them the filter only predicted and that motion is
-    the compounded odometry the smoother's factor between them holds. A rigid
+    a step's own time is the one before that step's update. Graph poses include every
+    step with a pairing or an initialization, so between two of them the filter only
+    predicted and that motion is the compounded odometry the smoother's factor between
+    them holds. A rigid
     displacement of the whole trajectory carries over exactly.
     """
     t = np.asarray(times, dtype=float)
