@@ -965,8 +965,7 @@ def smoothed_at(check: CrossCheck, times: Array, ekf_at: Array) -> Array:
     a step's own time is the one before that step's update. Graph poses include every
     step with a pairing or an initialization, so between two of them the filter only
     predicted and that motion is the compounded odometry the smoother's factor between
-    them holds. A rigid
-    displacement of the whole trajectory carries over exactly.
+    them holds. A rigid displacement of the whole trajectory carries over exactly.
     """
     t = np.asarray(times, dtype=float)
     e = np.asarray(ekf_at, dtype=float).reshape(-1, 3)
