@@ -11,8 +11,9 @@ reader:
   sigma_range: 2.0          # m
   sigma_bearing: 0.07       # rad (4 deg)
   max_range: 50.0           # m; farther trees are dropped
-  # steering zero offset (and, with scale: true, gain error) as filter states: the trees
-  # fix them (+0.004 rad, +3.5 %), but the whole run follows GPS no better (1.63-2.36 m
+  # steering zero offset (and, with scale: true, gain error; with lateral: true, an error
+  # of the laser's lateral offset car.b) as filter states: the trees fix them (+0.004 rad,
+  # +3.5 %, b = 0.50 +- 0.02 m), but the whole run follows GPS no better (1.63-2.36 m
   # against 1.66 m, benchmarks/README.md), so off
   steer_bias:
     estimate: false
