@@ -785,17 +785,24 @@ def association_figures(
     return out
 
 
-def landmark_figures(res: RunResult, truth: dict[int, Array]) -> dict[str, Any]:
+def landmark_figures(
+    res: RunResult,
+    truth: dict[int, Array],
+    mapped: Sequence[tuple[int | None, Array]] | None = None,
+) -> dict[str, Any]:
     """Position errors of mapped features against surveyed landmarks (by the label the
     feature was created with), after the trajectory's rigid alignment
-    (``landmark_error_median_m``) and in the common frame (``..._unaligned_m``)."""
+    (``landmark_error_median_m``) and in the common frame (``..._unaligned_m``).
+    ``mapped``: ``(label, position)`` of the features to score (default the filter's
+    final map)."""
+    if mapped is None:
+        mapped = [(f.label, f.position[:2]) for f in res.cml.map()]
     align = truth_alignment(res)
     errs, raw = [], []
-    for f in res.cml.map():
-        if f.label is not None and f.label in truth:
-            p = f.position[:2]
-            raw.append(float(np.hypot(*(p - truth[f.label]))))
-            errs.append(float(np.hypot(*(geo.transform_point(align, p) - truth[f.label]))))
+    for label, p in mapped:
+        if label is not None and label in truth:
+            raw.append(float(np.hypot(*(p - truth[label]))))
+            errs.append(float(np.hypot(*(geo.transform_point(align, p) - truth[label]))))
     if not errs:
         return {}
     return {
@@ -803,7 +810,7 @@ def landmark_figures(res: RunResult, truth: dict[int, Array]) -> dict[str, Any]:
         "landmark_error_max_m": float(np.max(errs)),
         "landmark_error_median_unaligned_m": float(np.median(raw)),
         "n_landmarks_true": len(truth),
-        "n_landmarks_mapped_distinct": len({f.label for f in res.cml.map() if f.label is not None}),
+        "n_landmarks_mapped_distinct": len({lab for lab, _ in mapped if lab is not None}),
     }
 
 
@@ -935,31 +942,15 @@ def smoothing_figures(
         figures |= {k: v for k, v in gps_figures(sm).items() if k.startswith("ate")}
     elif dataset is Dataset.UTIAS:
         figures |= {k: v for k, v in truth_figures(sm).items() if "nees" not in k}
-        if truth:
-            figures |= smoothed_landmark_figures(check, sm, truth)
+        if truth:  # the filter's final map at the smoother's estimates
+            figures |= landmark_figures(sm, truth, [
+                (lm.label, check.landmarks[fid][0][:2])
+                for fid, lm in check.problem.landmarks.items() if lm.ekf is not None])
     elif dataset is Dataset.CARMEN:
         figures |= rpe_figures(sm) | {
             f"reference_{k}": v for k, v in truth_figures(sm).items() if "nees" not in k
         }
     return figures
-
-
-def smoothed_landmark_figures(check: Any, sm: RunResult, truth: dict[int, Array]
-                              ) -> dict[str, Any]:
-    """:func:`landmark_figures` of the smoother's map: the features of the filter's final
-    map (by the label each was created with), at the smoother's estimate, after the
-    smoothed trajectory's rigid alignment."""
-    align = truth_alignment(sm)
-    errs = []
-    for fid, lm in check.problem.landmarks.items():
-        if lm.ekf is None or lm.label is None or lm.label not in truth:
-            continue  # pruned before the end, or no surveyed landmark
-        p = geo.transform_point(align, check.landmarks[fid][0][:2])
-        errs.append(float(np.hypot(*(p - truth[lm.label]))))
-    if not errs:
-        return {}
-    return {"landmark_error_median_m": float(np.median(errs)),
-            "landmark_error_max_m": float(np.max(errs))}
 
 
 def _replace_run(cfg: Any, **kw: Any) -> Any:
