@@ -47,6 +47,24 @@ def add_options(p: argparse.ArgumentParser) -> None:
                    help="cross-check: the kernel's threshold in standard deviations")
 
 
+def require_check(args: argparse.Namespace) -> None:
+    """Refuse the cross-check options of ``cml simulate`` / ``cml run`` without
+    ``--smoothing-check`` (they would be ignored)."""
+    if getattr(args, "smoothing_check", False):
+        return
+    given = [flag for flag, on in (
+        ("--every-step", getattr(args, "every_step", False)),
+        ("--no-isam2", getattr(args, "no_isam2", False)),
+        ("--robust", getattr(args, "robust", "none") != "none"),
+        ("--robust-threshold", getattr(args, "robust_threshold", 1.345) != 1.345),
+    ) if on]
+    if given:
+        from cmlkernel.errors import ConfigError
+
+        verb = "needs" if len(given) == 1 else "need"
+        raise ConfigError(f"{', '.join(given)} {verb} --smoothing-check", given[0].lstrip("-"))
+
+
 def smoothing_config(args: argparse.Namespace) -> Any:
     """The :class:`~cmlkernel.smoothing.SmoothingConfig` of the command-line options."""
     from cmlkernel.smoothing import PoseSelection, RobustKernel, SmoothingConfig

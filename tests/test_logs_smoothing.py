@@ -111,3 +111,13 @@ def test_real_victoria_park_smoothed_ate_matches_the_smoothed_trajectory(real_da
     # the filter's own figure is still the top-level one, and the two differ
     assert s["ate_vs_gps_m"] != sm["ate_vs_gps_m"]
     assert sm["motion_chi2_per_dof"] > 0
+
+
+@pytest.mark.parametrize("command", [["demo"], ["run", "--dataset", "utias", "--robot", "1",
+                                                "--data-dir", str(FIX / "utias")]])
+def test_cross_check_options_need_the_check(tmp_path, capsys, command):
+    code = main([*command, "--out", str(tmp_path / "o"), "--robust", "cauchy", "--no-isam2"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1
+    assert "--no-isam2, --robust need --smoothing-check" in err
+    assert not (tmp_path / "o").exists()

@@ -48,6 +48,7 @@ from cmlkernel.metrics import align_rigid, ate_rmse, relative_pose_errors
 from cmlkernel.outputs import plot_map, write_json, write_tum
 from cmlkernel.pipeline import Cml, FilterConfig, ImmediateInitializer
 from cmlkernel.smoothing_command import add_options as add_smoothing_options
+from cmlkernel.smoothing_command import require_check
 from cmlkernel.state import EntityKind, State
 from cmlkernel.types import (
     Detections,
@@ -874,6 +875,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_run_config(dataset, args.config)
     if args.max_time is not None:
         cfg = _replace_run(cfg, max_time=args.max_time)
+    require_check(args)
     smoothing = bool(getattr(args, "smoothing_check", False))
     if smoothing:
         if dataset is Dataset.VICTORIA_PARK and cfg.reader.steer_bias.estimate:

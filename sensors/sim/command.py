@@ -15,6 +15,7 @@ from typing import Any
 from cmlkernel.config import save_yaml
 from cmlkernel.outputs import plot_map, write_json, write_tum
 from cmlkernel.smoothing_command import add_options as add_smoothing_options
+from cmlkernel.smoothing_command import require_check
 from cmlkernel.smoothing_command import simulation_hook as smoothing_hook
 from sensors.sim.scenario import Scenario, load_scenario
 
@@ -63,6 +64,7 @@ def run_simulate(args: argparse.Namespace) -> int:
 def _run(sc: Scenario, out: Path, args: argparse.Namespace) -> int:
     from sensors.sim.run import simulate
 
+    require_check(args)
     out.mkdir(parents=True, exist_ok=True)
     stale = out / "summary.json"
     if stale.exists():
