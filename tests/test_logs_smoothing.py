@@ -121,3 +121,20 @@ def test_cross_check_options_need_the_check(tmp_path, capsys, command):
     assert code == 2 and len(err.splitlines()) == 1
     assert "--no-isam2, --robust need --smoothing-check" in err
     assert not (tmp_path / "o").exists()
+
+
+def test_carmen_fixture_with_smoothing_check(tmp_path):
+    """A line-map run: custom GTSAM factors of the line type; the smoother scored against
+    the corrected poses like the filter (relative pose errors and the reference ATE)."""
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("frontend:\n  kind: clusters\n  max_cluster_size: 10.0\n  min_points: 1\n")
+    out = tmp_path / "carmen"
+    code = main(["run", "--dataset", "carmen", str(FIX / "carmen" / "small.log"), "--config",
+                 str(cfg), "--out", str(out), "--no-progress", "--no-plot", "--smoothing-check",
+                 "--no-isam2"])
+    assert code == 0
+    s = json.loads((out / "summary.json").read_text())
+    sm = s["smoothing"]
+    assert sm["reference_n_truth_poses"] == s["reference_n_truth_poses"] == 2
+    assert np.isfinite(sm["reference_ate_rmse_m"])
+    assert not any("nees" in k for k in sm)
