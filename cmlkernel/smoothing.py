@@ -104,6 +104,11 @@ class PoseSelection(str, Enum):
     EVERY_STEP = "every_step"  #: every recorded step (with motion)
 
 
+#: default threshold of the robust kernels (standard deviations): Huber's 95 % efficiency
+#: under Gaussian noise
+ROBUST_THRESHOLD = 1.345
+
+
 @unique
 class RobustKernel(str, Enum):
     """M-estimator on the measurement factors (GTSAM ``noiseModel.mEstimator``)."""
@@ -175,7 +180,7 @@ class SmoothingConfig:
     max_fraction_outside: float = 0.05
     marginal_chunk: int = 128
     robust: RobustKernel = RobustKernel.NONE
-    robust_threshold: float = 1.345
+    robust_threshold: float = ROBUST_THRESHOLD
 
     def __post_init__(self) -> None:
         self.poses = PoseSelection(self.poses)
@@ -273,7 +278,7 @@ class SmoothingProblem:
     n_regularized: int = 0
     source: str = "run record"
     robust: RobustKernel = RobustKernel.NONE
-    robust_threshold: float = 1.345
+    robust_threshold: float = ROBUST_THRESHOLD
 
     @staticmethod
     def pose_key(i: int) -> int:
@@ -567,7 +572,7 @@ def _is_point_range_bearing(name: str) -> bool:
 
 def custom_measurement_factor(
     ft: FeatureType, measurement: Measurement, pose_key: int, feature_key: int,
-    robust: RobustKernel = RobustKernel.NONE, threshold: float = 1.345,
+    robust: RobustKernel = RobustKernel.NONE, threshold: float = ROBUST_THRESHOLD,
 ) -> Any:
     """A ``gtsam.CustomFactor`` for ``measurement`` of a feature of type ``ft``.
 
@@ -617,7 +622,7 @@ _SWAP = np.array([[0.0, 1.0], [1.0, 0.0]])
 
 def measurement_factor(
     ft: FeatureType, measurement: Measurement, pose_key: int, feature_key: int,
-    robust: RobustKernel = RobustKernel.NONE, threshold: float = 1.345,
+    robust: RobustKernel = RobustKernel.NONE, threshold: float = ROBUST_THRESHOLD,
 ) -> Any:
     """The GTSAM factor of one measurement: ``BearingRangeFactor2D`` for a range-bearing
     measurement of a point-state type from an unmounted sensor, else a

@@ -43,8 +43,9 @@ def add_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robust", choices=["none", "huber", "cauchy"], default="none",
                    help="cross-check: robust kernel on the measurement factors (no residual "
                    "test then)")
-    p.add_argument("--robust-threshold", type=float, default=1.345,
-                   help="cross-check: the kernel's threshold in standard deviations")
+    p.add_argument("--robust-threshold", type=float, default=None,
+                   help="cross-check: the kernel's threshold in standard deviations "
+                   "(default 1.345, Huber's)")
 
 
 def require_check(args: argparse.Namespace) -> None:
@@ -56,7 +57,7 @@ def require_check(args: argparse.Namespace) -> None:
         ("--every-step", getattr(args, "every_step", False)),
         ("--no-isam2", getattr(args, "no_isam2", False)),
         ("--robust", getattr(args, "robust", "none") != "none"),
-        ("--robust-threshold", getattr(args, "robust_threshold", 1.345) != 1.345),
+        ("--robust-threshold", getattr(args, "robust_threshold", None) is not None),
     ) if on]
     if given:
         from cmlkernel.errors import ConfigError
@@ -67,14 +68,20 @@ def require_check(args: argparse.Namespace) -> None:
 
 def smoothing_config(args: argparse.Namespace) -> Any:
     """The :class:`~cmlkernel.smoothing.SmoothingConfig` of the command-line options."""
-    from cmlkernel.smoothing import PoseSelection, RobustKernel, SmoothingConfig
+    from cmlkernel.smoothing import (
+        ROBUST_THRESHOLD,
+        PoseSelection,
+        RobustKernel,
+        SmoothingConfig,
+    )
 
+    threshold = getattr(args, "robust_threshold", None)
     return SmoothingConfig(
         poses=PoseSelection.EVERY_STEP if getattr(args, "every_step", False)
         else PoseSelection.KEYFRAMES,
         isam2=not getattr(args, "no_isam2", False),
         robust=RobustKernel(getattr(args, "robust", "none")),
-        robust_threshold=getattr(args, "robust_threshold", 1.345))
+        robust_threshold=ROBUST_THRESHOLD if threshold is None else threshold)
 
 
 def format_figures(figures: dict[str, Any]) -> str:

@@ -921,12 +921,11 @@ def smoothing_figures(
     smoother's poses at the reference times come from
     :func:`cmlkernel.smoothing.smoothed_at`."""
     from cmlkernel.smoothing import cross_check, smoothed_at, summary_figures, write_cross_check
-    from cmlkernel.smoothing_command import format_figures
-    from cmlkernel.smoothing_command import smoothing_config as config_of
+    from cmlkernel.smoothing_command import format_figures, smoothing_config
 
     if res.cml.record is None:  # pragma: no cover - run() turns the record on
         raise ConfigError("the run kept no record to cross-check", "run.record")
-    check = cross_check(res.cml.record, config_of(args), source=str(out / "record.jsonl"))
+    check = cross_check(res.cml.record, smoothing_config(args), source=str(out / "record.jsonl"))
     write_cross_check(check, out, plot=not getattr(args, "no_plot", False))
     print("smoothing cross-check:")
     print(format_figures(check.figures))
