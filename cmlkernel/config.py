@@ -18,6 +18,7 @@ from __future__ import annotations
 import collections.abc
 import dataclasses
 import enum
+import sys
 import types
 import typing
 from collections.abc import Mapping
@@ -232,7 +233,10 @@ def read_mapping(path: str | Path) -> dict[str, Any]:
     except OSError as e:
         raise ConfigError(f"cannot read: {e.strerror}", source=str(path)) from None
     if path.suffix == ".toml":
-        import tomllib
+        if sys.version_info >= (3, 11):
+            import tomllib
+        else:  # pragma: no cover - Python 3.10 reads TOML with tomli, the same parser
+            import tomli as tomllib
 
         try:
             data = tomllib.loads(text)

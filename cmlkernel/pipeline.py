@@ -342,6 +342,14 @@ class Cml:
         return self.record
 
     # ---- results ---------------------------------------------------------------------
+    def robot_pose(self) -> Array:
+        """The robot's estimated pose ``(x, y, phi)`` in the map frame (m, m, rad), a copy."""
+        return self.state.robot.copy()
+
+    def robot_cov(self) -> Array:
+        """The ``(3, 3)`` marginal covariance of :meth:`robot_pose`, a copy."""
+        return self.state.marginal([ROBOT_ID])[1]
+
     def map(self) -> list[MappedFeature]:
         """The features of the map with their marginal covariances."""
         s = self.state

@@ -1,1 +1,46 @@
-"""Simulators: worlds, true trajectories, sensors and the scenario runner."""
+"""Simulators: worlds, true trajectories, sensors and the scenario runner.
+
+From Python, a scenario is a mapping in the schema of the scenario files::
+
+    from sensors.sim import scenario_from_mapping, simulate
+
+    scenario = scenario_from_mapping({"world": {...}, "trajectory": {...}, "sensors": [...]})
+    result = simulate(scenario)          # a SimulationResult: the Cml, the truth, the scores
+
+Names are resolved on first use, so importing a submodule stays light.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+_EXPORTS: dict[str, str] = {
+    "Scenario": "sensors.sim.scenario",
+    "load_scenario": "sensors.sim.scenario",
+    "scenario_from_mapping": "sensors.sim.scenario",
+    "simulate": "sensors.sim.run",
+    "SimulationResult": "sensors.sim.run",
+    "World": "sensors.sim.world",
+    "WorldConfig": "sensors.sim.world",
+}
+
+__all__ = list(_EXPORTS)
+
+if TYPE_CHECKING:
+    from sensors.sim.run import SimulationResult, simulate
+    from sensors.sim.scenario import Scenario, load_scenario, scenario_from_mapping
+    from sensors.sim.world import World, WorldConfig
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'sensors.sim' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
