@@ -65,3 +65,12 @@ def test_readme_feature_type_jacobians_match_finite_differences() -> None:
     finally:
         for name in set(_REGISTRY) - before:
             _REGISTRY.pop(name)
+
+
+def test_cli_reference_matches_the_parser() -> None:
+    from cmlkernel.cli_reference import END, START, render, splice
+
+    text = README.read_text(encoding="utf-8")
+    assert START in text and END in text
+    assert splice(text, render()) == text, (
+        "README's CLI reference is stale: python -m cmlkernel.cli_reference --write README.md")
