@@ -72,7 +72,15 @@ _EXPORTS: dict[str, str] = {
     "AssociationError": "cmlkernel.errors",
 }
 
-__all__ = ["__version__", *_EXPORTS]
+__all__ = [
+    "__version__", "Cml", "FilterConfig", "StepReport", "StepTruth", "MappedFeature",
+    "Measurement", "MeasurementKind", "Odometry", "Velocity", "Pairing", "FeatureType",
+    "Prediction", "Initialization", "register_feature", "feature_types", "State",
+    "EntityKind", "ROBOT_ID", "nees", "nis", "pose_nees", "chi2_bound", "anees",
+    "anees_bounds", "CmlError", "ConfigError", "DataFormatError", "ShapeError",
+    "NonFiniteError", "CovarianceError", "UnknownEntityError", "UnknownFeatureTypeError",
+    "AssociationError",
+]
 
 if TYPE_CHECKING:  # what a type checker sees; at run time the names load lazily
     from cmlkernel.consistency import anees, anees_bounds, chi2_bound, nees, nis, pose_nees

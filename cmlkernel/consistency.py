@@ -7,6 +7,8 @@ degrees of freedom, giving the two-sided bounds of Bar-Shalom et al. (2001, sect
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import cho_factor, cho_solve
@@ -53,15 +55,33 @@ def nis(innovation: ArrayLike, S: ArrayLike) -> float:
     return mahalanobis2(innovation, S)
 
 
-def chi2_bound(dof: int, probability: float = 0.95) -> float:
-    """One-sided bound: ``P(chi2_dof <= bound) = probability``."""
-    return float(chi2.ppf(probability, dof))
+def chi2_bound(dof: ArrayLike, probability: float = 0.95) -> Any:
+    """One-sided bound: ``P(chi2_dof <= bound) = probability``; a float for a scalar
+    ``dof``, an array for an array of dofs."""
+    b = chi2.ppf(probability, dof)
+    return float(b) if np.ndim(b) == 0 else np.asarray(b, dtype=float)
+
+
+def mean_chi2_bounds(dof: ArrayLike, count: ArrayLike, probability: float = 0.95) -> Any:
+    """Two-sided ``probability`` bounds of ``X / count`` for ``X`` chi-square with ``dof``
+    degrees of freedom: ``chi2.ppf((1 -+ p) / 2, dof) / count`` (Bar-Shalom et al. 2001,
+    section 5.4). An ANEES of ``N`` runs of a ``d``-dof error has ``dof = N d`` and
+    ``count = N``; a NIS per degree of freedom has ``count = dof``. Floats or arrays, as
+    given; NaN where ``dof`` or ``count`` is not positive."""
+    dof_a = np.asarray(dof, dtype=float)
+    n = np.asarray(count, dtype=float)
+    ok = (dof_a > 0) & (n > 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        lo = np.where(ok, chi2.ppf((1 - probability) / 2, np.where(ok, dof_a, 1)) / n, np.nan)
+        hi = np.where(ok, chi2.ppf((1 + probability) / 2, np.where(ok, dof_a, 1)) / n, np.nan)
+    if lo.ndim == 0:
+        return float(lo), float(hi)
+    return lo, hi
 
 
 def anees_bounds(runs: int, dof: int, probability: float = 0.95) -> tuple[float, float]:
     """Two-sided bounds of the NEES averaged over ``runs`` runs of a ``dof``-dof error."""
-    lo = chi2.ppf((1 - probability) / 2, runs * dof) / runs
-    hi = chi2.ppf((1 + probability) / 2, runs * dof) / runs
+    lo, hi = mean_chi2_bounds(runs * dof, runs, probability)
     return float(lo), float(hi)
 
 

@@ -44,9 +44,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.stats import chi2
 
-from cmlkernel.consistency import anees_bounds
+from cmlkernel.consistency import anees_bounds, chi2_bound, mean_chi2_bounds
 from cmlkernel.errors import CmlError, ConfigError, DataFormatError
 
 Array = NDArray[np.float64]
@@ -493,12 +492,8 @@ def anees_bounds_for_counts(counts: ArrayLike, dof: int,
     ``dof``-dof error: ``chi2.ppf((1 -+ p) / 2, n dof) / n`` (Bar-Shalom et al. 2001,
     section 5.4). NaN where the count is 0."""
     n = np.asarray(counts, dtype=float)
-    lo = np.full(n.shape, np.nan)
-    hi = np.full(n.shape, np.nan)
-    ok = n > 0
-    lo[ok] = chi2.ppf((1 - probability) / 2, n[ok] * dof) / n[ok]
-    hi[ok] = chi2.ppf((1 + probability) / 2, n[ok] * dof) / n[ok]
-    return lo, hi
+    lo, hi = mean_chi2_bounds(n * dof, n, probability)
+    return np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
 
 
 def _stack(runs: Sequence[Mapping[str, np.ndarray]], key: str, width: int) -> Array:
@@ -581,18 +576,14 @@ def variant_statistics(runs: Sequence[Mapping[str, np.ndarray]],
         all_nis.append(u)
     with np.errstate(invalid="ignore", divide="ignore"):
         anis = np.where(dof_sum > 0, nis_sum / np.maximum(dof_sum, 1), np.nan)
-    lo_n = np.full(width, np.nan)
-    hi_n = np.full(width, np.nan)
-    has = dof_sum > 0
-    lo_n[has] = chi2.ppf((1 - probability) / 2, dof_sum[has]) / dof_sum[has]
-    hi_n[has] = chi2.ppf((1 + probability) / 2, dof_sum[has]) / dof_sum[has]
+    lo_n, hi_n = mean_chi2_bounds(dof_sum, dof_sum, probability)
     out.update(anis=anis, count_nis_dof=dof_sum, lo_nis=lo_n, hi_nis=hi_n)
     share = _share(anis, lo_n, hi_n)
     U = np.concatenate(all_nis) if all_nis else np.zeros((0, 3))
     summary.update(nis_inside=share["inside"], nis_above=share["above"],
                    nis_below=share["below"], nis_updates=int(U.shape[0]),
                    nis_per_dof=float(U[:, 1].sum() / U[:, 2].sum()) if U.size else math.nan,
-                   nis_single_inside=float(np.mean(U[:, 1] <= chi2.ppf(probability, U[:, 2])))
+                   nis_single_inside=float(np.mean(U[:, 1] <= chi2_bound(U[:, 2], probability)))
                    if U.size else math.nan)
     # RMS errors across runs and the filter's own mean 2-sigma
     if "error" in runs[0] and "cov_diag" in runs[0]:

@@ -69,11 +69,10 @@ from typing import Any
 import gtsam
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import chi2
 
 from cmlkernel import geometry as geo
 from cmlkernel.config import coerce_enum, require
-from cmlkernel.consistency import mahalanobis2
+from cmlkernel.consistency import chi2_bound, mahalanobis2, mean_chi2_bounds
 from cmlkernel.errors import (
     CmlError,
     CovarianceError,
@@ -924,11 +923,7 @@ def residual_tests(
     out = {}
     for g in FactorGroup:
         dof = dims[g] - lev[g]
-        if dof > 0:
-            bounds = (float(chi2.ppf((1 - probability) / 2, dof) / dof),
-                      float(chi2.ppf((1 + probability) / 2, dof) / dof))
-        else:
-            bounds = (float("nan"), float("nan"))
+        bounds = mean_chi2_bounds(dof, dof, probability)
         out[g] = ResidualTest(g, chi[g], dims[g], lev[g], dof, bounds)
     return out
 
@@ -1076,7 +1071,7 @@ def _figures(
     # final pose: EKF minus smoother under the smoother's marginal
     diff = geo.pose_difference(ekf[-1], smoother[-1])
     d_final = _safe_mahalanobis(diff, final_cov)
-    bound3 = float(np.sqrt(chi2.ppf(prob, 3)))
+    bound3 = float(np.sqrt(chi2_bound(3, prob)))
     # landmarks
     rows = []
     d_lm = []
@@ -1089,7 +1084,7 @@ def _figures(
         dl = _landmark_diff(ft, lm.ekf, xs)
         d = _safe_mahalanobis(dl, Cs)
         d_lm.append(d)
-        outside += int(d > np.sqrt(chi2.ppf(prob, ft.dim)))
+        outside += int(d > np.sqrt(chi2_bound(ft.dim, prob)))
         rows.append({"feature_id": fid, "ftype": lm.ftype, "label": lm.label,
                      "ekf": lm.ekf, "smoother": xs, "ekf_minus_smoother": dl,
                      "mahalanobis": d,
@@ -1286,7 +1281,7 @@ def plot_cross_check(path: str | Path, check: CrossCheck) -> Path:
     fig, (ax, az) = plt.subplots(1, 2, figsize=(14, 6.5),
                                  gridspec_kw={"width_ratios": [1.7, 1.0]})
     prob = check.config.probability
-    k2 = float(np.sqrt(chi2.ppf(prob, 2)))
+    k2 = float(np.sqrt(chi2_bound(2, prob)))
     ok = np.all(np.isfinite(check.truth), axis=1)
     if ok.any():
         ax.plot(check.truth[ok, 0], check.truth[ok, 1], color="k", lw=1, label="truth")

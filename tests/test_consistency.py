@@ -76,3 +76,18 @@ def test_understated_noise_is_detected_as_inconsistent():
     sc.robot.filter_noise_scale = 1 / 3
     res = simulate(sc, record=False, keep_cml=False)
     assert res.summary()["robot_nees_mean"] > 3 * 3.0
+
+
+def test_mean_chi2_bounds_agree_with_anees_bounds_and_the_quantiles() -> None:
+    from scipy.stats import chi2
+
+    from cmlkernel.consistency import anees_bounds, chi2_bound, mean_chi2_bounds
+
+    assert anees_bounds(50, 3) == pytest.approx((2.36, 3.72), abs=0.01)  # Bar-Shalom's table
+    assert anees_bounds(50, 2) == pytest.approx((1.48, 2.59), abs=0.01)
+    lo, hi = mean_chi2_bounds(np.array([0.0, 6.0, 150.0]), np.array([0.0, 2.0, 50.0]))
+    assert np.isnan(lo[0]) and np.isnan(hi[0])
+    assert lo[2] == pytest.approx(anees_bounds(50, 3)[0])
+    assert hi[1] == pytest.approx(chi2.ppf(0.975, 6) / 2)
+    np.testing.assert_allclose(chi2_bound(np.array([2, 3])), chi2.ppf(0.95, [2, 3]))
+    assert isinstance(chi2_bound(3), float)

@@ -21,12 +21,14 @@ def _python_blocks() -> list[str]:
 def test_public_api_names_resolve() -> None:
     assert cmlkernel.__version__
     assert cmlkernel.__doc__
+    assert set(cmlkernel.__all__) == {"__version__", *cmlkernel._EXPORTS}
     for name in cmlkernel.__all__:
         assert getattr(cmlkernel, name) is not None, name
     with pytest.raises(AttributeError):
         cmlkernel.no_such_name  # noqa: B018
     import sensors.sim
 
+    assert set(sensors.sim.__all__) == set(sensors.sim._EXPORTS)
     for name in sensors.sim.__all__:
         assert getattr(sensors.sim, name) is not None, name
 

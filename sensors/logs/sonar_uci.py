@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from cmlkernel.errors import ConfigError
+from cmlkernel.geometry import wrap_angle
 from sensors.logs.common import (
     Array,
     BadLine,
@@ -74,7 +75,7 @@ class UciSonarConfig:
         """Transducer poses ``(n, 3)`` on the robot (x m, y m, heading rad)."""
         k = np.arange(self.n_sensors)
         h = (-1.0 if self.clockwise else 1.0) * k * (2 * np.pi / self.n_sensors)
-        h = (h + np.pi) % (2 * np.pi) - np.pi
+        h = wrap_angle(h)
         return np.stack([self.ring_radius * np.cos(h), self.ring_radius * np.sin(h), h], -1)
 
     def model(self) -> SonarRingModel:

@@ -25,7 +25,10 @@ _EXPORTS: dict[str, str] = {
     "WorldConfig": "sensors.sim.world",
 }
 
-__all__ = list(_EXPORTS)
+__all__ = [
+    "Scenario", "load_scenario", "scenario_from_mapping", "simulate", "SimulationResult",
+    "World", "WorldConfig",
+]
 
 if TYPE_CHECKING:
     from sensors.sim.run import SimulationResult, simulate
