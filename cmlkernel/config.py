@@ -101,6 +101,11 @@ def _convert(value: Any, tp: Any, path: str) -> Any:
                 errors.append(e)
         if len(errors) == 1:
             raise errors[0]
+        # a mapping given where one alternative is a dataclass: that one's error names the key
+        shaped = [e for a, e in zip([a for a in args if a is not type(None)], errors)
+                  if isinstance(value, Mapping) and dataclasses.is_dataclass(a)]
+        if len(shaped) == 1:
+            raise shaped[0]
         names = " or ".join(_type_name(a) for a in args if a is not type(None))
         raise ConfigError(f"expected {names}, got {value!r}", path)
     if origin is typing.Literal:

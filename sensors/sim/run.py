@@ -25,7 +25,7 @@ from cmlkernel.pipeline import Cml, MappedFeature, StepReport, StepTruth
 from cmlkernel.state import Entity
 from cmlkernel.types import Measurement, Pairing
 from sensors.sim.scenario import Scenario
-from sensors.sim.trajectory import Trajectory, generate
+from sensors.sim.trajectory import Trajectory, first_lap, generate
 from sensors.sim.world import World
 
 Array = NDArray[np.float64]
@@ -236,8 +236,9 @@ def simulate(
     """
     seq = np.random.SeedSequence(scenario.seed)
     world_ss, motion_ss, *sensor_ss = seq.spawn(2 + len(scenario.sensors))
-    world = World.build(scenario.world, np.random.default_rng(world_ss))
     traj = generate(scenario.trajectory)
+    world = World.build(scenario.world, np.random.default_rng(world_ss),
+                        path=first_lap(traj, scenario.trajectory))
     dt = traj.dt
     sensors = [c.make(world) for c in scenario.sensors]
     sensor_rngs = [np.random.default_rng(s) for s in sensor_ss]

@@ -1,4 +1,6 @@
-"""True robot trajectories: a waypoint loop or a circle, driven by unicycle controls.
+"""True robot trajectories: a waypoint loop, a circle or a family of
+:mod:`sensors.sim.generator` (rectangle, lawnmower, figure eight), driven by unicycle
+controls.
 
 The true motion integrates exact constant-``(v, omega)`` arcs
 (:func:`cmlkernel.geometry.unicycle_increment`) over each step, so a filter fed the
@@ -7,6 +9,7 @@ measured speeds with the right noise has exactly the process model of the truth.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,6 +17,7 @@ from numpy.typing import NDArray
 
 from cmlkernel import geometry as geo
 from cmlkernel.config import require
+from sensors.sim.generator import FigureEightConfig, LawnmowerConfig, RectangleConfig
 
 Array = NDArray[np.float64]
 
@@ -27,15 +31,22 @@ class CircleConfig:
         require(self.radius > 0, "radius", f"must be > 0, got {self.radius}")
 
 
+#: the trajectory keys of which exactly one is given
+SHAPES = ("waypoints", "circle", "rectangle", "lawnmower", "figure_eight")
+
+
 @dataclass
 class TrajectoryConfig:
-    """The scenario's ``trajectory`` key: ``waypoints`` (a closed loop through them) or
-    ``circle``; ``speed`` (m/s), ``loops``, ``dt`` (s) per step. Waypoint following uses a
+    """The scenario's ``trajectory`` key: exactly one of ``waypoints`` (a closed loop
+    through them), ``circle``, ``rectangle``, ``lawnmower`` or ``figure_eight``; ``speed`` (m/s), ``loops``, ``dt`` (s) per step. Waypoint following uses a
     proportional heading controller with gain ``turn_gain`` (1/s) and at most ``max_turn_deg``
     (deg/s); a waypoint counts as reached within ``switch_distance`` (m)."""
 
     waypoints: list[tuple[float, float]] | None = None
     circle: CircleConfig | None = None
+    rectangle: RectangleConfig | None = None
+    lawnmower: LawnmowerConfig | None = None
+    figure_eight: FigureEightConfig | None = None
     speed: float = 1.0
     loops: float = 1.0
     dt: float = 0.1
@@ -45,8 +56,9 @@ class TrajectoryConfig:
     max_steps: int | None = None
 
     def __post_init__(self) -> None:
-        require((self.waypoints is None) != (self.circle is None), "waypoints",
-                "give exactly one of waypoints or circle")
+        given = [k for k in SHAPES if getattr(self, k) is not None]
+        require(len(given) == 1, "waypoints",
+                f"give exactly one of {', '.join(SHAPES)}; got {', '.join(given) or 'none'}")
         if self.waypoints is not None:
             require(len(self.waypoints) >= 2, "waypoints",
                     f"needs at least 2 waypoints, got {len(self.waypoints)}")
@@ -74,6 +86,15 @@ class Trajectory:
         return np.arange(self.poses.shape[0], dtype=np.float64) * self.dt
 
 
+def first_lap(trajectory: Trajectory, config: TrajectoryConfig) -> Array:
+    """Positions ``(P, 2)`` of the first of ``config.loops`` laps (the whole path when
+    there is at most one)."""
+    n = trajectory.poses.shape[0]
+    if config.loops > 1:
+        n = min(n, int(math.ceil(n / config.loops)) + 1)
+    return trajectory.poses[:n, :2]
+
+
 def generate(config: TrajectoryConfig) -> Trajectory:
     """The true trajectory of ``config`` (deterministic)."""
     dt = config.dt
@@ -86,7 +107,18 @@ def generate(config: TrajectoryConfig) -> Trajectory:
         controls = np.tile([config.speed, config.speed / r], (steps, 1))
         start = np.array([cx, cy - r, 0.0])
         return _integrate(start, controls, dt)
-    wp = np.asarray(config.waypoints, dtype=float)
+    if config.figure_eight is not None:
+        controls = config.figure_eight.controls(config.speed, config.loops, dt)
+        if config.max_steps is not None:
+            controls = controls[: config.max_steps]
+        cx, cy = config.figure_eight.center
+        return _integrate(np.array([cx, cy, 0.0]), controls, dt)
+    if config.rectangle is not None:
+        wp = np.asarray(config.rectangle.waypoints(), dtype=float)
+    elif config.lawnmower is not None:
+        wp = np.asarray(config.lawnmower.waypoints(), dtype=float)
+    else:
+        wp = np.asarray(config.waypoints, dtype=float)
     heading = np.arctan2(*(wp[1] - wp[0])[::-1])
     pose = np.array([wp[0, 0], wp[0, 1], heading])
     lap_len = float(np.sum(np.hypot(*np.diff(np.vstack([wp, wp[:1]]), axis=0).T)))
@@ -95,6 +127,8 @@ def generate(config: TrajectoryConfig) -> Trajectory:
         limit = min(limit, config.max_steps)
     target, laps = 1, 0.0
     max_w = np.deg2rad(config.max_turn_deg)
+    # a long step (dt up to 1 s) must not turn past the target heading: gain * dt <= 1
+    gain = min(config.turn_gain, 1.0 / dt)
     pose_list: list[Array] = [pose]
     control_list: list[Array] = []
     n_wp = len(wp)
@@ -107,7 +141,7 @@ def generate(config: TrajectoryConfig) -> Trajectory:
                 break
             d = wp[target] - pose[:2]
         err = geo.wrap_angle(np.arctan2(d[1], d[0]) - pose[2])
-        w = float(np.clip(config.turn_gain * err, -max_w, max_w))
+        w = float(np.clip(gain * err, -max_w, max_w))
         u = np.array([config.speed, w])
         pose = geo.compose(pose, geo.unicycle_increment(u[0], u[1], dt))
         pose_list.append(pose)

@@ -5,37 +5,24 @@ polygons as shapely geometry. Landmark ``i`` carries label ``i``; wall ``j`` lab
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
 from cmlkernel.config import require
+from sensors.sim.generator import (  # noqa: F401  (RandomLandmarks: part of the schema)
+    ClusterLandmarks,
+    LandmarkGenerator,
+    RandomLandmarks,
+    RoomsConfig,
+)
 
 Array = NDArray[np.float64]
 
 #: labels of walls start here, so they never collide with landmark labels
 WALL_LABEL_BASE = 100_000
-
-
-@dataclass
-class RandomLandmarks:
-    """``count`` landmarks uniform in ``region = [xmin, ymin, xmax, ymax]`` (m)."""
-
-    count: int
-    region: tuple[float, float, float, float]
-
-    def __post_init__(self) -> None:
-        require(self.count >= 0, "count", f"must be >= 0, got {self.count}")
-        x0, y0, x1, y1 = self.region
-        require(x1 > x0 and y1 > y0, "region", "must be [xmin, ymin, xmax, ymax] with max > min")
-
-
-@dataclass
-class LandmarkGenerator:
-    """The ``landmarks: {random: {...}}`` form."""
-
-    random: RandomLandmarks
 
 
 @dataclass
@@ -72,13 +59,17 @@ class ChangeConfig:
 
 @dataclass
 class WorldConfig:
-    """The scenario's ``world`` key."""
+    """The scenario's ``world`` key: ``landmarks`` (a list, or drawn from the seed,
+    :class:`LandmarkGenerator`), ``walls``, ``pillars``, ``polygons``, ``changes``, and
+    ``rooms`` (walls and pillars drawn from the seed, :class:`RoomsConfig`, added to the
+    listed ones)."""
 
     landmarks: list[tuple[float, float]] | LandmarkGenerator = field(default_factory=list)
     walls: list[tuple[tuple[float, float], tuple[float, float]]] = field(default_factory=list)
     pillars: list[tuple[float, float, float]] = field(default_factory=list)
     polygons: list[PolygonConfig] = field(default_factory=list)
     changes: list[ChangeConfig] = field(default_factory=list)
+    rooms: RoomsConfig | None = None
 
     def __post_init__(self) -> None:
         for i, p in enumerate(self.pillars):
@@ -96,14 +87,23 @@ class World:
     config: WorldConfig
 
     @classmethod
-    def build(cls, config: WorldConfig, rng: np.random.Generator) -> World:
+    def build(cls, config: WorldConfig, rng: np.random.Generator,
+              path: Array | None = None) -> World:
+        """Draw the world of ``config`` from ``rng``. ``path`` ``(P, 2)`` is the robot's
+        first lap, along which ``clusters`` without a region are placed. The returned
+        world's ``config`` lists the drawn walls and pillars (``rooms`` resolved), so
+        sensors that read the configuration see them."""
         lm = config.landmarks
         if isinstance(lm, LandmarkGenerator):
-            x0, y0, x1, y1 = lm.random.region
-            pts = np.column_stack([rng.uniform(x0, x1, lm.random.count),
-                                   rng.uniform(y0, y1, lm.random.count)])
+            pts = lm.draw(rng, path)
         else:
             pts = np.asarray(lm, dtype=float).reshape(-1, 2)
+        if config.rooms is not None:
+            walls_r, pillars_r = config.rooms.draw(rng)
+            config = dataclasses.replace(
+                config, rooms=None,
+                walls=list(config.walls) + [tuple(map(tuple, w)) for w in walls_r],
+                pillars=list(config.pillars) + [tuple(p) for p in pillars_r])
         walls = np.asarray(config.walls, dtype=float).reshape(-1, 2, 2)
         return cls(pts, walls, config)
 
