@@ -68,14 +68,29 @@ def write_json(path: str | Path, data: Any) -> Path:
 
 
 def write_tum(path: str | Path, times: ArrayLike, poses: ArrayLike) -> Path:
-    """Write a TUM trajectory: ``t x y z qx qy qz qw`` per line (z = 0, yaw quaternion)."""
+    """Write a TUM trajectory: ``t x y z qx qy qz qw`` per line (z = 0, yaw quaternion).
+
+    Time stamps are written at full double precision (the shortest text that reads back
+    to the same float, never fewer than six decimals): epoch stamps such as
+    ``1248272272.841`` keep their milliseconds, which nine significant digits would round
+    to tens of seconds. The pose values keep nine significant digits.
+    """
     t = np.asarray(times, dtype=float)
     p = np.asarray(poses, dtype=float)
     half = p[:, 2] / 2
     rows = np.column_stack([t, p[:, 0], p[:, 1], np.zeros_like(t), np.zeros_like(t),
                             np.zeros_like(t), np.sin(half), np.cos(half)])
-    lines = "\n".join(" ".join(f"{v:.9g}" for v in r) for r in rows)
+    lines = "\n".join(
+        _tum_time(r[0]) + " " + " ".join(f"{v:.9g}" for v in r[1:]) for r in rows
+    )
     return atomic_write(path, lines + "\n")
+
+
+def _tum_time(t: float) -> str:
+    """A time stamp as ``%.6f`` or, when that does not read back exactly, the shortest
+    round-trip decimal text (finer than a microsecond)."""
+    fixed = f"{t:.6f}"
+    return fixed if float(fixed) == t else repr(float(t))
 
 
 def read_tum(path: str | Path) -> tuple[Array, Array]:
@@ -106,12 +121,15 @@ def plot_map(
     true_segments: ArrayLike | None = None,
     title: str = "",
     extra_points: Iterable[tuple[ArrayLike, str, str]] = (),
+    true_label: str = "true trajectory",
 ) -> Path:
     """Map plot: true and estimated landmarks (estimates with 2-sigma ellipses), true and
     estimated trajectories, feature geometries (segments, regions) from their types.
 
     ``features`` are :class:`cmlkernel.pipeline.MappedFeature`-like objects (``ftype``,
-    ``x``, ``cov``, ``extent``).
+    ``x``, ``cov``, ``extent``). ``true_label`` names ``true_traj`` in the legend (a log's
+    run passes "reference trajectory": corrected poses or Vicon are a reference, not the
+    truth).
     """
     import matplotlib
 
@@ -130,7 +148,7 @@ def plot_map(
                    zorder=2)
     if true_traj is not None:
         tt = np.asarray(true_traj, dtype=float)
-        ax.plot(tt[:, 0], tt[:, 1], color="k", lw=1, label="true trajectory", zorder=2)
+        ax.plot(tt[:, 0], tt[:, 1], color="k", lw=1, label=true_label, zorder=2)
     if est_traj is not None:
         et = np.asarray(est_traj, dtype=float)
         ax.plot(et[:, 0], et[:, 1], color="tab:blue", lw=1, label="estimated trajectory",

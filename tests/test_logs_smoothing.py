@@ -123,9 +123,10 @@ def test_cross_check_options_need_the_check(tmp_path, capsys, command):
     assert not (tmp_path / "o").exists()
 
 
-def test_carmen_fixture_with_smoothing_check(tmp_path):
+def test_carmen_fixture_with_smoothing_check(tmp_path, capsys):
     """A line-map run: custom GTSAM factors of the line type; the smoother scored against
-    the corrected poses like the filter (relative pose errors and the reference ATE)."""
+    the corrected poses like the filter (relative pose errors and the reference ATE), and
+    the console shows the filter's and the smoother's ATE, not nan."""
     cfg = tmp_path / "c.yaml"
     cfg.write_text("frontend:\n  kind: clusters\n  max_cluster_size: 10.0\n  min_points: 1\n")
     out = tmp_path / "carmen"
@@ -137,4 +138,11 @@ def test_carmen_fixture_with_smoothing_check(tmp_path):
     sm = s["smoothing"]
     assert sm["reference_n_truth_poses"] == s["reference_n_truth_poses"] == 2
     assert np.isfinite(sm["reference_ate_rmse_m"])
+    assert sm["smoother_ate_rmse_m"] == sm["reference_ate_rmse_m"]
+    assert sm["ekf_ate_rmse_m"] == s["reference_ate_rmse_m"]
+    console = capsys.readouterr().out
+    shown = {ln.split()[0]: ln.split()[1] for ln in console.splitlines()
+             if ln.strip().startswith(("ekf_ate_rmse_m", "smoother_ate_rmse_m"))}
+    assert set(shown) == {"ekf_ate_rmse_m", "smoother_ate_rmse_m"}
+    assert "nan" not in shown.values()
     assert not any("nees" in k for k in sm)

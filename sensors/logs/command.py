@@ -927,8 +927,6 @@ def smoothing_figures(
         raise ConfigError("the run kept no record to cross-check", "run.record")
     check = cross_check(res.cml.record, smoothing_config(args), source=str(out / "record.jsonl"))
     write_cross_check(check, out, plot=not getattr(args, "no_plot", False))
-    print("smoothing cross-check:")
-    print(format_figures(check.figures))
     sm = res
     if res.fix_times.size:
         sm = dataclasses.replace(sm, fix_est=smoothed_at(check, res.fix_times, res.fix_est))
@@ -951,6 +949,21 @@ def smoothing_figures(
         figures |= rpe_figures(sm) | {
             f"reference_{k}": v for k, v in truth_figures(sm).items() if "nees" not in k
         }
+    # A log's record holds no reference at its steps, so the cross-check's own ATE figures
+    # are undefined there: fill them with the filter's and the smoother's ATE against the
+    # log's reference at the reference times, the figures the summary holds.
+    key = {Dataset.VICTORIA_PARK: "ate_vs_gps_m", Dataset.UTIAS: "ate_rmse_m",
+           Dataset.CARMEN: "reference_ate_rmse_m"}.get(dataset)
+    if key is not None and key in figures:
+        ekf = (gps_figures(res) if dataset is Dataset.VICTORIA_PARK else
+               {f"reference_{k}" if dataset is Dataset.CARMEN else k: v
+                for k, v in truth_figures(res).items()})
+        for name, v in (("ekf_ate_rmse_m", ekf.get(key)), ("smoother_ate_rmse_m", figures[key])):
+            old = figures.get(name)
+            if v is not None and (old is None or not math.isfinite(old)):
+                figures[name] = v
+    print("smoothing cross-check:")
+    print(format_figures(check.figures | figures))
     return figures
 
 
@@ -1060,6 +1073,9 @@ def _plot(path: Path, dataset: Dataset, res: RunResult, extras: dict[str, Any]) 
         true_points=extras.get("landmarks"),
         title=f"cml run {dataset.value}",
         extra_points=extra,
+        true_label={Dataset.CARMEN: "reference trajectory (corrected poses)",
+                    Dataset.UTIAS: "reference trajectory (Vicon)"}.get(
+                        dataset, "reference trajectory"),
     )
 
 
