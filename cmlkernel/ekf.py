@@ -178,6 +178,11 @@ class Ekf:
             raise ShapeError(f"diffuse: Q must be {ent.dim}x{ent.dim}, got {Q.shape}")
         self.state.cov[ent.slice, ent.slice] += 0.5 * (Q + Q.T)
 
+    def reset_priors(self) -> None:
+        """Take the current robot estimate as the FEJ priors (a new local map's base)."""
+        self.robot_prior = self.state.robot.copy()
+        self._prev_prior_xy = self.state.robot[:2].copy()
+
     def mark_prior(self) -> None:
         """Record the current robot estimate as this step's prior (FEJ) without predicting."""
         self.robot_prior = self.state.robot.copy()

@@ -210,6 +210,20 @@ class FeatureType(ABC):
         """A representative world point ``(2,)`` of the feature (for plots and metrics)."""
         return np.asarray(x[:2], dtype=float)
 
+    def to_parent(self, pose: Array, x: Array) -> tuple[Array, Array, Array]:
+        """States ``x`` ``(k, dim)`` given in a frame whose pose in its parent frame is
+        ``pose`` ``(3,)``, expressed in the parent frame (map joining), with the Jacobians
+        w.r.t. the pose ``(k, dim, 3)`` and w.r.t. the states ``(k, dim, dim)``.
+
+        Types whose state is not frame-free implement it; the default refuses."""
+        raise NotImplementedError(f"feature type {self.name!r} cannot change frames "
+                                  "(to_parent), which map joining needs")
+
+    def extent_to_parent(self, pose: Array, extent: Any) -> Any:
+        """The non-stochastic extent in the parent frame of ``pose`` ``(3,)`` (the default
+        keeps it: frame-free or absent)."""
+        return extent
+
     # ---- robot-frame versions (shared) -------------------------------------------------
     def predict(
         self, pose: Array, x: Array, kind: Hashable, sensor: Array | None = None

@@ -33,6 +33,7 @@ from cmlkernel.record import (
     StepRecord,
 )
 from cmlkernel.state import ROBOT_ID, Entity, EntityKind, State
+from cmlkernel.submaps import LocalMaps, SubmapConfig
 from cmlkernel.types import Measurement, MeasurementKind, Motion, Pairing
 
 Array = NDArray[np.float64]
@@ -60,6 +61,8 @@ class FilterConfig:
         initial_sigma_xy: std of the initial robot position (m).
         initial_sigma_theta_deg: std of the initial heading (deg).
         delayed: delayed-mapping options (:class:`~cmlkernel.delayed.DelayedConfig`).
+        submaps: local maps and map joining (:class:`~cmlkernel.submaps.SubmapConfig`);
+            None: one map for the whole run.
     """
 
     linearization: Linearization = Linearization.STANDARD
@@ -71,6 +74,7 @@ class FilterConfig:
     initial_sigma_xy: float = 0.0
     initial_sigma_theta_deg: float = 0.0
     delayed: DelayedConfig = field(default_factory=DelayedConfig)
+    submaps: SubmapConfig | None = None
 
     def __post_init__(self) -> None:
         # options built in code may be given as strings: coerce, naming the key when bad
@@ -87,6 +91,12 @@ class FilterConfig:
         require(self.initial_sigma_theta_deg >= 0, "initial_sigma_theta_deg", "must be >= 0")
         require(self.initialization != InitializationMode.DELAYED or self.delayed.window >= 1,
                 "delayed.window", "must be >= 1 with initialization: delayed")
+        if self.submaps is not None:
+            # trajectory states and ideal Jacobians do not cross a local map's base
+            require(self.initialization is InitializationMode.IMMEDIATE, "submaps",
+                    "local maps need initialization: immediate")
+            require(self.linearization is not Linearization.IDEAL, "submaps",
+                    "local maps cannot use linearization: ideal")
 
     def initial_cov(self) -> Array:
         s = self.initial_sigma_xy
@@ -163,6 +173,9 @@ class Cml:
         self._step_record: StepRecord | None = None
         #: pairings the initializer updates with during a step (collected by update())
         self._batch_pairings: list[Pairing] | None = None
+        #: finished local maps and their joining (None: one map for the whole run)
+        self.local_maps = (LocalMaps(self.config.submaps) if self.config.submaps is not None
+                           else None)
 
     # ---- the algorithm ---------------------------------------------------------------
     def step(
@@ -178,6 +191,10 @@ class Cml:
         self._truth = truth
         self._begin_record(motion, truth)
         t = _Timer()
+        # 0. local maps: at a bound, keep the local map and start the next at the robot
+        if self.local_maps is not None and self.local_maps.full(self.state):
+            self.local_maps.close(self.state)
+            self.ekf.reset_priors()
         # 1. predict: compound the motion onto the robot (robot rows/columns only)
         if motion is not None:
             self.ekf.predict(motion, None if truth is None else truth.pose_before)
@@ -328,8 +345,9 @@ class Cml:
         rec = self._step_record
         if rec is None or self.record is None:
             return
-        rec.robot = self.state.robot.tolist()
-        rec.robot_cov = self.state.cov[:3, :3].tolist()
+        pose, cov = self.robot_pose()
+        rec.robot = pose.tolist()
+        rec.robot_cov = cov.tolist()
         self.record.steps.append(rec)
         self._step_record = None
 
@@ -342,9 +360,31 @@ class Cml:
         return self.record
 
     # ---- results ---------------------------------------------------------------------
+    def robot_pose(self) -> tuple[Array, Array]:
+        """The robot's pose ``(3,)`` and covariance ``(3, 3)`` in the map frame (with local
+        maps: compounded onto the finished maps' bases)."""
+        if self.local_maps is None:
+            return self.state.robot.copy(), self.state.cov[:3, :3].copy()
+        return self.local_maps.robot(self.state)
+
+    def global_state(self) -> State:
+        """The whole map as one state in the map frame: the filter's state, or with local
+        maps their join (computed once per step, the run's state left as it is)."""
+        if self.local_maps is None:
+            return self.state
+        return self.local_maps.joined(self.state, self.step_index)
+
+    def submap_summary(self) -> dict[str, Any]:
+        """``summary.json``'s local-map figures: ``submaps`` (local maps made; 1 without
+        them), ``joins``, ``join_ms_total``, ``shared_features_fused``."""
+        if self.local_maps is None:
+            return {"submaps": 1, "joins": 0, "join_ms_total": 0.0, "shared_features_fused": 0}
+        return self.local_maps.stats.as_dict()
+
     def map(self) -> list[MappedFeature]:
-        """The features of the map with their marginal covariances."""
-        s = self.state
+        """The features of the map with their marginal covariances (with local maps: of
+        the joined map)."""
+        s = self.global_state()
         out = []
         for e in s.features():
             sl = e.slice

@@ -127,6 +127,11 @@ class State:
         return self._n
 
     @property
+    def next_id(self) -> int:
+        """The id the next added entity gets (ids are never reused)."""
+        return self._next_id
+
+    @property
     def capacity(self) -> int:
         return self._x.size
 
@@ -349,6 +354,44 @@ class State:
                 ent.offset -= shift
         self._n = n - shift
         self._angles = None
+
+    def restart(self, robot_pose: Array, robot_cov: Array) -> None:
+        """Drop every entity but the robot and set the robot to ``robot_pose`` ``(3,)`` with
+        covariance ``robot_cov`` ``(3, 3)``: a new local map (its base at the robot). The
+        storage and the entity-id counter are kept, so ids stay unique across local maps."""
+        pose = _check_array(robot_pose, (3,), "robot_pose")
+        cov = _check_array(robot_cov, (3, 3), "robot_cov")
+        self._entities = {ROBOT_ID: self._entities[ROBOT_ID]}
+        robot = self._entities[ROBOT_ID]
+        self._n = 3
+        self._x[:3] = pose
+        self._x[2] = geo.wrap_angle(pose[2])
+        self._P[:3, :3] = 0.5 * (cov + cov.T)
+        robot.first_estimate = self._x[:3].copy()
+        self._angles = None
+
+    @classmethod
+    def from_arrays(cls, mean: Array, cov: Array, entities: Iterable[Entity],
+                    next_id: int) -> State:
+        """A state over ``mean`` ``(n,)`` and ``cov`` ``(n, n)`` (taken, not copied) whose
+        blocks are ``entities`` (the robot at offset 0 among them); ids from ``next_id`` on
+        are free."""
+        s = State.__new__(State)
+        n = mean.shape[0]
+        if cov.shape != (n, n):
+            raise ShapeError(f"cov must be {n}x{n}, got {cov.shape}")
+        s._x = mean
+        s._P = cov
+        s._n = n
+        s._entities = {e.id: e for e in sorted(entities, key=lambda e: e.offset)}
+        if s._entities.get(ROBOT_ID) is None or s._entities[ROBOT_ID].offset != 0:
+            raise ShapeError("the robot entity must be at offset 0")
+        if sum(e.dim for e in s._entities.values()) != n:
+            raise ShapeError(f"the entities' blocks do not cover the {n} states")
+        s._next_id = next_id
+        s._angles = None
+        s.reallocations = 0
+        return s
 
     # ---- checks and copies -------------------------------------------------------------
     def check(self, tol: float = 1e-9) -> None:

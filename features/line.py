@@ -331,6 +331,40 @@ class LineFeature(FeatureType):
             ref = max(ref, far)
         return (0.5 * ref * rtt) ** 2 * rtt <= k * k * det
 
+    # ---- frames (map joining) ----------------------------------------------------------
+    def to_parent(self, pose: Array, x: Array) -> tuple[Array, Array, Array]:
+        """Lines ``(k, 2)`` given in the frame ``pose`` ``(3,)``, in its parent frame:
+        ``theta' = theta + phi``, ``rho' = rho + px cos theta' + py sin theta'``, the sign
+        flipped (``theta' + pi``) when ``rho'`` comes out negative."""
+        x = np.asarray(x, dtype=float).reshape(-1, 2)
+        px, py, phi = (float(v) for v in pose)
+        th = x[:, 1] + phi
+        c, s = np.cos(th), np.sin(th)
+        rho = x[:, 0] + px * c + py * s
+        d_th = -px * s + py * c
+        k = x.shape[0]
+        Jp = np.zeros((k, 2, 3))
+        Jp[:, 0, 0], Jp[:, 0, 1], Jp[:, 0, 2] = c, s, d_th
+        Jp[:, 1, 2] = 1.0
+        Jx = np.zeros((k, 2, 2))
+        Jx[:, 0, 0], Jx[:, 0, 1] = 1.0, d_th
+        Jx[:, 1, 1] = 1.0
+        neg = rho < 0
+        rho[neg] *= -1.0
+        th[neg] += np.pi
+        Jp[neg, 0] *= -1.0
+        Jx[neg, 0] *= -1.0
+        return np.column_stack([rho, geo.wrap_angle(th)]), Jp, Jx
+
+    def extent_to_parent(self, pose: Array, extent: Any) -> Any:
+        """The endpoints mapped by ``pose`` ``(3,)``; ``facing`` turned by its heading."""
+        if extent is None:
+            return None
+        ends = geo.transform_point(pose, np.asarray(extent, dtype=float))
+        facing = getattr(extent, "facing", None)
+        return LineExtent(ends, extent_closed(extent),
+                          None if facing is None else float(geo.wrap_angle(facing + pose[2])))
+
     # ---- extent (SPMap) ----------------------------------------------------------------
     def new_extent(self, x: Array, measurement: Measurement, sensor_pose: Array) -> Any:
         """World endpoints of the observed segment projected on the line ``x``, ordered

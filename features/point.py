@@ -132,6 +132,11 @@ class PointFeature(FeatureType):
             ok &= np.abs(b) <= fov / 2 + ang_margin
         return ok
 
+    def to_parent(self, pose: Array, x: Array) -> tuple[Array, Array, Array]:
+        """``pose (+) x`` for points ``(k, 2)`` in the frame ``pose`` ``(3,)``."""
+        return geo.transform_point(pose, np.asarray(x, dtype=float).reshape(-1, 2),
+                                   jacobians=True)
+
     def geometry(self, x: Array, extent: Any = None) -> Any:
         from shapely.geometry import Point
 

@@ -259,8 +259,7 @@ def simulate(
     cov = np.zeros((K + 1, 3, 3))
     nees = np.full(K + 1, np.nan)
     step_ms = np.zeros(K)
-    est[0] = cml.state.robot
-    cov[0] = cml.state.cov[:3, :3]
+    est[0], cov[0] = cml.robot_pose()
     counts = AssociationCounts(world=world)
     nis_log: list[tuple[int, float, int]] = []
     bar = _progress(K, progress, scenario.name or "simulate")
@@ -284,8 +283,7 @@ def simulate(
             on_step(k + 1, cml, rep, truth)
         if rep.update is not None:
             nis_log.append((k + 1, rep.update.nis, rep.update.dof))
-        est[k + 1] = cml.state.robot
-        cov[k + 1] = cml.state.cov[:3, :3]
+        est[k + 1], cov[k + 1] = cml.robot_pose()
         try:
             nees[k + 1] = pose_nees(est[k + 1], cov[k + 1], traj.poses[k + 1])
         except CovarianceError:  # singular (e.g. before the heading is uncertain)
@@ -301,7 +299,7 @@ def simulate(
     times = np.arange(K + 1, dtype=np.float64) * dt
     return SimulationResult(scenario, world, traj, times, est, cov, nees,
                             step_ms, cml.map(), counts, nis_log, cml if keep_cml else None,
-                            extra=initializer_summary(cml))
+                            extra={**initializer_summary(cml), **cml.submap_summary()})
 
 
 def _progress(total: int, enabled: bool, desc: str) -> Any:

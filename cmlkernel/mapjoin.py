@@ -1,0 +1,379 @@
+"""Map Joining: two stochastic maps into one (Tardos, Neira, Newman & Leonard 2002).
+
+A local map ``B`` is built in its own base frame, which is the robot's pose at the end of
+the map ``A`` before it: ``A``'s robot entity *is* the transformation from ``A``'s base to
+``B``'s. The two maps share no measurement, so they are independent, and the joined map in
+``A``'s base is a function of both,
+
+    x_R = x_{A,R} (+) x_{B,R},     x_F = x_{A,F} (A's features),
+    x_F' = x_{A,R} (+) x_{B,F} (B's features, through their type's ``to_parent``),
+
+with covariance ``J_A P_A J_A^T + J_B P_B J_B^T``; the cross-covariances between the two
+maps' features come out of the shared ``x_{A,R}``. Features both maps hold are then found
+by joint compatibility between the maps (a JCBB search whose "measurements" are ``B``'s
+features, each paired with at most one of ``A``'s: the innovation is the state difference
+``x_{A,i} - x_{B,j}``, angles wrapped), and each shared pair is fused by the exact
+constraint ``x_{A,i} = x_{B,j}`` -- one EKF update with zero noise -- after which ``B``'s
+copy equals ``A``'s and is marginalized out.
+
+Both maps hold only the robot and features (trajectory states and parameters do not cross
+a local-map boundary). Each map's entities keep their ids, so a joined map's feature ids
+are those of the local map in which the feature was first made.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import sparse
+from scipy.linalg import LinAlgError, cholesky, solve_triangular
+from scipy.spatial import cKDTree
+
+from cmlkernel import geometry as geo
+from cmlkernel.consistency import chi2_bound
+from cmlkernel.ekf import Ekf, Linearized
+from cmlkernel.errors import CmlError
+from cmlkernel.feature import get_feature_type
+from cmlkernel.state import ROBOT_ID, Entity, EntityKind, State
+
+Array = NDArray[np.float64]
+
+#: a between-maps search stops after this many interpretation-tree nodes (best found kept)
+NODE_BUDGET = 20_000
+
+
+@dataclass
+class JoinStats:
+    """What one join did: the features fused as shared, the search's nodes and whether
+    its budget ran out, and the CPU-independent wall time (ms)."""
+
+    shared: int
+    nodes: int
+    budget_hit: bool
+    ms: float
+
+
+def _check_map(s: State, name: str) -> None:
+    other = [e for e in s if e.kind not in (EntityKind.ROBOT, EntityKind.FEATURE)]
+    if other:
+        raise CmlError(f"map joining: {name} holds {other[0].kind.value} entities; only the "
+                       "robot and features cross a local-map boundary")
+
+
+def stack(a: State, b: State) -> tuple[State, list[int], list[int]]:
+    """The joined map of ``a`` and ``b`` (base of ``b`` = robot of ``a``) before fusion.
+
+    Returns the joined state (robot, ``a``'s features, ``b``'s features in ``a``'s base)
+    and the feature ids from ``a`` and from ``b``.
+    """
+    _check_map(a, "the first map")
+    _check_map(b, "the second map")
+    nA, nB = a.n, b.n
+    mB = nB - 3
+    n = nA + mB
+    ra = a.robot.copy()
+    r, ja, jb = geo.compose(ra, b.robot, jacobians=True)
+    x = np.empty(n)
+    x[:3] = r
+    x[3:nA] = a.mean[3:]
+    feats_b = b.features()
+    # B's features in A's base: the pose Jacobians stacked (mB, 3), the state ones block-
+    # diagonal (sparse), grouped by type for one batched call each
+    Jp = np.zeros((mB, 3))
+    blocks: list[Array] = [np.zeros((0, 0))] * len(feats_b)
+    extents = []
+    by_type: dict[str, list[int]] = {}
+    for k, e in enumerate(feats_b):
+        by_type.setdefault(e.ftype or "", []).append(k)
+    for ftype, ks in by_type.items():
+        ft = get_feature_type(ftype)
+        ents = [feats_b[k] for k in ks]
+        X = np.stack([b.x(e.id) for e in ents])
+        Xp, Jpose, Jx = ft.to_parent(ra, X)
+        for k, e, xp, jp, jx in zip(ks, ents, Xp, Jpose, Jx, strict=True):
+            o = e.offset - 3
+            x[nA + o : nA + o + e.dim] = xp
+            Jp[o : o + e.dim] = jp
+            blocks[k] = jx
+    for e in feats_b:
+        extents.append(get_feature_type(e.ftype or "").extent_to_parent(ra, e.extent))
+    P = np.empty((n, n))
+    PA, PB = a.cov, b.cov
+    FA, FB = slice(3, nA), slice(nA, n)
+    Par = PA[:3, :3]
+    # A's part: J_A = [ja 0; 0 I; Jp 0] over (robot, A features)
+    P[FA, FA] = PA[3:, 3:]
+    P[:3, FA] = ja @ PA[:3, 3:]
+    P[FB, FA] = Jp @ PA[:3, 3:]
+    # B's part: J_B = [jb 0; 0 0; 0 Jx]; the two parts add on the rows both reach
+    Jx = sparse.block_diag(blocks, format="csr") if blocks else sparse.csr_matrix((0, 0))
+    PBrf = PB[:3, 3:]
+    P[:3, :3] = ja @ Par @ ja.T + jb @ PB[:3, :3] @ jb.T
+    P[FB, :3] = Jp @ Par @ ja.T + np.asarray(Jx @ (PBrf.T @ jb.T))
+    JxPff = np.asarray(Jx @ PB[3:, 3:])
+    P[FB, FB] = Jp @ Par @ Jp.T + np.asarray(Jx @ JxPff.T)
+    P[FA, :3] = P[:3, FA].T
+    P[FA, FB] = P[FB, FA].T
+    P[:3, FB] = P[FB, :3].T
+    P[FB, FB] = 0.5 * (P[FB, FB] + P[FB, FB].T)
+    robot = Entity(ROBOT_ID, EntityKind.ROBOT, 3, 0, first_estimate=r.copy())
+    ents: list[Entity] = [robot]
+    for e in a.features():
+        ents.append(_moved(e, e.id, e.offset, e.extent))
+    # maps of one run never share ids; maps built apart may: B's then get fresh ones
+    taken = {e.id for e in ents}
+    next_id = max(a.next_id, b.next_id)
+    ids_b = []
+    for e, ext in zip(feats_b, extents, strict=True):
+        eid = e.id
+        if eid in taken:
+            eid, next_id = next_id, next_id + 1
+        ents.append(_moved(e, eid, nA + e.offset - 3, ext))
+        ids_b.append(eid)
+    joined = State.from_arrays(x, P, ents, next_id)
+    joined.wrap_angles()
+    return joined, [e.id for e in a.features()], ids_b
+
+
+def _moved(e: Entity, eid: int, offset: int, extent: object) -> Entity:
+    return Entity(eid, e.kind, e.dim, offset, ftype=e.ftype, extent=extent, label=e.label,
+                  created=e.created, first_estimate=e.first_estimate, info=dict(e.info))
+
+
+def _difference(s: State, ea: Entity, eb: Entity) -> Array:
+    """``x_a - x_b`` with the angle components wrapped."""
+    d = s.x(ea.id) - s.x(eb.id)
+    ang = list(ea.angle_indices)
+    if ang:
+        d[ang] = geo.wrap_angle(d[ang])
+    return d
+
+
+@dataclass
+class SharedFeatures:
+    """The between-maps hypothesis: ``pairs`` of ``(id in A, id in B)``, its joint NIS, the
+    search's node count and whether its budget ran out."""
+
+    pairs: list[tuple[int, int]]
+    nis: float
+    nodes: int
+    budget_hit: bool
+
+
+def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
+                    probability: float = 0.99, node_budget: int = NODE_BUDGET) -> SharedFeatures:
+    """Joint compatibility branch and bound between two maps' features in one state.
+
+    Candidates of each ``B`` feature are the ``A`` features of its type within the
+    Euclidean radius that bounds the individual gate (``sqrt(chi2) (sqrt(tr P_a) +
+    sqrt(tr P_b))`` around its position, a k-d tree query), then the individual Mahalanobis
+    test at ``probability``; the search maximizes the pairings, then minimizes the joint
+    NIS, every node's hypothesis passing the joint test at ``probability``.
+    """
+    ents_a = [s.entity(i) for i in ids_a]
+    ents_b = [s.entity(i) for i in ids_b]
+    if not ents_a or not ents_b:
+        return SharedFeatures([], 0.0, 0, False)
+    P = s.cov
+    levels: list[tuple[Entity, list[tuple[float, Entity]]]] = []
+    by_type: dict[str, list[Entity]] = {}
+    for e in ents_a:
+        by_type.setdefault(e.ftype or "", []).append(e)
+    trees = {}
+    for ftype, group in by_type.items():
+        ft = get_feature_type(ftype)
+        pos = np.stack([ft.position(s.x(e.id), e.extent) for e in group])
+        tr = np.array([np.trace(P[e.slice, e.slice]) for e in group])
+        trees[ftype] = (cKDTree(pos), group, float(np.sqrt(tr.max())))
+    for eb in ents_b:
+        if eb.ftype not in trees:
+            continue
+        tree, group, sa = trees[eb.ftype or ""]
+        ft = get_feature_type(eb.ftype or "")
+        g = chi2_bound(eb.dim, probability)
+        radius = np.sqrt(g) * (sa + np.sqrt(np.trace(P[eb.slice, eb.slice])))
+        cands = []
+        for k in tree.query_ball_point(ft.position(s.x(eb.id), eb.extent), radius):
+            ea = group[k]
+            d = _difference(s, ea, eb)
+            S = (P[ea.slice, ea.slice] + P[eb.slice, eb.slice] - P[ea.slice, eb.slice]
+                 - P[eb.slice, ea.slice])
+            try:
+                L = cholesky(S, lower=True, check_finite=False)
+            except LinAlgError:
+                continue
+            v = solve_triangular(L, d, lower=True, check_finite=False)
+            d2 = float(v @ v)
+            if d2 <= g:
+                cands.append((d2, ea))
+        if cands:
+            cands.sort(key=lambda c: c[0])
+            levels.append((eb, cands))
+    return _search(s, levels, probability, node_budget)
+
+
+def _search(s: State, levels: list[tuple[Entity, list[tuple[float, Entity]]]],
+            probability: float, node_budget: int) -> SharedFeatures:
+    """Depth-first branch and bound (iterative) over ``levels``; each node extends the
+    parent's Cholesky factor of the joint innovation covariance by one block."""
+    P = s.cov
+    L_max = len(levels)
+    best: list[tuple[int, int]] = []
+    best_nis = np.inf
+    nodes = 0
+    budget_hit = False
+    # the path: per level the chosen candidate (None: unpaired) with the factor state
+    hyp_a: list[Entity] = []
+    hyp_b: list[Entity] = []
+    used: set[int] = set()
+    L = np.zeros((0, 0))
+    v = np.zeros(0)
+    nis = 0.0
+    idx_a: list[NDArray[np.intp]] = []
+    idx_b: list[NDArray[np.intp]] = []
+    frames: list[tuple[Array, Array, float]] = []  # factor state before each push
+
+    def extend(ea: Entity, eb: Entity) -> tuple[Array, Array, float] | None:
+        ia, ib = np.arange(ea.offset, ea.offset + ea.dim), np.arange(eb.offset, eb.offset + eb.dim)
+        d = _difference(s, ea, eb)
+        Sqq = (P[np.ix_(ia, ia)] + P[np.ix_(ib, ib)] - P[np.ix_(ia, ib)] - P[np.ix_(ib, ia)])
+        m = L.shape[0]
+        if m:
+            ha = np.concatenate(idx_a)
+            hb = np.concatenate(idx_b)
+            B = (P[np.ix_(ia, ha)] - P[np.ix_(ia, hb)] - P[np.ix_(ib, ha)] + P[np.ix_(ib, hb)])
+            L21 = solve_triangular(L, B.T, lower=True, check_finite=False).T
+            C = Sqq - L21 @ L21.T
+            r = d - L21 @ v
+        else:
+            L21 = np.zeros((ea.dim, 0))
+            C, r = Sqq, d
+        try:
+            L22 = cholesky(0.5 * (C + C.T), lower=True, check_finite=False)
+        except LinAlgError:
+            return None
+        v2 = solve_triangular(L22, r, lower=True, check_finite=False)
+        new_nis = nis + float(v2 @ v2)
+        if new_nis > chi2_bound(m + ea.dim, probability):
+            return None
+        Ln = np.zeros((m + ea.dim, m + ea.dim))
+        Ln[:m, :m] = L
+        Ln[m:, :m] = L21
+        Ln[m:, m:] = L22
+        return Ln, np.concatenate([v, v2]), new_nis
+
+    # explicit stack: (level, next candidate index to try; len(cands) = the star branch)
+    stack: list[list[int]] = [[0, 0]]
+    while stack:
+        level, choice = stack[-1]
+        paired = len(idx_a)
+        if level == L_max:
+            if paired > len(best) or (paired == len(best) and nis < best_nis):
+                best = [(a.id, b.id) for a, b in zip(hyp_a, hyp_b, strict=True)
+                        if a is not None]
+                best_nis = nis
+            stack.pop()
+            _undo = True
+        else:
+            _undo = False
+            cands = levels[level][1]
+            # bound: even pairing every remaining level cannot beat the best
+            reach = paired + (L_max - level)
+            if reach < len(best) or (reach == len(best) and nis >= best_nis):
+                stack.pop()
+                _undo = True
+            elif choice <= len(cands):
+                stack[-1][1] += 1
+                nodes += 1
+                if nodes > node_budget:
+                    budget_hit = True
+                    break
+                if choice == len(cands):  # star branch: this level unpaired
+                    stack.append([level + 1, 0])
+                    frames.append((L, v, nis))
+                    hyp_a.append(None)  # type: ignore[arg-type]
+                    hyp_b.append(None)  # type: ignore[arg-type]
+                    continue
+                eb = levels[level][0]
+                ea = cands[choice][1]
+                if ea.id in used:
+                    continue
+                ext = extend(ea, eb)
+                if ext is None:
+                    continue
+                frames.append((L, v, nis))
+                L, v, nis = ext
+                hyp_a.append(ea)
+                hyp_b.append(eb)
+                used.add(ea.id)
+                idx_a.append(np.arange(ea.offset, ea.offset + ea.dim))
+                idx_b.append(np.arange(eb.offset, eb.offset + eb.dim))
+                stack.append([level + 1, 0])
+                continue
+            else:
+                stack.pop()
+                _undo = True
+        if _undo and stack:
+            # leave the level just finished: restore its parent's factor state
+            L, v, nis = frames.pop()
+            a = hyp_a.pop()
+            hyp_b.pop()
+            if a is not None:
+                used.discard(a.id)
+                idx_a.pop()
+                idx_b.pop()
+    return SharedFeatures(best, float(best_nis) if best else 0.0, nodes, budget_hit)
+
+
+def fuse(s: State, pairs: Sequence[tuple[int, int]]) -> None:
+    """Impose ``x_a = x_b`` for each pair ``(a, b)`` (one joint EKF update with zero
+    noise), then marginalize the ``b`` copies out; ``a`` keeps its id, and its label when
+    it has one."""
+    if not pairs:
+        return
+    order: dict[int, int] = {}
+    col_parts = []
+    width = 0
+    for a, b in pairs:
+        for eid in (a, b):
+            e = s.entity(eid)
+            order[eid] = width
+            col_parts.append(np.arange(e.offset, e.offset + e.dim))
+            width += e.dim
+    M = sum(s.entity(a).dim for a, _ in pairs)
+    H = np.zeros((M, width))
+    nu = np.zeros(M)
+    rows = []
+    r = 0
+    for a, b in pairs:
+        ea, eb = s.entity(a), s.entity(b)
+        d = ea.dim
+        H[r : r + d, order[a] : order[a] + d] = np.eye(d)
+        H[r : r + d, order[b] : order[b] + d] = -np.eye(d)
+        nu[r : r + d] = -_difference(s, ea, eb)  # z = 0, h(x) = x_a - x_b
+        rows.append(slice(r, r + d))
+        r += d
+    lin = Linearized(nu, H, np.concatenate(col_parts), np.zeros((M, M)), rows)
+    Ekf(s).update_linearized(lin)
+    for a, b in pairs:
+        ea, eb = s.entity(a), s.entity(b)
+        if ea.label is None:
+            ea.label = eb.label
+        ea.info["observations"] = ea.info.get("observations", 0) + eb.info.get("observations", 0)
+    s.remove(*(b for _, b in pairs))
+
+
+def join(a: State, b: State, probability: float = 0.99,
+         node_budget: int = NODE_BUDGET) -> tuple[State, JoinStats]:
+    """Join map ``b`` (base: ``a``'s robot pose) into map ``a``: stack both with their
+    cross-covariances, find the shared features by JCBB between the maps, fuse them."""
+    t0 = time.perf_counter()
+    s, ids_a, ids_b = stack(a, b)
+    hyp = shared_features(s, ids_a, ids_b, probability, node_budget)
+    fuse(s, hyp.pairs)
+    ms = (time.perf_counter() - t0) * 1e3
+    return s, JoinStats(len(hyp.pairs), hyp.nodes, hyp.budget_hit, ms)

@@ -1,0 +1,248 @@
+"""Local maps and Map Joining: the joined map against one EKF over the same data (a linear
+Gaussian world), divide-and-conquer order against sequential, the joining Jacobians
+against finite differences, the between-maps JCBB against the labels, configuration."""
+
+from __future__ import annotations
+
+from collections.abc import Hashable
+from typing import ClassVar
+
+import numpy as np
+import pytest
+
+from cmlkernel import geometry as geo
+from cmlkernel.errors import ConfigError
+from cmlkernel.feature import (
+    FeatureType,
+    Initialization,
+    Prediction,
+    get_feature_type,
+    register_feature,
+)
+from cmlkernel.mapjoin import join, shared_features, stack
+from cmlkernel.pipeline import Cml, FilterConfig
+from cmlkernel.state import ROBOT_ID, EntityKind, State
+from cmlkernel.submaps import SubmapConfig
+from cmlkernel.types import Measurement, Odometry
+from features.line import LineFeature
+from features.point import PointFeature
+from sensors.sim.scenario import scenario_from_mapping
+
+
+@register_feature
+class _LinearOffset(FeatureType):
+    """A point measured as its offset from the sensor in the map's axes: linear while the
+    heading is exactly known (zero), so the EKF is the exact Gaussian posterior."""
+
+    name: ClassVar[str] = "test_submap_offset"
+    dim: ClassVar[int] = 2
+    measurement_kinds: ClassVar[frozenset[Hashable]] = frozenset({"submap_offset"})
+
+    def measure(self, sensor_pose, x, kind):
+        s = np.asarray(sensor_pose, float)
+        x = np.asarray(x, float)
+        z = x - s[..., :2]
+        shape = z.shape[:-1]
+        Hs = np.zeros(shape + (2, 3))
+        Hs[..., 0, 0] = Hs[..., 1, 1] = -1.0
+        return Prediction(z, Hs, np.broadcast_to(np.eye(2), shape + (2, 2)).copy())
+
+    def invert(self, sensor_pose, measurement):
+        G_s = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+        return Initialization(sensor_pose[:2] + measurement.z, (G_s,), (np.eye(2),))
+
+    def to_parent(self, pose, x):
+        return geo.transform_point(pose, np.asarray(x, float).reshape(-1, 2), jacobians=True)
+
+
+def _linear_run(seed: int, submaps: SubmapConfig | None, steps: int = 120):
+    """A robot driving along x (heading exactly 0) past a 4 m grid of landmarks, seen
+    within 6 m as noisy offsets with labels; known association."""
+    rng = np.random.default_rng(seed)
+    gx, gy = np.meshgrid(np.arange(-2.0, 70.0, 4.0), np.array([-4.0, 0.5, 4.0]))
+    marks = np.column_stack([gx.ravel(), gy.ravel()]) + rng.normal(0, 0.3, (gx.size, 2))
+    cfg = FilterConfig(association="known", submaps=submaps,
+                       feature_types={"submap_offset": "test_submap_offset"})
+    cml = Cml(cfg, np.zeros(3), np.diag([0.01, 0.01, 0.0]))
+    truth = np.zeros(3)
+    R = np.diag([0.05**2, 0.08**2])
+    Q = np.diag([0.02**2, 0.03**2, 0.0])
+    for k in range(steps):
+        step = np.array([0.5, 0.05 * np.sin(0.1 * k), 0.0])
+        truth = truth + step
+        odo = Odometry(step + rng.multivariate_normal(np.zeros(3), Q), Q, time=k)
+        near = np.flatnonzero(np.hypot(*(marks - truth[:2]).T) < 6.0)
+        meas = [Measurement("submap_offset", marks[i] - truth[:2]
+                            + rng.multivariate_normal(np.zeros(2), R), R, label=int(i))
+                for i in near]
+        cml.step(odo, meas)
+    return cml
+
+
+def _by_label(cml: Cml) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    return {f.label: (f.x, f.cov) for f in cml.map()}
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("joining", ["sequential", "divide_and_conquer"])
+def test_joined_map_equals_one_ekf_on_a_linear_gaussian_world(seed, joining):
+    full = _linear_run(seed, None)
+    parts = _linear_run(seed, SubmapConfig(max_distance=7.0, joining=joining))
+    stats = parts.submap_summary()
+    assert stats["submaps"] >= 6
+    assert stats["shared_features_fused"] > 20
+    ref, got = _by_label(full), _by_label(parts)
+    assert len(got) == len(parts.map())  # no feature twice
+    assert set(got) == set(ref)
+    for lab, (x, P) in ref.items():
+        np.testing.assert_allclose(got[lab][0], x, atol=1e-6)
+        np.testing.assert_allclose(got[lab][1], P, atol=1e-6)
+    # the joint covariance too (cross-covariances between features and with the robot)
+    order = sorted(ref)
+    s_full, s_join = full.global_state(), parts.global_state()
+
+    def joint(s: State):
+        ids = [ROBOT_ID] + [next(e.id for e in s.features() if e.label == lab) for lab in order]
+        return s.marginal(ids)
+
+    xr, Pr = joint(s_full)
+    xj, Pj = joint(s_join)
+    np.testing.assert_allclose(xj, xr, atol=1e-6)
+    np.testing.assert_allclose(Pj, Pr, atol=1e-6)
+    # on line, the robot's global pose lacks only what the current map shares with the
+    # finished ones: close to the full filter's, and no more certain
+    pose, cov = parts.robot_pose()
+    assert np.all(np.abs(pose - full.state.robot) < 5 * np.sqrt(np.diag(cov)) + 1e-9)
+    assert np.all(np.linalg.eigvalsh(cov - full.state.cov[:3, :3]) > -1e-9)
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_divide_and_conquer_equals_sequential_to_round_off(seed):
+    # 11 local maps: divide and conquer joins them as a tree, sequential as a chain
+    seq = _linear_run(seed, SubmapConfig(max_distance=5.0, joining="sequential"), steps=110)
+    dc = _linear_run(seed, SubmapConfig(max_distance=5.0, joining="divide_and_conquer"),
+                     steps=110)
+    assert seq.submap_summary()["submaps"] == dc.submap_summary()["submaps"] >= 10
+    a, b = _by_label(seq), _by_label(dc)
+    assert set(a) == set(b)
+    for lab in a:
+        np.testing.assert_allclose(b[lab][0], a[lab][0], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(b[lab][1], a[lab][1], rtol=0, atol=1e-9)
+
+
+def _random_map(rng: np.random.Generator, k: int, ftype: str, label0: int) -> State:
+    """A map: robot and ``k`` features of ``ftype`` with a random SPD joint covariance."""
+    ft = get_feature_type(ftype)
+    s = State(np.array([*rng.uniform(-3, 3, 2), rng.uniform(-np.pi, np.pi)]),
+              np.diag([0.04, 0.05, 0.01]))
+    for i in range(k):
+        x = (np.array([rng.uniform(1, 6), rng.uniform(-np.pi, np.pi)]) if ftype == "line"
+             else rng.uniform(-8, 8, 2))
+        s.add(EntityKind.FEATURE, x, {ROBOT_ID: rng.normal(0, 0.5, (2, 3))},
+              np.diag(rng.uniform(0.01, 0.05, 2)), ftype=ft.name, label=label0 + i,
+              state_angles=ft.state_angles)
+    return s
+
+
+def _joined_mean(a: np.ndarray, b: np.ndarray, na: int, ftypes_b: list[str]) -> np.ndarray:
+    """The joining function on stacked means, written out directly."""
+    out = [geo.compose(a[:3], b[:3]), a[3:na]]
+    for i, ft in enumerate(ftypes_b):
+        xp, _, _ = get_feature_type(ft).to_parent(a[:3], b[3 + 2 * i : 5 + 2 * i])
+        out.append(xp[0])
+    return np.concatenate(out)
+
+
+@pytest.mark.parametrize("ftype", ["point", "line"])
+def test_joined_covariance_against_finite_difference_jacobians(ftype):
+    rng = np.random.default_rng(5)
+    a = _random_map(rng, 4, ftype, 0)
+    b = _random_map(rng, 3, ftype, 100)
+    joined, ids_a, ids_b = stack(a, b)
+    assert len(ids_a) == 4 and len(ids_b) == 3
+    na = a.n
+    xa, xb = a.mean.copy(), b.mean.copy()
+    f0 = _joined_mean(xa, xb, na, [ftype] * 3)
+    np.testing.assert_allclose(joined.mean, f0, atol=1e-12)
+    x = np.concatenate([xa, xb])
+    J = np.zeros((f0.size, x.size))
+    h = 1e-6
+    for i in range(x.size):
+        d = np.zeros(x.size)
+        d[i] = h
+        fp = _joined_mean(*np.split(x + d, [na]), na, [ftype] * 3)
+        fm = _joined_mean(*np.split(x - d, [na]), na, [ftype] * 3)
+        diff = fp - fm
+        ang = joined.angle_indices
+        diff[ang] = geo.wrap_angle(diff[ang])
+        J[:, i] = diff / (2 * h)
+    Pin = np.zeros((x.size, x.size))
+    Pin[:na, :na] = a.cov
+    Pin[na:, na:] = b.cov
+    np.testing.assert_allclose(joined.cov, J @ Pin @ J.T, atol=1e-7)
+
+
+def test_line_to_parent_flips_negative_rho():
+    ft = LineFeature()
+    pose = np.array([5.0, 0.0, 0.0])
+    x = np.array([[1.0, np.pi]])  # the line x = -1 in the child frame: x = 4 in the parent
+    xp, Jp, Jx = ft.to_parent(pose, x)
+    np.testing.assert_allclose(xp[0], [4.0, 0.0], atol=1e-12)
+    xp2, _, _ = ft.to_parent(pose, np.array([[1.0, 0.0]]))  # x = 1 -> x = 6
+    np.testing.assert_allclose(xp2[0], [6.0, 0.0], atol=1e-12)
+
+
+def test_between_maps_search_finds_the_shared_features():
+    rng = np.random.default_rng(8)
+    pf = PointFeature()
+    marks = rng.uniform(-20, 20, (40, 2))
+    base = np.array([3.0, -2.0, 0.7])  # B's base in A's frame (A's robot)
+    a = State(base, np.diag([0.01, 0.01, 0.001]))
+    for i in range(0, 30):
+        a.add(EntityKind.FEATURE, marks[i] + rng.normal(0, 0.05, 2), {},
+              np.eye(2) * 0.05**2, ftype=pf.name, label=i)
+    b = State(np.zeros(3), np.zeros((3, 3)))
+    local = geo.inverse_transform_point(base, marks)
+    for i in range(20, 40):
+        b.add(EntityKind.FEATURE, local[i] + rng.normal(0, 0.05, 2), {},
+              np.eye(2) * 0.05**2, ftype=pf.name, label=i)
+    s, ids_a, ids_b = stack(a, b)
+    hyp = shared_features(s, ids_a, ids_b, 0.999)
+    assert len(hyp.pairs) == 10
+    assert all(s.entity(i).label == s.entity(j).label for i, j in hyp.pairs)
+    joined, stats = join(a, b)
+    assert stats.shared == 10
+    labels = [e.label for e in joined.features()]
+    assert sorted(labels) == list(range(40))
+    joined.check()
+
+
+def _scenario(submaps):
+    return {
+        "seed": 1,
+        "world": {"landmarks": [[5.0, 1.0]]},
+        "trajectory": {"waypoints": [[0.0, 0.0], [10.0, 0.0]]},
+        "sensors": [{"type": "range_bearing", "max_range": 10.0}],
+        "filter": {"association": "known", "submaps": submaps},
+    }
+
+
+@pytest.mark.parametrize("submaps, key", [
+    ({"max_features": 0}, "filter.submaps.max_features"),
+    ({"max_features": -3}, "filter.submaps.max_features"),
+    ({"max_distance": -1.0, "max_features": 5}, "filter.submaps.max_distance"),
+    ({"max_features": 5, "joining": "tree"}, "filter.submaps.joining"),
+    ({"max_features": 5, "gate_probability": 1.0}, "filter.submaps.gate_probability"),
+    ({"max_features": 5, "bound": 3}, "filter.submaps.bound"),
+])
+def test_bad_submap_options_name_the_key(submaps, key):
+    with pytest.raises(ConfigError) as e:
+        scenario_from_mapping(_scenario(submaps), "s.yaml")
+    assert key in str(e.value)
+
+
+def test_submaps_refuse_delayed_initialization():
+    data = _scenario({"max_features": 5})
+    data["filter"]["initialization"] = "delayed"
+    with pytest.raises(ConfigError, match="submaps"):
+        scenario_from_mapping(data, "s.yaml")
