@@ -6,7 +6,7 @@ The supported names of the kernel, importable from the package itself::
 
     cml = Cml(FilterConfig())
     report = cml.step(Odometry(...), measurements)
-    pose, cov = cml.robot_pose(), cml.robot_cov()
+    pose, cov = cml.robot_pose()
 
 - the pipeline: :class:`Cml` (one filter cycle per :meth:`Cml.step`), :class:`FilterConfig`,
   :class:`StepReport`, :class:`MappedFeature`;
