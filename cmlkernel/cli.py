@@ -2,8 +2,15 @@
 
 Each subcommand lives in its own module, imported only when that subcommand runs, with
 ``add_arguments(parser)`` and ``run(args) -> int``. This module is the one place that
-composes the kernel with the feature and sensor packages. Errors caused by the user's
-input (:class:`~cmlkernel.errors.CmlError`) print one line on stderr and exit with code 2.
+composes the kernel with the feature and sensor packages.
+
+:func:`main` is the one error boundary of every subcommand. Errors caused by the user's
+input print one line on stderr and exit with code 2: the project's own
+(:class:`~cmlkernel.errors.CmlError`), an ``OSError`` (an output folder that is a file,
+sits under a file or is not writable; a file that cannot be read) naming its path, a file
+that is not text (``UnicodeDecodeError``) and a ``MemoryError``, both naming the input
+files of the command. A closed output pipe (``cml run ... | head -3``) ends the command
+quietly with code 0; an interrupt exits with code 130.
 """
 
 from __future__ import annotations
@@ -11,8 +18,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 from cmlkernel.errors import CmlError
 
@@ -74,14 +83,68 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         with threadpool_limits(limits=max(1, args.blas_threads)):
-            return int(runner(args) or 0)
+            code = int(runner(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, inside the boundary
+        return code
+    except BrokenPipeError:
+        return _quiet_broken_pipe()
     except CmlError as e:
-        print(f"cml {args.command}: error: {e}", file=sys.stderr)
-        return 2
+        return _fail(args.command, str(e))
     except KeyboardInterrupt:
         print(f"cml {args.command}: interrupted", file=sys.stderr)
         return 130
+    except OSError as e:
+        return _fail(args.command, describe_os_error(e))
+    except UnicodeDecodeError as e:
+        return _fail(args.command, f"{_inputs(args)}: not UTF-8 text (byte "
+                     f"0x{e.object[e.start]:02x} at offset {e.start})")
+    except MemoryError:
+        return _fail(args.command, f"{_inputs(args)}: out of memory (the input asks for more "
+                     "than this machine holds; see the resource limits, --force)")
 
+
+def _fail(command: str, message: str) -> int:
+    """Print ``message`` as the command's one error line; exit code 2."""
+    try:
+        print(f"cml {command}: error: {' '.join(message.split())}", file=sys.stderr)
+    except BrokenPipeError:  # pragma: no cover - stderr closed as well
+        pass
+    return 2
+
+
+def _quiet_broken_pipe() -> int:
+    """The reader of stdout went away: point stdout at /dev/null so the interpreter's
+    final flush does not fail again, and exit quietly."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):  # pragma: no cover - stdout without a descriptor
+        pass
+    return 0
+
+
+def describe_os_error(e: OSError) -> str:
+    """``path: reason`` of an ``OSError`` (both paths of a failed rename)."""
+    reason = e.strerror or type(e).__name__
+    paths = [str(p) for p in (e.filename, e.filename2) if p is not None]
+    if not paths:
+        return str(e) or reason
+    return f"{' -> '.join(paths)}: {reason}"
+
+
+def _inputs(args: argparse.Namespace) -> str:
+    """The input files named on the command line (the paths that exist as files), or
+    ``<input>`` when there are none."""
+    found = []
+    for key, value in sorted(vars(args).items()):
+        if key == "out" or not isinstance(value, (str, Path)):
+            continue
+        try:
+            if Path(value).is_file():
+                found.append(str(value))
+        except (OSError, ValueError):
+            continue
+    return ", ".join(found) or "<input>"
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())

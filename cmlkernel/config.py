@@ -18,6 +18,7 @@ from __future__ import annotations
 import collections.abc
 import dataclasses
 import enum
+import math
 import types
 import typing
 from collections.abc import Mapping
@@ -83,7 +84,23 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
-def _convert(value: Any, tp: Any, path: str) -> Any:
+def _describe(tp: Any) -> str:
+    """The accepted form of a value of type ``tp``, for messages."""
+    origin = get_origin(tp)
+    if origin in (list, tuple, collections.abc.Sequence):
+        return "a list"
+    if origin in (dict, collections.abc.Mapping):
+        return "a mapping"
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+        keys = ", ".join(f.name for f in dataclasses.fields(tp) if f.init)
+        return f"a mapping {{{keys}}}"
+    return {float: "a number", int: "an integer", str: "a string", bool: "true or false"}.get(
+        tp, _type_name(tp))
+
+
+def _convert(value: Any, tp: Any, path: str, allow_inf: bool = False) -> Any:
+    """``value`` converted to ``tp``; numbers must be finite unless ``allow_inf`` (the
+    key's default is itself infinite: an unlimited bound)."""
     origin = get_origin(tp)
     if tp is Any:
         return value
@@ -96,13 +113,17 @@ def _convert(value: Any, tp: Any, path: str) -> Any:
             if a is type(None):
                 continue
             try:
-                return _convert(value, a, path)
+                return _convert(value, a, path, allow_inf)
             except ConfigError as e:
-                errors.append(e)
+                errors.append((a, e))
         if len(errors) == 1:
-            raise errors[0]
-        names = " or ".join(_type_name(a) for a in args if a is not type(None))
-        raise ConfigError(f"expected {names}, got {value!r}", path)
+            raise errors[0][1]
+        # the branch of the value's own kind explains best what is wrong inside it
+        same_kind = [e for a, e in errors if _same_kind(value, a)]
+        if len(same_kind) == 1:
+            raise same_kind[0]
+        forms = " or ".join(_describe(a) for a in args if a is not type(None))
+        raise ConfigError(f"expected {forms}; got {_short(value)}", path)
     if origin is typing.Literal:
         allowed = get_args(tp)
         if value not in allowed:
@@ -115,16 +136,16 @@ def _convert(value: Any, tp: Any, path: str) -> Any:
         if origin is tuple and args and args[-1] is not Ellipsis:
             if len(value) != len(args):
                 raise ConfigError(f"expected {len(args)} items, got {len(value)}", path)
-            return tuple(_convert(v, a, f"{path}[{i}]")
+            return tuple(_convert(v, a, f"{path}[{i}]", allow_inf)
                          for i, (v, a) in enumerate(zip(value, args)))
         item = args[0] if args else Any
-        out = [_convert(v, item, f"{path}[{i}]") for i, v in enumerate(value)]
+        out = [_convert(v, item, f"{path}[{i}]", allow_inf) for i, v in enumerate(value)]
         return tuple(out) if origin is tuple else out
     if origin in (dict, collections.abc.Mapping):
         if not isinstance(value, Mapping):
             raise ConfigError(f"expected a mapping, got {value!r}", path)
         kt, vt = get_args(tp) or (Any, Any)
-        return {_convert(k, kt, path): _convert(v, vt, _join(path, str(k)))
+        return {_convert(k, kt, path): _convert(v, vt, _join(path, str(k)), allow_inf)
                 for k, v in value.items()}
     if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         return from_mapping(tp, value, path)
@@ -147,9 +168,14 @@ def _convert(value: Any, tp: Any, path: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"expected a number, got {value!r}", path)
-        v = float(value)
+        try:
+            v = float(value)
+        except OverflowError:  # an integer beyond the float range
+            raise ConfigError(f"{_short(value)} is out of range", path) from None
         if v != v:
             raise ConfigError("expected a number, got NaN", path)
+        if math.isinf(v) and not allow_inf:
+            raise ConfigError(f"must be finite, got {v}", path)
         return v
     if tp is str:
         if not isinstance(value, str):
@@ -160,6 +186,28 @@ def _convert(value: Any, tp: Any, path: str) -> Any:
             raise ConfigError(f"expected {tp.__name__}, got {value!r}", path)
         return value
     return value
+
+
+def _same_kind(value: Any, tp: Any) -> bool:
+    """True when ``value`` is the kind of data ``tp`` is read from (a mapping for a
+    dataclass or mapping type, a list for a list type)."""
+    origin = get_origin(tp)
+    if isinstance(value, Mapping):
+        return origin in (dict, collections.abc.Mapping) or (
+            isinstance(tp, type) and dataclasses.is_dataclass(tp))
+    if isinstance(value, (list, tuple)):
+        return origin in (list, tuple, collections.abc.Sequence)
+    return False
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _infinite_default(f: dataclasses.Field[Any]) -> bool:
+    d = f.default
+    return isinstance(d, float) and math.isinf(d)
 
 
 def from_mapping(cls: type[T], data: Any, path: str = "") -> T:
@@ -191,7 +239,8 @@ def from_mapping(cls: type[T], data: Any, path: str = "") -> T:
     kwargs = {}
     for name, f in fields.items():
         if name in data:
-            kwargs[name] = _convert(data[name], hints[name], _join(path, name))
+            kwargs[name] = _convert(data[name], hints[name], _join(path, name),
+                                    allow_inf=_infinite_default(f))
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ConfigError("missing required key", _join(path, name))
     try:
@@ -228,9 +277,12 @@ def read_mapping(path: str | Path) -> dict[str, Any]:
     """Read a YAML (``.yaml``/``.yml``) or TOML (``.toml``) file into a mapping."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as e:
         raise ConfigError(f"cannot read: {e.strerror}", source=str(path)) from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"not a YAML or TOML text file (byte 0x{e.object[e.start]:02x} at "
+                          f"offset {e.start} is not UTF-8)", source=str(path)) from None
     if path.suffix == ".toml":
         import tomllib
 
@@ -242,7 +294,7 @@ def read_mapping(path: str | Path) -> dict[str, Any]:
         import yaml
 
         try:
-            data = yaml.safe_load(text)
+            data = yaml.load(text, Loader=StrictLoader)  # noqa: S506 - a SafeLoader
         except yaml.YAMLError as e:
             mark = getattr(e, "problem_mark", None)
             where = f" (line {mark.line + 1})" if mark is not None else ""
@@ -253,6 +305,43 @@ def read_mapping(path: str | Path) -> dict[str, Any]:
     if not isinstance(data, dict):
         raise ConfigError("the top level must be a mapping", source=str(path))
     return data
+
+
+def _strict_loader() -> type:
+    """A ``yaml.SafeLoader`` that refuses a key given twice in one mapping (naming the line)
+    and reads numbers as YAML 1.2 does (``1e9``, ``1.0e9`` and ``-2E-3`` are numbers, not
+    the strings YAML 1.1 makes of them); ``.inf`` and ``.nan`` keep their YAML meaning."""
+    import re
+
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        pass
+
+    def mapping(loader: yaml.SafeLoader, node: yaml.MappingNode) -> dict[Any, Any]:
+        seen: dict[Any, int] = {}
+        for key_node, _ in node.value:
+            key = loader.construct_object(key_node, deep=True)
+            line = key_node.start_mark.line + 1
+            try:
+                first = seen.setdefault(key, line)
+            except TypeError:
+                continue  # an unhashable key: construct_mapping refuses it below
+            if first != line:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"duplicated key {key!r} (first given on line {first})",
+                    key_node.start_mark)
+        return loader.construct_mapping(node, deep=True)
+
+    Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, mapping)
+    Loader.add_implicit_resolver(
+        "tag:yaml.org,2002:float",
+        re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+        list("-+0123456789"))
+    return Loader
+
+
+StrictLoader = _strict_loader()
 
 
 def load(cls: type[T], path: str | Path) -> T:

@@ -65,5 +65,19 @@ class DataFormatError(CmlError, ValueError):
         super().__init__(f"{where}: {message}")
 
 
+class NoEventsError(CmlError, ValueError):
+    """An input produced nothing to run on (an empty log, a file of another format)."""
+
+
+class ResourceLimitError(CmlError, ValueError):
+    """An input asks for more than a stated limit (steps, landmarks, detections, runs); the
+    message gives the estimate, the limit and how to go past it."""
+
+
+class HealthError(CmlError, ArithmeticError):
+    """The filter's state went bad during a run (a covariance that is no longer symmetric
+    positive definite, a non-finite estimate); names the step."""
+
+
 class AssociationError(CmlError, ValueError):
     """A data-association input is malformed (for example a NaN measurement)."""

@@ -1,15 +1,23 @@
 """Run outputs: ``summary.json``, TUM trajectories, the resolved configuration, map plots.
 
 Files are written to a temporary name and renamed into place, so an interrupted or failed
-run never leaves a file that looks complete.
+run never leaves a file that looks complete. A whole run writes into a staging folder
+beside its output folder (:func:`staged_outputs`) and its files replace the previous run's
+only when it completes: the folder holds one complete run or the previous one. Names that
+come from input (a scenario's ``name``) become file names through :func:`safe_name`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
-from collections.abc import Iterable, Sequence
+import re
+import shutil
+import unicodedata
+import uuid
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +37,150 @@ def atomic_write(path: str | Path, data: str | bytes) -> Path:
         f.write(data)
     os.replace(tmp, path)
     return path
+
+
+#: longest file name :func:`safe_name` returns (characters)
+SAFE_NAME_MAX = 80
+
+_UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def safe_name(text: str, fallback: str = "run") -> str:
+    """``text`` as one safe file name: letters, digits, ``.``, ``_`` and ``-`` only (other
+    runs of characters, path separators included, become ``_``; accents are dropped), no
+    runs of dots and no leading or trailing dots or separators (so never ``..``), at most
+    :data:`SAFE_NAME_MAX` characters; ``fallback`` when nothing is left."""
+    ascii_text = unicodedata.normalize("NFKD", str(text)).encode("ascii", "ignore").decode()
+    name = re.sub(r"\.{2,}", ".", _UNSAFE.sub("_", ascii_text)).strip("._-")
+    name = name[:SAFE_NAME_MAX].strip("._-")
+    return name or fallback
+
+
+#: the file in an output folder listing, per command, the entries its last run wrote
+MANIFEST = ".cml-outputs.json"
+
+
+class OutputFolder:
+    """A run's staging folder (``path``, where the run writes) and its destination
+    (``final``); made by :func:`staged_outputs`."""
+
+    def __init__(self, final: Path, path: Path, command: str, keep: Sequence[str],
+                 markers: Sequence[str]):
+        self.final = final
+        self.path = path
+        self.command = command
+        self.keep = tuple(keep)
+        self.markers = tuple(markers)
+
+    def persistent(self, name: str) -> Path:
+        """``final / name``: an entry written in place, not staged (a resumable store of
+        finished runs), created as a folder."""
+        p = self.final / name
+        p.mkdir(parents=True, exist_ok=True)
+        return p
+
+    def commit(self) -> None:
+        """Move the staged entries into ``final``, replacing the previous run's.
+
+        The previous run's completion markers (``summary.json``) go first and the new ones
+        come last, and the entries the same command wrote last time but not this time are
+        removed; files of other commands and the ``keep`` entries are left alone."""
+        final = self.final
+        final.mkdir(parents=True, exist_ok=True)
+        manifest = _read_manifest(final)
+        new = sorted(p.name for p in self.path.iterdir())
+        for name in self.markers:
+            _remove(final / name)
+        for name in sorted(set(manifest.get(self.command, [])) - set(new) - set(self.keep)):
+            _remove(final / name)
+        for name in sorted(new, key=lambda n: n in self.markers):
+            target = final / name
+            if target.is_dir() and not target.is_symlink():
+                _remove(target)
+            os.replace(self.path / name, target)
+        manifest[self.command] = sorted(set(new) | set(self.keep))
+        atomic_write(final / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+        shutil.rmtree(self.path, ignore_errors=True)
+
+
+def _read_manifest(folder: Path) -> dict[str, list[str]]:
+    try:
+        data = json.loads((folder / MANIFEST).read_text())
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(data, dict):
+        return {}
+    return {str(k): [str(n) for n in v if _is_plain_name(str(n))]
+            for k, v in data.items() if isinstance(v, list)}
+
+
+def _is_plain_name(name: str) -> bool:
+    return bool(name) and name not in (".", "..") and "/" not in name and "\\" not in name
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
+
+
+@contextlib.contextmanager
+def staged_outputs(final: str | Path, command: str, *, keep: Sequence[str] = (),
+                   markers: Sequence[str] = ("summary.json",)) -> Iterator[OutputFolder]:
+    """Stage a run's outputs in a fresh folder beside ``final`` and move them into
+    ``final`` only when the block completes; on an error or interrupt the staging folder
+    is removed and ``final`` keeps the previous run.
+
+    The folder is checked (and the staging folder made) on entry, before the run starts:
+    ``final`` being a file, lying under a file or in a folder that is not writable raises
+    the ``OSError`` naming it. ``keep`` names entries written in place
+    (:meth:`OutputFolder.persistent`); ``markers`` the files that say a run is complete,
+    moved last. Staging folders left by a killed run are removed by the next run.
+
+    Yields:
+        the :class:`OutputFolder`; write into its ``path``.
+    """
+    final = Path(final)
+    for p in (final, *final.parents):
+        if p.exists() or p.is_symlink():
+            if not p.is_dir():
+                raise NotADirectoryError(20, "exists and is not a folder", str(p))
+            break
+    final.parent.mkdir(parents=True, exist_ok=True)
+    prefix = f".{final.name or 'out'}.staging-"
+    _remove_dead_staging(final.parent, prefix)
+    path = final.parent / f"{prefix}{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    try:
+        path.mkdir()
+    except OSError as e:  # name the folder the user gave, not the staging name
+        raise type(e)(e.errno, e.strerror, str(final.parent)) from None
+    folder = OutputFolder(final, path, command, keep, markers)
+    try:
+        yield folder
+        folder.commit()
+    finally:
+        if path.exists():
+            shutil.rmtree(path, ignore_errors=True)
+
+
+def _remove_dead_staging(parent: Path, prefix: str) -> None:
+    """Remove staging folders in ``parent`` whose process no longer runs."""
+    with contextlib.suppress(OSError):
+        for p in parent.glob(prefix + "*"):
+            pid = p.name[len(prefix):].split("-", 1)[0]
+            if pid.isdigit() and not _alive(int(pid)):
+                shutil.rmtree(p, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:
+        return True
+    return True
 
 
 def save_figure(fig: Any, path: str | Path, dpi: int = 110,

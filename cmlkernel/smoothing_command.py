@@ -96,6 +96,7 @@ def format_figures(figures: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from cmlkernel.outputs import staged_outputs
     from cmlkernel.record import RunRecord
     from cmlkernel.smoothing import cross_check, write_cross_check
 
@@ -104,8 +105,9 @@ def run(args: argparse.Namespace) -> int:
         raise DataFormatError("no such run record", str(path))
     record = RunRecord.load(path)
     out = args.out or path.parent
-    check = cross_check(record, smoothing_config(args), source=str(path))
-    write_cross_check(check, out, plot=not getattr(args, "no_plot", False))
+    with staged_outputs(out, "cross-check", markers=("smoothing.json",)) as folder:
+        check = cross_check(record, smoothing_config(args), source=str(path))
+        write_cross_check(check, folder.path, plot=not getattr(args, "no_plot", False))
     print(format_figures(check.figures))
     print(f"smoothing cross-check in {out}/")
     if getattr(args, "strict", False) and not check.figures.get("consistent", False):

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from cmlkernel.config import save_yaml
 from cmlkernel.errors import ConfigError
-from cmlkernel.outputs import write_json
+from cmlkernel.outputs import safe_name, staged_outputs, write_json
 from sensors import regions_run
 from sensors.region_outputs import plot_regions, write_changes, write_regions
 from sensors.regions_config import RegionMode
@@ -57,30 +57,28 @@ def run(args: argparse.Namespace) -> int:
                               d_th=base.d_th if args.d_th is None else args.d_th,
                               n_l=base.n_l if args.n_l is None else args.n_l)
     sc.regions = cfg
-    out = args.out or Path("out") / (sc.name or args.scenario.stem)
-    out.mkdir(parents=True, exist_ok=True)
-    stale = out / "summary.json"
-    if stale.exists():
-        stale.unlink()
-    save_yaml(sc, out / "scenario.yaml")
-    audit = DeletionAudit()
-    res = regions_run.run_regions(sc, mode, progress=args.progress, on_scan=audit)
-    write_regions(out / "regions.json", res.map, cfg.draw)
-    write_changes(out / "changes.json", res.map.changes)
-    if not args.no_plot:
-        title = (f"{sc.name or args.scenario.stem} ({mode.value}): {len(res.map)} regions, "
-                 f"D_th = {cfg.d_th:g} m, n_l = {cfg.n_l}")
-        plot_regions(out / "regions.png", res.map, res.world.segments, res.initial_segments,
-                     res.trajectory.poses, res.estimate if mode is RegionMode.CML else None,
-                     cfg.draw, title)
-    summary = res.summary()
-    checks = change_detection(res.map, res.world_changes, res.world, res.initial_segments)
-    summary["change_detection"] = [
-        {"step": c.step, "action": c.change.action.value, "id": c.change.id,
-         "detected": c.detected, **c.detail} for c in checks]
-    summary["deletions"] = audit.deletions
-    summary["deletions_of_present_visible_regions"] = len(audit.false)
-    write_json(out / "summary.json", summary)
+    out = args.out or Path("out") / safe_name(sc.name or args.scenario.stem)
+    with staged_outputs(out, "regions") as folder:
+        stage = folder.path
+        save_yaml(sc, stage / "scenario.yaml")
+        audit = DeletionAudit()
+        res = regions_run.run_regions(sc, mode, progress=args.progress, on_scan=audit)
+        write_regions(stage / "regions.json", res.map, cfg.draw)
+        write_changes(stage / "changes.json", res.map.changes)
+        if not args.no_plot:
+            title = (f"{sc.name or args.scenario.stem} ({mode.value}): {len(res.map)} regions, "
+                     f"D_th = {cfg.d_th:g} m, n_l = {cfg.n_l}")
+            plot_regions(stage / "regions.png", res.map, res.world.segments,
+                         res.initial_segments, res.trajectory.poses,
+                         res.estimate if mode is RegionMode.CML else None, cfg.draw, title)
+        summary = res.summary()
+        checks = change_detection(res.map, res.world_changes, res.world, res.initial_segments)
+        summary["change_detection"] = [
+            {"step": c.step, "action": c.change.action.value, "id": c.change.id,
+             "detected": c.detected, **c.detail} for c in checks]
+        summary["deletions"] = audit.deletions
+        summary["deletions_of_present_visible_regions"] = len(audit.false)
+        write_json(stage / "summary.json", summary)
     kinds = ", ".join(f"{k} {v}" for k, v in sorted(summary["changes"].items()))
     print(f"{summary['n_regions']} regions from {summary['scans']} scans; changes: {kinds}")
     for c in checks:

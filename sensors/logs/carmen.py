@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from enum import Enum, unique
@@ -126,6 +127,10 @@ def flaser_angles(n: int, fov: float | None = None) -> Array:
         span = fov
         res = span / max(n - 1, 1)
     return np.asarray(-0.5 * span + res * np.arange(n), dtype=float)
+
+
+#: what a CARMEN message type looks like (``ODOM``, ``ROBOTLASER1``, ``NEFF``)
+MESSAGE_TYPE = re.compile(r"[A-Z][A-Z0-9_]{0,39}")
 
 
 class CarmenReader:
@@ -338,8 +343,10 @@ class CarmenReader:
                     yield s
                 elif kind == "PARAM":
                     self._param_line(tk)
-                else:
+                elif MESSAGE_TYPE.fullmatch(kind):
                     self.stats.add(f"{Reason.IGNORED_MESSAGE.value}:{kind}")
+                else:
+                    raise BadLine(f"{kind[:40]!r} is not a CARMEN message type")
             except BadLine as e:
                 src.fail(str(e), lineno)
         yield from flush(np.inf)

@@ -43,9 +43,9 @@ from scipy.linalg import cho_factor, cho_solve
 from cmlkernel import geometry as geo
 from cmlkernel.config import from_mapping, read_mapping, save_yaml
 from cmlkernel.ekf import motion_increment
-from cmlkernel.errors import CmlError, ConfigError
+from cmlkernel.errors import CmlError, ConfigError, DataFormatError, NoEventsError
 from cmlkernel.metrics import align_rigid, ate_rmse, relative_pose_errors
-from cmlkernel.outputs import plot_map, write_json, write_tum
+from cmlkernel.outputs import plot_map, staged_outputs, write_json, write_tum
 from cmlkernel.pipeline import Cml, FilterConfig, ImmediateInitializer
 from cmlkernel.smoothing_command import add_options as add_smoothing_options
 from cmlkernel.smoothing_command import require_check
@@ -622,7 +622,7 @@ def run_events(
     if bar is not None:
         bar.close()
     if cml is None:
-        raise CmlError("the log produced no events")
+        raise NoEventsError("the log produced no events")
     # motion after the last observation
     tail = acc.take(ids)
     if tail is not None:
@@ -885,26 +885,23 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or Path("out") / (
         dataset.value if args.robot is None else f"{dataset.value}-robot{args.robot}"
     )
-    out.mkdir(parents=True, exist_ok=True)
-    stale = out / "summary.json"
-    if stale.exists():
-        stale.unlink()
-    save_yaml(cfg, out / "config.yaml")
     from threadpoolctl import threadpool_limits
 
-    with threadpool_limits(1):  # small matrices: BLAS threads only contend
+    with staged_outputs(out, "run") as folder, threadpool_limits(1):  # small matrices
+        stage = folder.path
+        save_yaml(cfg, stage / "config.yaml")
         summary, res, extras = execute(dataset, cfg, args)
-    write_tum(out / "trajectory.tum", res.times, res.poses)
-    if res.truth_times.size:
-        write_tum(out / "trajectory_reference.tum", res.truth_times, res.truth_poses)
-    if cfg.run.record and res.cml.record is not None:
-        res.cml.record.save(out / "record.jsonl")
-    if not args.no_plot:
-        _plot(out / "map.png", dataset, res, extras)
-    if smoothing:
-        summary["smoothing"] = smoothing_figures(dataset, res, out, args,
-                                                 extras.get("landmark_truth"))
-    write_json(out / "summary.json", summary)
+        write_tum(stage / "trajectory.tum", res.times, res.poses)
+        if res.truth_times.size:
+            write_tum(stage / "trajectory_reference.tum", res.truth_times, res.truth_poses)
+        if cfg.run.record and res.cml.record is not None:
+            res.cml.record.save(stage / "record.jsonl")
+        if not args.no_plot:
+            _plot(stage / "map.png", dataset, res, extras)
+        if smoothing:
+            summary["smoothing"] = smoothing_figures(dataset, res, stage, args,
+                                                     extras.get("landmark_truth"))
+        write_json(stage / "summary.json", summary)
     print(format_summary(summary))
     print(f"outputs in {out}/")
     return 0
@@ -963,7 +960,33 @@ def _replace_run(cfg: Any, **kw: Any) -> Any:
 def execute(
     dataset: Dataset, cfg: Any, args: argparse.Namespace
 ) -> tuple[dict[str, Any], RunResult, dict[str, Any]]:
-    """Run ``dataset`` with ``cfg``; returns the summary, the result and plot extras."""
+    """Run ``dataset`` with ``cfg``; returns the summary, the result and plot extras.
+
+    Raises:
+        DataFormatError: the log holds no events of the dataset's format (an empty file,
+            a file of another format), naming the file and the format expected.
+    """
+    try:
+        return _execute(dataset, cfg, args)
+    except NoEventsError:
+        where = args.file if dataset in (Dataset.CARMEN, Dataset.URG) else args.data_dir
+        raise DataFormatError(f"no {dataset.value} events in this input (expected "
+                              f"{EXPECTED_FORMAT[dataset]})",
+                              str(where or resolve_data_dir(None))) from None
+
+
+#: what each dataset's input looks like, for the message on a file of another format
+EXPECTED_FORMAT: dict[Dataset, str] = {
+    Dataset.VICTORIA_PARK: "the Victoria Park text files of odometry, laser and GPS",
+    Dataset.UTIAS: "the UTIAS MRCLAM robot files of odometry and measurements",
+    Dataset.CARMEN: "a CARMEN log: lines 'ODOM x y theta ...', 'FLASER n r1..rn ...'",
+    Dataset.URG: "a URG rover log: lines 'time ticks_l ticks_r ... ranges' of integers",
+}
+
+
+def _execute(
+    dataset: Dataset, cfg: Any, args: argparse.Namespace
+) -> tuple[dict[str, Any], RunResult, dict[str, Any]]:
     progress = not getattr(args, "no_progress", False)
     skip = bool(getattr(args, "skip_bad_lines", False))
     extras: dict[str, Any] = {}

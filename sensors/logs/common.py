@@ -23,8 +23,11 @@ import functools
 import gzip
 import heapq
 import io
+import logging
 import math
 import os
+import re
+import zlib
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -42,6 +45,8 @@ from sensors.sonar import SonarRing
 
 Array = NDArray[np.float64]
 T = TypeVar("T")
+
+_log = logging.getLogger(__name__)
 
 #: Environment variable naming the data folder (overrides the default location).
 DATA_ENV = "CML_DATA"
@@ -161,6 +166,7 @@ class Reason(str, Enum):
     TIME_BACKWARDS = "time_backwards"  #: a time stamp earlier than the previous one (clamped)
     ODOMETRY_RESET = "odometry_reset"  #: CARMEN: odometry frame re-based after a correction
     IGNORED_MESSAGE = "ignored_message"  #: a message type the reader does not use
+    TRUNCATED = "truncated"  #: the compressed file ends early; skip-bad-lines mode ends there
     GPS_JUMP = "gps_jump"  #: Victoria Park: GPS fix moving implausibly fast (kept, flagged)
 
 
@@ -232,6 +238,15 @@ def open_text(path: str | os.PathLike[str]) -> IO[str]:
         return open(p, encoding="utf-8", errors="replace")
     except OSError as e:
         raise DataFormatError(f"cannot open: {e.strerror or e}", str(p)) from None
+
+
+_NOT_TEXT = re.compile("[\ufffd\x00-\x08\x0b\x0c\x0e-\x1f\x7f]")
+
+
+def not_text(line: str) -> bool:
+    """True when ``line`` holds bytes that were not UTF-8 (decoded as U+FFFD) or control
+    characters other than tab and line ends: a line of binary data, not a message."""
+    return _NOT_TEXT.search(line) is not None
 
 
 def floats(tokens: Sequence[str], start: int, count: int, what: str) -> Array:
@@ -315,13 +330,30 @@ class LineSource:
         self.delimiter = delimiter
 
     def lines(self) -> Iterator[tuple[int, list[str]]]:
-        """``(line number from 1, tokens)`` of every non-blank, non-comment line."""
+        """``(line number from 1, tokens)`` of every non-blank, non-comment line.
+
+        A line that is not text (bytes that are not UTF-8, control characters) is a bad
+        line. A compressed file that ends early or is corrupt raises a
+        :class:`DataFormatError` naming the last line read; with ``skip_bad_lines`` the
+        stream ends there instead, counted as ``truncated`` and logged."""
+        lineno = 0
         with open_text(self.path) as fh:
-            for lineno, text in enumerate(fh, 1):
-                s = text.strip()
-                if not s or (self.comment is not None and s.startswith(self.comment)):
-                    continue
-                yield lineno, [t.strip() for t in s.split(self.delimiter)]
+            try:
+                for lineno, text in enumerate(fh, 1):
+                    s = text.strip()
+                    if not s or (self.comment is not None and s.startswith(self.comment)):
+                        continue
+                    if not_text(s):
+                        self.fail("not a line of text (bytes that are not UTF-8 or control "
+                                  "characters)", lineno)
+                        continue
+                    yield lineno, [t.strip() for t in s.split(self.delimiter)]
+            except (EOFError, OSError, zlib.error) as e:
+                message = f"compressed data truncated or corrupt after line {lineno} ({e})"
+                if not self.skip_bad_lines:
+                    raise DataFormatError(message, str(self.path), lineno) from None
+                self.stats.add(Reason.TRUNCATED)
+                _log.warning("%s:%d: %s; the log ends there", self.path, lineno, message)
 
     def fail(self, message: str, lineno: int | None) -> None:
         """Raise (or count) a malformed line at ``lineno``."""

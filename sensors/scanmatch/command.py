@@ -40,7 +40,14 @@ from cmlkernel import geometry as geo
 from cmlkernel.config import from_mapping, read_mapping, save_yaml
 from cmlkernel.errors import ConfigError, DataFormatError
 from cmlkernel.metrics import relative_pose_errors
-from cmlkernel.outputs import atomic_write, save_figure, write_json, write_tum
+from cmlkernel.outputs import (
+    atomic_write,
+    safe_name,
+    save_figure,
+    staged_outputs,
+    write_json,
+    write_tum,
+)
 from cmlkernel.types import GroundTruth, Odometry
 from sensors.laser import Scan
 from sensors.scanmatch.evaluation import all_pair_errors, overlap_residuals
@@ -291,11 +298,16 @@ def run(args: argparse.Namespace) -> int:
     if args.max_scans is not None and args.max_scans < 2:
         raise ConfigError(f"must be >= 2, got {args.max_scans}", key="--max-scans")
     stem = args.log.name.split(".")[0]
-    out: Path = args.out or Path("out") / "scanmatch" / stem
-    out.mkdir(parents=True, exist_ok=True)
-    stale = out / "summary.json"
-    if stale.exists():
-        stale.unlink()
+    out: Path = args.out or Path("out") / "scanmatch" / safe_name(stem, "log")
+    with staged_outputs(out, "scanmatch") as folder:
+        write_run(args, cfg, folder.path)
+    print(f"outputs in {out}/")
+    return 0
+
+
+def write_run(args: argparse.Namespace, cfg: ScanMatchConfig, out: Path) -> None:
+    """Load the log, run the scan matcher(s) of ``cfg`` and write every output into
+    ``out``."""
     t0 = time.perf_counter()
     data = load_log(args.log, LogFormat(args.format), args.sensor_id, args.max_scans,
                     args.skip_bad_lines, args.stride)
@@ -358,8 +370,6 @@ def run(args: argparse.Namespace) -> int:
     write_json(out / "summary.json", summary)
     if not args.compare:
         print(_one_line(summary))
-    print(f"outputs in {out}/")
-    return 0
 
 
 def _robot_points(scan: Scan, cfg: ScanMatchConfig) -> Array:

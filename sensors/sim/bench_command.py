@@ -31,7 +31,7 @@ import numpy as np
 
 from cmlkernel.errors import ConfigError
 from cmlkernel.montecarlo import SweepConfig, SweepInterrupted, sweep_statistics
-from cmlkernel.outputs import atomic_write, write_json
+from cmlkernel.outputs import atomic_write, safe_name, staged_outputs, write_json
 from sensors.sim.nees_command import markdown_table, plain_log_axis, run_scenario_sweep
 from sensors.sim.scenario import Scenario, load_scenario
 
@@ -89,31 +89,34 @@ def run(args: argparse.Namespace) -> int:
     suite = load_suite(args.scenarios)
     stamp = datetime.date.today().isoformat() + ("-quick" if args.quick else "")
     out = args.out or Path("benchmarks") / "results" / stamp
-    out.mkdir(parents=True, exist_ok=True)
-    rows: list[dict[str, Any]] = []
-    curves: dict[str, dict[str, Any]] = {}
-    for path, sc in suite:
-        name = sc.name or path.stem
-        cfg = SweepConfig(workers=args.workers, scheduler=args.scheduler,
-                          progress=not args.no_progress, description=f"bench {name}")
-        try:
-            res = run_scenario_sweep(sc, [VARIANT], runs, out / "runs" / name, cfg,
-                                     max_steps=max_steps)
-        except SweepInterrupted as e:
-            print(f"cml bench: {e}", file=sys.stderr)
-            return 130
-        st = sweep_statistics(res)[VARIANT]
-        rows.append(scenario_row(name, path, st, res.wall_s))
-        curves[name] = st
-        print(f"  {name}: {format_row(rows[-1])}", flush=True)
-    meta = {"date": datetime.date.today().isoformat(), "quick": bool(args.quick),
-            "runs": runs, "max_steps": max_steps, "variant": VARIANT,
-            "workers": args.workers, "scheduler": args.scheduler,
-            "command": "cml bench" + (" --quick" if args.quick else "")}
-    write_json(out / "summary.json", {**meta, "scenarios": rows})
-    plot_anees_grid(out / "anees.png", curves, suite)
-    plot_step_times(out / "step_time.png", out / "runs", [r["scenario"] for r in rows])
-    atomic_write(out / "summary.md", summary_markdown(meta, rows))
+    # finished runs are kept in place in out/runs; the tables and figures are staged
+    try:
+        with staged_outputs(out, "bench", keep=("runs",)) as folder:
+            stage = folder.path
+            runs_dir = folder.persistent("runs")
+            rows: list[dict[str, Any]] = []
+            curves: dict[str, dict[str, Any]] = {}
+            for path, sc in suite:
+                name = safe_name(sc.name or path.stem)
+                cfg = SweepConfig(workers=args.workers, scheduler=args.scheduler,
+                                  progress=not args.no_progress, description=f"bench {name}")
+                res = run_scenario_sweep(sc, [VARIANT], runs, runs_dir / name, cfg,
+                                         max_steps=max_steps)
+                st = sweep_statistics(res)[VARIANT]
+                rows.append(scenario_row(name, path, st, res.wall_s))
+                curves[name] = st
+                print(f"  {name}: {format_row(rows[-1])}", flush=True)
+            meta = {"date": datetime.date.today().isoformat(), "quick": bool(args.quick),
+                    "runs": runs, "max_steps": max_steps, "variant": VARIANT,
+                    "workers": args.workers, "scheduler": args.scheduler,
+                    "command": "cml bench" + (" --quick" if args.quick else "")}
+            write_json(stage / "summary.json", {**meta, "scenarios": rows})
+            plot_anees_grid(stage / "anees.png", curves, suite)
+            plot_step_times(stage / "step_time.png", runs_dir, [r["scenario"] for r in rows])
+            atomic_write(stage / "summary.md", summary_markdown(meta, rows))
+    except SweepInterrupted as e:  # the previous report stays
+        print(f"cml bench: {e}", file=sys.stderr)
+        return 130
     print(f"outputs in {out}/")
     return 0
 

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from cmlkernel.config import save_yaml
-from cmlkernel.outputs import plot_map, write_json, write_tum
+from cmlkernel.outputs import plot_map, safe_name, staged_outputs, write_json, write_tum
 from cmlkernel.smoothing_command import add_options as add_smoothing_options
 from cmlkernel.smoothing_command import require_check
 from cmlkernel.smoothing_command import simulation_hook as smoothing_hook
@@ -57,7 +57,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     sc = load_scenario(args.scenario)
     if args.seed is not None:
         sc.seed = args.seed
-    out = args.out or Path("out") / (sc.name or args.scenario.stem)
+    out = args.out or Path("out") / safe_name(sc.name or args.scenario.stem)
     return _run(sc, out, args)
 
 
@@ -65,17 +65,15 @@ def _run(sc: Scenario, out: Path, args: argparse.Namespace) -> int:
     from sensors.sim.run import simulate
 
     require_check(args)
-    out.mkdir(parents=True, exist_ok=True)
-    stale = out / "summary.json"
-    if stale.exists():
-        stale.unlink()
-    save_yaml(sc, out / "scenario.yaml")
-    res = simulate(sc, progress=args.progress)
-    summary = res.summary()
-    write_outputs(res, out, plot=not args.no_plot)
-    for hook in POST_RUN_HOOKS:
-        summary.update(hook(res, out, args) or {})
-    write_json(out / "summary.json", summary)
+    with staged_outputs(out, args.command) as folder:
+        stage = folder.path
+        save_yaml(sc, stage / "scenario.yaml")
+        res = simulate(sc, progress=args.progress)
+        summary = res.summary()
+        write_outputs(res, stage, plot=not args.no_plot)
+        for hook in POST_RUN_HOOKS:
+            summary.update(hook(res, stage, args) or {})
+        write_json(stage / "summary.json", summary)
     print(format_table(summary))
     print(f"outputs in {out}/")
     return 0

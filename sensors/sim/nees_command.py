@@ -49,7 +49,7 @@ from cmlkernel.montecarlo import (
     run_sweep,
     sweep_statistics,
 )
-from cmlkernel.outputs import atomic_write, write_json
+from cmlkernel.outputs import atomic_write, safe_name, staged_outputs, write_json
 from cmlkernel.pipeline import Cml, StepReport, StepTruth
 from sensors.sim.scenario import Scenario, load_scenario
 
@@ -273,29 +273,32 @@ def run(args: argparse.Namespace) -> int:
     variants = parse_variants(args.variants)
     scenario = load_scenario(args.scenario)  # a bad file stops here, before any run
     name = scenario.name or args.scenario.stem
-    out = args.out or Path("out") / "nees" / name
+    out = args.out or Path("out") / "nees" / safe_name(name)
     cfg = SweepConfig(workers=args.workers, scheduler=args.scheduler,
                       progress=not args.no_progress, retry_failed=args.retry_failed,
                       description=f"nees {name}")
-    out.mkdir(parents=True, exist_ok=True)
+    # finished runs are kept in place in out/runs (a later sweep reuses them); the report
+    # is staged and replaces the previous one only when the sweep completes
     try:
-        result = run_scenario_sweep(scenario, variants, args.runs, out / "runs", cfg, args.seed,
-                                    args.max_steps)
-    except SweepInterrupted as e:
+        with staged_outputs(out, "nees", keep=("runs",), markers=("nees.json",)) as folder:
+            result = run_scenario_sweep(scenario, variants, args.runs,
+                                        folder.persistent("runs"), cfg, args.seed,
+                                        args.max_steps)
+            seed = scenario.seed if args.seed is None else args.seed
+            save_yaml(scenario, folder.path / "scenario.yaml")
+            stats = sweep_statistics(result, args.probability)
+            meta = {
+                "scenario": name, "scenario_file": str(args.scenario), "runs": args.runs,
+                "variants": variants, "master_seed": seed, "max_steps": args.max_steps,
+                "probability": args.probability, "dt": scenario.trajectory.dt,
+                "executor": result.executor, "computed": result.computed, "reused": result.reused,
+                "wall_s": result.wall_s, "runs_per_minute": result.runs_per_minute(),
+                "command": command_line(args),
+            }
+            write_report(folder.path, meta, stats)
+    except SweepInterrupted as e:  # the previous report stays
         print(f"cml nees: {e}", file=sys.stderr)
         return 130
-    seed = scenario.seed if args.seed is None else args.seed
-    save_yaml(scenario, out / "scenario.yaml")
-    stats = sweep_statistics(result, args.probability)
-    meta = {
-        "scenario": name, "scenario_file": str(args.scenario), "runs": args.runs,
-        "variants": variants, "master_seed": seed, "max_steps": args.max_steps,
-        "probability": args.probability, "dt": scenario.trajectory.dt,
-        "executor": result.executor, "computed": result.computed, "reused": result.reused,
-        "wall_s": result.wall_s, "runs_per_minute": result.runs_per_minute(),
-        "command": command_line(args),
-    }
-    write_report(out, meta, stats)
     print(format_summary_table(stats))
     failed = sum(s["summary"]["failed"] for s in stats.values())
     print(f"{result.computed} runs computed, {result.reused} reused, {failed} failed "

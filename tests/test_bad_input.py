@@ -1,0 +1,275 @@
+"""Bad input on every subcommand: one line on stderr naming the place, exit code 2, and no
+output folder left looking complete; interrupted runs keep the previous outputs."""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from cmlkernel import cli
+from cmlkernel.cli import main
+from cmlkernel.outputs import MANIFEST, safe_name, staged_outputs
+
+FIXTURES = Path(__file__).parent / "fixtures" / "logs"
+CARMEN = FIXTURES / "carmen" / "small.log"
+URG = FIXTURES / "urg" / "small.dat"
+
+SMALL = {
+    "name": "small",
+    "seed": 3,
+    "world": {"landmarks": [[5, 3], [10, -3], [15, 4], [20, -2], [12, 8], [3, -5]]},
+    "trajectory": {"waypoints": [[0, 0], [20, 0], [20, 6], [0, 6]], "speed": 2.0, "loops": 1,
+                   "dt": 0.1, "switch_distance": 1.5},
+    "sensors": [{"type": "range_bearing", "max_range": 12.0, "fov_deg": 180, "rate_hz": 5,
+                 "sigma_range": 0.1, "sigma_bearing_deg": 1.0}],
+}
+
+LAB = Path(__file__).parents[1] / "benchmarks" / "scenarios" / "lab_quasi_static_fast.yaml"
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory) -> dict[str, Path]:
+    """A small scenario, its run record, a scenario folder and a file of random bytes."""
+    d = tmp_path_factory.mktemp("inputs")
+    sc = d / "small.yaml"
+    sc.write_text(yaml.safe_dump(SMALL))
+    suite = d / "suite"
+    suite.mkdir()
+    shutil.copy(sc, suite / "small.yaml")
+    run = d / "run"
+    assert main(["simulate", str(sc), "--out", str(run), "--no-plot"]) == 0
+    garbage = d / "garbage.bin"
+    garbage.write_bytes(bytes(range(256)) * 3 + b"\x00\xff\xfe" * 50)
+    return {"scenario": sc, "suite": suite, "record": run / "record.jsonl",
+            "garbage": garbage, "lab": LAB}
+
+
+def command(name: str, inputs: dict[str, Path], out: Path, source: str = "ok") -> list[str]:
+    """The command line of subcommand ``name`` writing into ``out``; ``source="garbage"``
+    gives it a file of random bytes as its input."""
+    g = str(inputs["garbage"])
+    bad = source == "garbage"
+    if name == "demo":
+        return ["demo", "--out", str(out), "--no-plot"]
+    if name == "simulate":
+        return ["simulate", g if bad else str(inputs["scenario"]), "--out", str(out),
+                "--no-plot"]
+    if name == "cross-check":
+        return ["cross-check", g if bad else str(inputs["record"]), "--out", str(out),
+                "--no-plot", "--no-isam2"]
+    if name == "nees":
+        return ["nees", g if bad else str(inputs["scenario"]), "--runs", "2", "--variants",
+                "standard", "--out", str(out), "--no-progress", "--max-steps", "30"]
+    if name == "bench":
+        suite = out.parent / "garbage_suite"
+        if bad:
+            suite.mkdir(exist_ok=True)
+            shutil.copy(g, suite / "garbage.yaml")
+        return ["bench", "--scenarios", str(suite if bad else inputs["suite"]), "--runs", "1",
+                "--max-steps", "20", "--out", str(out), "--no-progress"]
+    if name == "run":
+        return ["run", "--dataset", "carmen", g if bad else str(CARMEN), "--out", str(out),
+                "--no-plot", "--no-progress"]
+    if name == "scanmatch":
+        return ["scanmatch", g if bad else str(URG), "--out", str(out), "--no-plot"]
+    if name == "regions":
+        return ["regions", g if bad else str(inputs["lab"]), "--out", str(out), "--no-plot"]
+    raise AssertionError(name)
+
+
+def one_error_line(capsys, name: str) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    err = [line for line in err if not line.startswith(("log time", "\r"))]
+    assert len(err) == 1, err
+    assert err[0].startswith(f"cml {name}: error: "), err
+    assert "Traceback" not in err[0]
+    return err[0]
+
+
+def test_every_subcommand_is_driven():
+    assert set(cli.COMMANDS) == {"demo", "simulate", "cross-check", "nees", "bench", "run",
+                                 "scanmatch", "regions"}
+
+
+@pytest.mark.parametrize("name", sorted(cli.COMMANDS))
+def test_out_that_is_a_file_or_under_a_file(name, inputs, tmp_path, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder\n")
+    for out in (blocker, blocker / "sub" / "dir"):
+        assert main(command(name, inputs, out)) == 2
+        line = one_error_line(capsys, name)
+        assert str(blocker) in line and "not a folder" in line
+    assert blocker.read_text() == "not a folder\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+
+
+@pytest.mark.parametrize("name", sorted(cli.COMMANDS))
+def test_out_not_writable(name, inputs, tmp_path, capsys, monkeypatch):
+    """A folder the process may not write to (simulated: tests may run as root)."""
+    parent = tmp_path / "locked"
+    parent.mkdir()
+    real_mkdir = Path.mkdir
+
+    def mkdir(self, *a, **kw):
+        if Path(self).parent == parent or Path(self) == parent / "out":
+            raise PermissionError(errno.EACCES, "Permission denied", str(self))
+        return real_mkdir(self, *a, **kw)
+
+    monkeypatch.setattr(Path, "mkdir", mkdir)
+    assert main(command(name, inputs, parent / "out")) == 2
+    line = one_error_line(capsys, name)
+    assert str(parent) in line and "Permission denied" in line
+    assert list(parent.iterdir()) == []
+
+
+@pytest.mark.parametrize("name", sorted(set(cli.COMMANDS) - {"demo"}))
+def test_binary_garbage_as_input(name, inputs, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(command(name, inputs, out, source="garbage")) == 2
+    line = one_error_line(capsys, name)
+    assert "garbage" in line, line
+    assert not (out / "summary.json").exists()
+
+
+@pytest.mark.parametrize("name", sorted(cli.COMMANDS))
+@pytest.mark.parametrize("error,expect", [
+    (MemoryError(), "out of memory"),
+    (UnicodeDecodeError("utf-8", b"\xff", 0, 1, "invalid start byte"), "not UTF-8 text"),
+    (OSError(errno.ENOSPC, "No space left on device", "/some/out/summary.json"),
+     "/some/out/summary.json: No space left on device"),
+    (IsADirectoryError(errno.EISDIR, "Is a directory", "/x/y"), "/x/y: Is a directory"),
+])
+def test_error_classes_become_one_line(name, error, expect, inputs, tmp_path, capsys,
+                                       monkeypatch):
+    """Each class of error, raised from inside any subcommand, is one line and exit 2."""
+    mod = cli._load(name)
+    attr = f"run_{name.replace('-', '_')}" if hasattr(mod, f"run_{name.replace('-', '_')}") \
+        else "run"
+
+    def boom(args):
+        raise error
+
+    monkeypatch.setattr(mod, attr, boom)
+    assert main(command(name, inputs, tmp_path / "out")) == 2
+    assert expect in one_error_line(capsys, name)
+
+
+@pytest.mark.parametrize("name", ["simulate", "run"])
+def test_broken_pipe_exits_quietly(name, inputs, tmp_path):
+    """``cml run ... | head -3``: the reader of stdout is gone; no traceback, exit 0, and
+    the outputs are complete."""
+    out = tmp_path / "out"
+    args = command(name, inputs, out)
+    proc = subprocess.Popen([sys.executable, "-m", "cmlkernel.cli", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()  # the reader exits before the command prints
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=300) == 0, err
+    assert "Traceback" not in err and "BrokenPipe" not in err, err
+    assert (out / "summary.json").is_file()
+
+
+def test_broken_pipe_in_process(inputs, tmp_path, monkeypatch):
+    class Closed:
+        def write(self, text):
+            raise BrokenPipeError(errno.EPIPE, "Broken pipe")
+
+        def flush(self):
+            raise BrokenPipeError(errno.EPIPE, "Broken pipe")
+
+        def fileno(self):
+            raise OSError("no descriptor")
+
+    monkeypatch.setattr(sys, "stdout", Closed())
+    out = tmp_path / "out"
+    assert main(command("simulate", inputs, out)) == 0
+    assert (out / "summary.json").is_file()
+
+
+# ----------------------------------------------------------------------------- outputs
+
+
+@pytest.mark.parametrize("text,expect", [
+    ("../../x", "x"), ("..", "run"), ("/etc/passwd", "etc_passwd"), ("a b/c", "a_b_c"),
+    ("Café..\u00e9/../..", "Cafe.e"), ("\u202e..\u0000", "run"), ("ok-name_1.2", "ok-name_1.2"),
+    ("x" * 500, "x" * 80),
+])
+def test_safe_name(text, expect):
+    name = safe_name(text)
+    assert name == expect
+    assert "/" not in name and not name.startswith(".") and name not in ("", ".", "..")
+
+
+def test_scenario_name_cannot_escape_out(inputs, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    sc = tmp_path / "s.yaml"
+    sc.write_text(yaml.safe_dump({**SMALL, "name": "../../Ü..x/../.."}))
+    assert main(["simulate", str(sc), "--no-plot"]) == 0
+    written = [p for p in tmp_path.rglob("summary.json")]
+    assert len(written) == 1
+    assert written[0].parent.parent == tmp_path / "out"
+
+
+def test_staged_outputs_replace_the_previous_run_only_when_complete(tmp_path):
+    out = tmp_path / "out"
+    with staged_outputs(out, "simulate") as f:
+        (f.path / "a.txt").write_text("1")
+        (f.path / "summary.json").write_text("{}")
+    (out / "foreign.txt").write_text("user file")
+    with pytest.raises(KeyboardInterrupt), staged_outputs(out, "simulate") as f:
+        (f.path / "a.txt").write_text("2")
+        (f.path / "b.txt").write_text("2")
+        raise KeyboardInterrupt
+    assert (out / "a.txt").read_text() == "1" and not (out / "b.txt").exists()
+    assert (out / "summary.json").exists()
+    with staged_outputs(out, "simulate") as f:  # a run that no longer writes a.txt
+        (f.path / "b.txt").write_text("3")
+        (f.path / "summary.json").write_text("{}")
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        [MANIFEST, "b.txt", "foreign.txt", "summary.json"])
+    assert [p for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+def test_killed_run_keeps_previous_outputs(inputs, tmp_path):
+    """A run killed half-way leaves the previous complete run untouched, and its staging
+    folder is removed by the next run."""
+    out = tmp_path / "out"
+    assert main(["simulate", str(inputs["scenario"]), "--out", str(out), "--no-plot"]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    big = {**SMALL, "trajectory": {**SMALL["trajectory"], "loops": 200}}
+    sc = tmp_path / "long.yaml"
+    sc.write_text(yaml.safe_dump(big))
+    proc = subprocess.Popen([sys.executable, "-m", "cmlkernel.cli", "simulate", str(sc),
+                             "--out", str(out), "--no-plot"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    import time
+
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.glob(".out.staging-*/scenario.yaml")):
+        assert time.monotonic() < deadline and proc.poll() is None
+        time.sleep(0.05)
+    proc.kill()
+    proc.wait()
+    after = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert after == before
+    assert json.loads(after["summary.json"])["steps"] > 0
+    assert main(["simulate", str(inputs["scenario"]), "--out", str(out), "--no-plot"]) == 0
+    assert list(tmp_path.glob(".out.staging-*")) == []
+
+
+def test_failed_run_leaves_nothing(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["run", "--dataset", "carmen", str(tmp_path / "missing.log"), "--out",
+                 str(out), "--no-plot", "--no-progress"]) == 2
+    one_error_line(capsys, "run")
+    assert not out.exists() or list(out.iterdir()) == []
+    assert [p for p in tmp_path.iterdir() if p.name.startswith(".")] == []
