@@ -33,6 +33,7 @@ from cmlkernel.record import (
     StepRecord,
 )
 from cmlkernel.state import ROBOT_ID, Entity, EntityKind, State
+from cmlkernel.transient import TransientConfig, confirming
 from cmlkernel.types import Measurement, MeasurementKind, Motion, Pairing
 
 Array = NDArray[np.float64]
@@ -60,6 +61,8 @@ class FilterConfig:
         initial_sigma_xy: std of the initial robot position (m).
         initial_sigma_theta_deg: std of the initial heading (deg).
         delayed: delayed-mapping options (:class:`~cmlkernel.delayed.DelayedConfig`).
+        transient: when given, new features are mapped only once seen static over several
+            views (:class:`~cmlkernel.transient.TransientConfig`; people are kept out).
     """
 
     linearization: Linearization = Linearization.STANDARD
@@ -71,6 +74,7 @@ class FilterConfig:
     initial_sigma_xy: float = 0.0
     initial_sigma_theta_deg: float = 0.0
     delayed: DelayedConfig = field(default_factory=DelayedConfig)
+    transient: TransientConfig | None = None
 
     def __post_init__(self) -> None:
         # options built in code may be given as strings: coerce, naming the key when bad
@@ -390,12 +394,13 @@ class ImmediateInitializer:
 
 
 def make_initializer(config: FilterConfig) -> Any:
-    """The initializer for ``config.initialization``."""
+    """The initializer for ``config.initialization`` (behind the static-view confirmation
+    of ``config.transient`` when given)."""
     if config.initialization is InitializationMode.DELAYED:
         from cmlkernel.delayed import DelayedInitializer
 
-        return DelayedInitializer(config)
-    return ImmediateInitializer()
+        return confirming(DelayedInitializer(config), config.transient)
+    return confirming(ImmediateInitializer(), config.transient)
 
 
 def make_associator(config: FilterConfig) -> Any:

@@ -35,6 +35,7 @@ from sensors.extract.segments import SegmentExtractorConfig
 from sensors.extract.trees import TreeExtractorConfig
 from sensors.laser import ScannerModel, scanner_from_mapping
 from sensors.sim.geometry_world import ChangeSchedule, GeometryWorld
+from sensors.sim.people import People, people_of
 from sensors.sim.raycast import LaserSimConfig, LaserSimulator, SimulatedScan
 from sensors.sim.sensors import SensorConfig, SimulatedSensor
 from sensors.sim.world import WALL_LABEL_BASE
@@ -105,7 +106,7 @@ class LaserSensorConfig(SensorConfig):
 
     def make(self, world: object) -> LaserSimSensor:
         register_hooks()
-        return LaserSimSensor(self, geometry_world(world), changes(world))
+        return LaserSimSensor(self, geometry_world(world), changes(world), people_of(world))
 
 
 def geometry_world(world: object) -> GeometryWorld:
@@ -124,11 +125,13 @@ def changes(world: object) -> ChangeSchedule:
 
 class LaserSimSensor(SimulatedSensor):
     """A laser scanner in a scenario world: ``observe`` ray-casts one sweep at the true pose
-    (after the world changes due by ``step``) and extracts its measurements."""
+    (after the world changes due by ``step``, among the ``people`` where they are at that
+    time) and extracts its measurements."""
 
     def __init__(self, config: LaserSensorConfig, world: GeometryWorld,
-                 schedule: ChangeSchedule):
+                 schedule: ChangeSchedule, people: People | None = None):
         self.config = config
+        self.people = people
         self.model = config.scanner()
         self.world = world
         self.schedule = schedule
@@ -142,7 +145,11 @@ class LaserSimSensor(SimulatedSensor):
     def observe(self, pose: Array, time: float, rng: np.random.Generator,
                 step: int = 0) -> list[Measurement]:
         self.schedule.advance(self.world, step)
-        sim = self.simulator.simulate(self.world, pose, time, rng)
+        if self.people is not None:
+            sim = self.simulator.simulate(self.world, pose, time, rng,
+                                          self.people.circles(time), self.people.labels)
+        else:
+            sim = self.simulator.simulate(self.world, pose, time, rng)
         self.last_scan = sim
         return self.front_end.measurements(sim.scan, sim.labels)
 

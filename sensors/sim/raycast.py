@@ -217,15 +217,24 @@ class LaserSimulator:
         self.config = config or LaserSimConfig()
 
     def simulate(self, world: GeometryWorld, pose: ArrayLike, time: float,
-                 rng: np.random.Generator) -> SimulatedScan:
+                 rng: np.random.Generator, moving: Array | None = None,
+                 moving_labels: NDArray[np.int64] | None = None) -> SimulatedScan:
         """One sweep from robot pose ``pose`` ``(3,)`` (world frame) at ``time`` (s).
 
+        ``moving`` are discs ``(k, 3)`` ``(x, y, radius)`` (m) present at this time only
+        (people), hit and occluding like pillars, labelled ``moving_labels`` ``(k,)``.
         Random draws (noise and dropouts) are made for every beam, so they do not depend on
         what is visible.
         """
         m, c = self.model, self.config
         sp = geo.compose(np.asarray(pose, dtype=float), m.sensor)
-        hits = cast_rays(sp[:2], sp[2] + m.angles, world.segments, world.circles, m.max_range)
+        circles, circle_labels = world.circles, world.circle_labels
+        if moving is not None and len(moving):
+            circles = np.vstack([circles, np.asarray(moving, dtype=float).reshape(-1, 3)])
+            extra = (np.full(len(moving), -1, np.int64) if moving_labels is None
+                     else np.asarray(moving_labels, dtype=np.int64))
+            circle_labels = np.concatenate([circle_labels, extra])
+        hits = cast_rays(sp[:2], sp[2] + m.angles, world.segments, circles, m.max_range)
         true = hits.ranges
         noise = rng.standard_normal(m.n_beams)
         drop = rng.random(m.n_beams) < c.dropout if c.dropout > 0 else None
@@ -235,7 +244,7 @@ class LaserSimulator:
         r[finite] = true[finite] + sigma[finite] * noise[finite]
         if drop is not None:
             r[drop] = np.nan
-        all_labels = np.concatenate([world.segment_labels, world.circle_labels])
+        all_labels = np.concatenate([world.segment_labels, circle_labels])
         labels = np.where(hits.index >= 0, all_labels[np.maximum(hits.index, 0)], -1) \
             if all_labels.size else np.full(m.n_beams, -1, dtype=np.int64)
         return SimulatedScan(m.scan(r, time), labels.astype(np.int64), true)

@@ -15,6 +15,7 @@ Example::
                sigma_range: 0.1, sigma_bearing_deg: 1.0, clutter: 0.0}]
     filter: {linearization: standard, association: known}
     regions: {d_th: 0.2, n_l: 5, d_c: 6.0}   # optional: cml regions (needs a laser sensor)
+    explore: {markers: {spacing: 1.5}}       # optional: cml explore
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from sensors.sim import (
     laser_sensor,  # noqa: F401  (registers sensor type "laser")
     sonar_sensor,  # noqa: F401  (registers sensor type "sonar_ring")
 )
+from sensors.sim.explore_config import ExploreConfig
 from sensors.sim.sensors import SensorConfig
 from sensors.sim.trajectory import TrajectoryConfig
 from sensors.sim.world import WorldConfig
@@ -83,6 +85,8 @@ class Scenario:
     measurement_noise_scale: float = 1.0
     #: obstacle-region map of ``cml regions`` (:mod:`sensors.regions_config`); optional
     regions: RegionsConfig | None = None
+    #: markers, homing and floor of ``cml explore`` (:mod:`sensors.sim.explore_config`)
+    explore: ExploreConfig | None = None
 
     def __post_init__(self) -> None:
         require(len(self.sensors) > 0, "sensors", "at least one sensor is needed")

@@ -11,6 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cmlkernel.config import require
+from sensors.sim.people import PeopleConfig
 
 Array = NDArray[np.float64]
 
@@ -79,6 +80,8 @@ class WorldConfig:
     pillars: list[tuple[float, float, float]] = field(default_factory=list)
     polygons: list[PolygonConfig] = field(default_factory=list)
     changes: list[ChangeConfig] = field(default_factory=list)
+    #: people walking through the world (:mod:`sensors.sim.people`)
+    people: PeopleConfig | None = None
 
     def __post_init__(self) -> None:
         for i, p in enumerate(self.pillars):
