@@ -18,6 +18,7 @@ from sensors.sim.generator import (  # noqa: F401  (RandomLandmarks: part of the
     RandomLandmarks,
     RoomsConfig,
 )
+from sensors.sim.people import PeopleConfig
 
 Array = NDArray[np.float64]
 
@@ -70,6 +71,8 @@ class WorldConfig:
     polygons: list[PolygonConfig] = field(default_factory=list)
     changes: list[ChangeConfig] = field(default_factory=list)
     rooms: RoomsConfig | None = None
+    #: people walking through the world (:mod:`sensors.sim.people`)
+    people: PeopleConfig | None = None
 
     def __post_init__(self) -> None:
         for i, p in enumerate(self.pillars):
