@@ -56,11 +56,11 @@ def test_readme_feature_type_jacobians_match_finite_differences() -> None:
         rng = np.random.default_rng(3)
         for _ in range(5):
             sp, x = rng.uniform(-3, 3, 3), rng.uniform(-5, 5, 2)
-            pred = ft.measure(sp, x, "offset")
+            pred = ft.measure(sp, x, "beacon_offset")
             eps = 1e-6
-            Hp = np.stack([(ft.measure(sp + eps * e, x, "offset").z - pred.z) / eps
+            Hp = np.stack([(ft.measure(sp + eps * e, x, "beacon_offset").z - pred.z) / eps
                            for e in np.eye(3)], -1)
-            Hf = np.stack([(ft.measure(sp, x + eps * e, "offset").z - pred.z) / eps
+            Hf = np.stack([(ft.measure(sp, x + eps * e, "beacon_offset").z - pred.z) / eps
                            for e in np.eye(2)], -1)
             np.testing.assert_allclose(pred.H_pose, Hp, atol=1e-5)
             np.testing.assert_allclose(pred.H_feature, Hf, atol=1e-5)
