@@ -21,6 +21,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
+from enum import Enum
 from importlib import metadata
 from typing import Any, ClassVar, TypeVar
 
@@ -78,9 +79,10 @@ class FeatureType(ABC):
         measurement_kinds: the measurement kinds this type explains.
         state_angles: indices of angle components of the state (wrapped after updates).
         new_feature_kinds: the kinds for which this type is a default type of new
-            features (:func:`feature_type_for`); ``None`` means every kind it explains. A
-            type that explains a kind only secondarily (a line explaining sonar ranges,
-            whose new features are points unless a front end says otherwise) leaves it out.
+            features (:func:`feature_type_for`); ``None``: every kind it explains, as long
+            as no other type explains that kind too. A type that explains a kind only
+            secondarily (a line explaining sonar ranges, whose new features are points
+            unless a front end says otherwise) leaves it out.
     """
 
     name: ClassVar[str]
@@ -327,19 +329,26 @@ def get_feature_type(name: str) -> FeatureType:
 
 
 def feature_type_for(kind: Hashable, initializable: bool = True) -> FeatureType:
-    """The registered feature type that explains measurements of ``kind``.
+    """The registered feature type that new features of measurement ``kind`` get.
 
-    Types are tried in registration order; the first whose
-    :attr:`FeatureType.new_feature_kinds` include ``kind`` is returned, else the first
-    that explains ``kind`` at all.
+    The default is declared, never taken from the order of registration: the one type whose
+    :attr:`FeatureType.new_feature_kinds` names ``kind``; else, among the types that leave
+    ``new_feature_kinds`` unset, the one type explaining ``kind``. Several candidates are
+    an error asking for a choice (``filter.feature_types: {kind: name}``).
     """
     types_ = feature_types()
-    for name, cls in types_.items():
-        default = cls.new_feature_kinds
-        if kind in (cls.measurement_kinds if default is None else default):
-            return get_feature_type(name)
-    for name, cls in types_.items():
-        if kind in cls.measurement_kinds:
-            return get_feature_type(name)
+    declared = [n for n, c in types_.items()
+                if c.new_feature_kinds is not None and kind in c.new_feature_kinds]
+    implied = [n for n, c in types_.items()
+               if c.new_feature_kinds is None and kind in c.measurement_kinds]
+    for names in (declared, implied):
+        if len(names) == 1:
+            return get_feature_type(names[0])
+        if len(names) > 1:
+            key = kind.value if isinstance(kind, Enum) else kind
+            raise UnknownFeatureTypeError(
+                f"several feature types explain measurements of kind {key!r} "
+                f"({', '.join(sorted(names))}): choose one with filter.feature_types: "
+                f"{{{key}: NAME}}")
     raise UnknownFeatureTypeError(
-        f"no registered feature type explains measurements of kind {kind!r}")
+        f"no registered feature type makes new features of kind {kind!r}")

@@ -31,6 +31,7 @@ class PointFeature(FeatureType):
     name: ClassVar[str] = "point"
     dim: ClassVar[int] = 2
     measurement_kinds: ClassVar[frozenset[Hashable]] = frozenset({_RB, _R, _B})
+    new_feature_kinds: ClassVar[frozenset[Hashable] | None] = frozenset({_RB, _R, _B})
 
     def measure(self, sensor_pose: Array, x: Array, kind: Hashable) -> Prediction:
         s = np.asarray(sensor_pose, dtype=float)

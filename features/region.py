@@ -510,6 +510,7 @@ class RegionFeature(FeatureType):
     name: ClassVar[str] = "region"
     dim: ClassVar[int] = 2
     measurement_kinds: ClassVar[frozenset[Hashable]] = frozenset({_REGION})
+    new_feature_kinds: ClassVar[frozenset[Hashable] | None] = frozenset({_REGION})
 
     def __init__(
         self,

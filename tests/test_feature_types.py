@@ -8,7 +8,7 @@ import pytest
 
 from cmlkernel import geometry as geo
 from cmlkernel.errors import UnknownFeatureTypeError
-from cmlkernel.feature import feature_types, get_feature_type
+from cmlkernel.feature import FeatureType, feature_types, get_feature_type
 from cmlkernel.types import Measurement
 from tests.helpers import numeric_jacobian
 
@@ -110,3 +110,30 @@ def test_inverse_model(name, kind):
 def test_unknown_type_is_refused():
     with pytest.raises(UnknownFeatureTypeError, match="no_such_type"):
         get_feature_type("no_such_type")
+
+
+def test_default_type_for_a_kind_is_declared_not_registration_ordered() -> None:
+    """Two types for one user kind, neither declaring it: the choice is refused and named,
+    whatever the order they were registered in; a declared default wins."""
+    from cmlkernel.errors import UnknownFeatureTypeError
+    from cmlkernel.feature import _REGISTRY, feature_type_for, register_feature
+
+    def make(name: str, declare: bool) -> type[FeatureType]:
+        attrs: dict[str, object] = {
+            "name": name, "dim": 2, "measurement_kinds": frozenset({"twice_kind"}),
+            "measure": lambda self, sp, x, kind: None}
+        if declare:
+            attrs["new_feature_kinds"] = frozenset({"twice_kind"})
+        return register_feature(type(name, (FeatureType,), attrs))
+
+    try:
+        make("twice_a", False)
+        assert feature_type_for("twice_kind").name == "twice_a"
+        make("twice_b", False)
+        with pytest.raises(UnknownFeatureTypeError, match="twice_a, twice_b"):
+            feature_type_for("twice_kind")
+        make("twice_c", True)
+        assert feature_type_for("twice_kind").name == "twice_c"
+    finally:
+        for n in ("twice_a", "twice_b", "twice_c"):
+            _REGISTRY.pop(n, None)
