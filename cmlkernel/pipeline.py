@@ -22,6 +22,7 @@ from cmlkernel import geometry as geo
 from cmlkernel.association import AssociationConfig
 from cmlkernel.config import require
 from cmlkernel.delayed import DelayedConfig
+from cmlkernel.deletion import DeletionConfig, FeatureDeletion
 from cmlkernel.ekf import Ekf, Linearization, UpdateResult, motion_increment
 from cmlkernel.feature import FeatureType, Initialization, feature_type_for, get_feature_type
 from cmlkernel.record import (
@@ -60,6 +61,9 @@ class FilterConfig:
         initial_sigma_xy: std of the initial robot position (m).
         initial_sigma_theta_deg: std of the initial heading (deg).
         delayed: delayed-mapping options (:class:`~cmlkernel.delayed.DelayedConfig`).
+        deletion: deletion of features predicted in view and not paired
+            (:class:`~cmlkernel.deletion.DeletionConfig`; off by default for known
+            association).
     """
 
     linearization: Linearization = Linearization.STANDARD
@@ -71,6 +75,7 @@ class FilterConfig:
     initial_sigma_xy: float = 0.0
     initial_sigma_theta_deg: float = 0.0
     delayed: DelayedConfig = field(default_factory=DelayedConfig)
+    deletion: DeletionConfig = field(default_factory=DeletionConfig)
 
     def __post_init__(self) -> None:
         # options built in code may be given as strings: coerce, naming the key when bad
@@ -157,6 +162,8 @@ class Cml:
         self.associator = associator if associator is not None else make_associator(self.config)
         self.initializer = (initializer if initializer is not None
                             else make_initializer(self.config))
+        self.deletion = FeatureDeletion(
+            self.config.deletion, self.config.deletion.resolved_misses(self.config.association))
         self.step_index = 0
         self.time = 0.0
         self.record = RunRecord(pose.tolist(), cov.tolist()) if record else None
@@ -200,6 +207,9 @@ class Cml:
         t.lap("initialize")
         # 5. prune: release what nobody needs any more (trajectory states, ...)
         self.initializer.prune(self)
+        # 6. delete: features predicted in view and missed too many times in a row
+        paired = {p.feature_id for p in (*hyp.pairings, *batch)}
+        self.state.remove(*self.deletion.decide(self.state, measurements, paired, new))
         t.lap("prune")
         self._end_record()
         return StepReport(self.step_index, self.time, len(measurements), tuple(hyp.pairings),

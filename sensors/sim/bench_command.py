@@ -58,8 +58,16 @@ class BenchConfig:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true",
                    help="2 runs of at most 500 steps per scenario (CI-like, < 2 min)")
-    p.add_argument("--scenarios", type=Path, default=Path("benchmarks/scenarios"),
-                   help="folder of scenario files (every *.yaml; default benchmarks/scenarios)")
+    p.add_argument("--suite", choices=("scenarios", "stress"), default="scenarios",
+                   help="scenarios: the shipped scenarios (default); stress: the generated "
+                   "world families x seeds (sensors.sim.stress_command)")
+    p.add_argument("--scenarios", type=Path, default=None,
+                   help="folder of scenario files (every *.yaml; default benchmarks/scenarios, "
+                   "with --suite stress benchmarks/scenarios/stress)")
+    p.add_argument("--seeds", type=int, default=None,
+                   help="--suite stress: seeds per family (50)")
+    p.add_argument("--families", default=None,
+                   help="--suite stress: comma-separated family names (default: all)")
     p.add_argument("--out", type=Path, default=None,
                    help="output folder (default benchmarks/results/<date>[-quick])")
     p.add_argument("--runs", type=int, default=None, help="runs per scenario (10; quick 2)")
@@ -81,6 +89,14 @@ def load_suite(folder: Path) -> list[tuple[Path, Scenario]]:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.suite == "stress":
+        from sensors.sim.stress_command import run_stress
+
+        return run_stress(args)
+    for opt in ("seeds", "families"):
+        if getattr(args, opt) is not None:
+            raise ConfigError("only with --suite stress", f"--{opt}")
+    args.scenarios = args.scenarios or Path("benchmarks/scenarios")
     base = BenchConfig.quick() if args.quick else BenchConfig.full()
     runs = base.runs if args.runs is None else args.runs
     max_steps = base.max_steps if args.max_steps is None else args.max_steps

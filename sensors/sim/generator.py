@@ -95,7 +95,8 @@ class ClusterLandmarks:
 
     Placement: in ``region`` uniformly or, without a region, along the robot's path (its
     first lap) at even arc-length steps, alternately left and right of it at a lateral
-    ``offset = [min, max]`` m from the path. Landmarks of different clusters stay at least
+    ``offset = [min, max]`` m from the path (where a slot collides, e.g. inside a corner,
+    anywhere within the slot, then on the other side). Landmarks of different clusters stay at least
     ``separation`` m apart and every landmark at least ``offset[0]`` from the path
     (rejection sampling; a layout that cannot be drawn is refused).
     """
@@ -132,14 +133,19 @@ class ClusterLandmarks:
             ang = rot + 2 * np.pi * np.arange(s) / s
             radius = 0.0 if s == 1 else side / (2 * math.sin(math.pi / s))
             shape = radius * np.column_stack([np.cos(ang), np.sin(ang)])
-            for _ in range(PLACEMENT_TRIES):
+            for attempt in range(PLACEMENT_TRIES):
                 if self.region is not None:
                     x0, y0, x1, y1 = self.region
                     c = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
                 else:
                     assert seg is not None
-                    p, normal = seg.at((i + 0.5) / self.count)
+                    # the even arc-length slot first; where that collides (the inside of a
+                    # corner), anywhere within the slot, then on the other side as well
+                    jitter = rng.uniform(-0.5, 0.5) if attempt else 0.0
+                    p, normal = seg.at((i + 0.5 + jitter) / self.count)
                     sign = 1.0 if i % 2 == 0 else -1.0
+                    if attempt >= PLACEMENT_TRIES // 2:
+                        sign = -sign
                     c = p + sign * normal * (rng.uniform(*self.offset) + radius)
                 pts = c + shape
                 if self._fits(pts, placed, seg):

@@ -158,6 +158,12 @@ class ScenarioRun:
     max_steps: int | None = None
 
     def __call__(self, task: Task) -> dict[str, Any]:
+        res, hook = self.simulate(task)
+        return self.arrays(res, hook)
+
+    def simulate(self, task: Task) -> tuple[Any, LandmarkNees]:
+        """The task's simulation (:class:`sensors.sim.run.SimulationResult`) and its
+        landmark NEES."""
         import features  # noqa: F401 - registers the built-in feature types in the worker
         from sensors.sim.run import simulate
         from sensors.sim.trajectory import generate
@@ -168,6 +174,10 @@ class ScenarioRun:
             steps = min(steps, self.max_steps)
         hook = LandmarkNees(steps)
         res = simulate(sc, record=False, keep_cml=False, max_steps=self.max_steps, on_step=hook)
+        return res, hook
+
+    def arrays(self, res: Any, hook: LandmarkNees) -> dict[str, Any]:
+        """The per-run arrays of a finished simulation."""
         truth = res.trajectory.poses[: res.estimate.shape[0]]
         err = geo.pose_difference(res.estimate, truth)
         assoc = res.association.as_dict()

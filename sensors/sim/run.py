@@ -52,10 +52,12 @@ TRUE_FEATURES["point"] = _true_point
 
 
 def initializer_summary(cml: Cml) -> dict[str, Any]:
-    """Delayed-mapping figures of a run for ``summary.json``: ``trajectory_states_max`` and
-    ``features_initialized_delayed`` (0 with immediate initialization), and whatever else
-    the initializer's ``summary()`` reports."""
-    out: dict[str, Any] = {"trajectory_states_max": 0, "features_initialized_delayed": 0}
+    """Map-management figures of a run for ``summary.json``: ``trajectory_states_max`` and
+    ``features_initialized_delayed`` (0 with immediate initialization), whatever else the
+    initializer's ``summary()`` reports, and ``features_deleted`` (features removed as
+    predicted in view and not paired, :mod:`cmlkernel.deletion`)."""
+    out: dict[str, Any] = {"trajectory_states_max": 0, "features_initialized_delayed": 0,
+                           "features_deleted": cml.deletion.deleted}
     fn = getattr(cml.initializer, "summary", None)
     if callable(fn):
         out.update(fn())
