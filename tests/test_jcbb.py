@@ -19,6 +19,7 @@ from cmlkernel.association import (
     joint_nis,
 )
 from cmlkernel.ekf import Ekf, Linearization
+from cmlkernel.errors import ConfigError
 from cmlkernel.feature import get_feature_type
 from cmlkernel.state import EntityKind, State
 from cmlkernel.types import Measurement, MeasurementKind, Pairing
@@ -27,6 +28,8 @@ RB = MeasurementKind.RANGE_BEARING
 POINT = get_feature_type("point")
 # exact-result tests must not depend on the machine's load: a time budget out of reach
 UNHURRIED = AssociationConfig(time_budget=60.0)
+#: the search alone, without the rules that leave ambiguous or lone relocating pairings out
+SEARCH_ONLY = dict(ambiguity_odds=0.0, relocation_ratio=0.0)
 
 
 def map_state(robot, robot_cov, points, feature_var):
@@ -101,17 +104,43 @@ def test_consistent_heading_offset_nn_shifts_jcbb_recovers():
 
 
 def test_unpaired_measurement_that_gates_is_reported():
-    # Two returns of the same landmark: one is paired, the other gates with it and
+    # Two returns of the same landmark: the search pairs one, the other gates with it and
     # must not become a new feature.
     R = np.diag([0.05**2, np.radians(1.0) ** 2])
     st, (f0,) = map_state(np.zeros(3), np.eye(3) * 1e-4, [(4.0, 1.0)], 1e-4)
     ekf = Ekf(st)
     ms = [observe(np.zeros(3), (4.0, 1.0), R, 0), observe(np.zeros(3), (4.03, 1.0), R, None),
           observe(np.zeros(3), (-4.0, 0.0), R, None)]
-    h = Jcbb(UNHURRIED).associate(ekf, ms)
+    h = Jcbb(AssociationConfig(time_budget=60.0, ambiguity_odds=0.0)).associate(ekf, ms)
     assert [p.measurement for p in h.pairings] == [ms[0]]
     assert h.unpaired == (1, 2)
     assert h.gated == frozenset({1})
+    # with the ambiguity rule the two returns compete for the one feature and nothing
+    # tells them apart: neither is paired, neither becomes a feature
+    h = Jcbb(UNHURRIED).associate(ekf, ms)
+    assert h.pairings == () and h.ambiguous == (0,)
+    assert h.unpaired == (0, 1, 2) and h.gated == frozenset({0, 1})
+
+
+def test_new_landmark_beside_an_uncertain_feature_is_not_paired_with_it():
+    # A feature mapped at long range (0.25 m sigma) and two returns 0.45 m apart, the
+    # landmark's own and that of its cluster mate, seen for the first time; both are
+    # individually compatible with the feature. The search pairs the nearer one; the
+    # rival (the other return paired) is nearly as likely, so neither is paired and
+    # neither becomes a feature. Once the feature is precise the true return is taken
+    # and its mate, far from the feature given that pairing, is free to be mapped.
+    R = np.diag([0.05**2, np.radians(0.5) ** 2])
+    for var, paired in ((0.25**2, False), (0.03**2, True)):
+        st, (f0,) = map_state(np.zeros(3), np.eye(3) * 1e-6, [(6.0, 0.0)], var)
+        ekf = Ekf(st)
+        ms = [observe(np.zeros(3), (6.0, 0.0), R, 0), observe(np.zeros(3), (6.0, 0.45), R, 1)]
+        compat = Jcbb(UNHURRIED).compatibility(ekf, ms, None)
+        assert compat.gate[:, 0].tolist() == [True, paired is False]
+        h = Jcbb(UNHURRIED).associate(ekf, ms)
+        if paired:
+            assert labels(h, st) == [(0, 0)] and h.unpaired == (1,) and not h.gated
+        else:
+            assert h.pairings == () and h.ambiguous == (0,) and h.gated == frozenset({0, 1})
 
 
 def test_new_landmark_next_to_a_mapped_one_becomes_free_given_the_other_pairings():
@@ -247,14 +276,16 @@ def neg2_log_likelihood(ekf, pairings):
 @pytest.mark.parametrize("seed", range(40))
 def test_ambiguity_rule_matches_direct_rival_likelihoods(seed):
     # the default JCBB keeps the search's pairings except those whose measurement, paired
-    # with another free individually compatible feature (the rest kept), gives a jointly
+    # with another free individually compatible feature (the rest kept), or whose feature,
+    # paired with another unpaired individually compatible measurement, gives a jointly
     # compatible rival that is not 9 times less likely, by direct EKF computations
     from scipy.stats import chi2
 
     rng = np.random.default_rng(seed)
     m, f = int(rng.integers(1, 7)), int(rng.integers(1, 7))
     ekf, ms = random_problem(rng, m, f)
-    base = dict(gate_probability=0.95, node_budget=10**6, time_budget=60.0)
+    base = dict(gate_probability=0.95, node_budget=10**6, time_budget=60.0,
+                relocation_ratio=0.0)
     full = Jcbb(AssociationConfig(**base, ambiguity_odds=0.0)).associate(ekf, ms)
     h = Jcbb(AssociationConfig(**base)).associate(ekf, ms)
     index = {id(mm): i for i, mm in enumerate(ms)}
@@ -274,6 +305,35 @@ def test_ambiguity_rule_matches_direct_rival_likelihoods(seed):
             if nis <= chi2.ppf(0.95, dof) and rival_odds < 2 * np.log(9):
                 expected_dropped.append(i)
                 break
+        else:  # two pairings exchanging their features
+            for b, (ib, fb) in enumerate(pairs):
+                fa = pairs[a][1]
+                if b == a or any(joint_nis(ekf, [Pairing(ms[x], f)])[0] > chi2.ppf(0.95, 2)
+                                 for x, f in ((i, fb), (ib, fa))):
+                    continue
+                rival = list(full.pairings)
+                rival[a], rival[b] = Pairing(ms[i], fb), Pairing(ms[ib], fa)
+                nis, dof = joint_nis(ekf, rival)
+                rival_odds = neg2_log_likelihood(ekf, rival) - best
+                if nis <= chi2.ppf(0.95, dof) and rival_odds < 2 * np.log(9):
+                    expected_dropped.append(i)
+                    break
+        if i in expected_dropped:
+            continue
+        # a measurement the hypothesis leaves unpaired, paired with the same feature
+        for other_m in range(len(ms)):
+                if other_m in {k for k, _ in pairs}:
+                    continue
+                d2, dof = joint_nis(ekf, [Pairing(ms[other_m], pairs[a][1])])
+                if d2 > chi2.ppf(0.95, dof):
+                    continue
+                rival = list(full.pairings)
+                rival[a] = Pairing(ms[other_m], pairs[a][1])
+                nis, dof = joint_nis(ekf, rival)
+                rival_odds = neg2_log_likelihood(ekf, rival) - best
+                if nis <= chi2.ppf(0.95, dof) and rival_odds < 2 * np.log(9):
+                    expected_dropped.append(i)
+                    break
     kept = [p for p in pairs if p[0] not in expected_dropped]
     assert [(index[id(p.measurement)], p.feature_id) for p in h.pairings] == kept
     assert h.ambiguous == tuple(expected_dropped)
@@ -411,11 +471,11 @@ def hard_problem():
 
 def test_node_budget_falls_back_to_best_so_far():
     ekf, ms = hard_problem()
-    full = Jcbb(AssociationConfig(node_budget=10**6, time_budget=60.0)).associate(ekf, ms)
+    full = Jcbb(AssociationConfig(node_budget=10**6, time_budget=60.0, **SEARCH_ONLY)).associate(ekf, ms)
     assert not full.budget_hit and full.fallback is None
     assert full.nodes > 200
     scnn = SequentialCompatibilityNN().associate(ekf, ms)
-    cut = Jcbb(AssociationConfig(node_budget=40)).associate(ekf, ms)
+    cut = Jcbb(AssociationConfig(node_budget=40, **SEARCH_ONLY)).associate(ekf, ms)
     assert cut.budget_hit and cut.fallback == FallbackPolicy.BEST.value
     assert cut.nodes <= 40 + 1 + len(ms) * 14  # the first dive is always completed
     assert len(scnn.pairings) <= len(cut.pairings) <= len(full.pairings)
@@ -425,7 +485,7 @@ def test_node_budget_falls_back_to_best_so_far():
 def test_budget_with_scnn_fallback_returns_the_scnn_hypothesis():
     ekf, ms = hard_problem()
     scnn = SequentialCompatibilityNN().associate(ekf, ms)
-    cut = Jcbb(AssociationConfig(node_budget=40, fallback="scnn")).associate(ekf, ms)
+    cut = Jcbb(AssociationConfig(node_budget=40, fallback="scnn", **SEARCH_ONLY)).associate(ekf, ms)
     assert cut.budget_hit and cut.fallback == "scnn"
     assert [(p.measurement, p.feature_id) for p in cut.pairings] == [
         (p.measurement, p.feature_id) for p in scnn.pairings
@@ -438,3 +498,34 @@ def test_time_budget_is_reported():
     cut = Jcbb(AssociationConfig(node_budget=10**9, time_budget=1e-9)).associate(ekf, ms)
     assert cut.budget_hit and cut.fallback == "best"
     assert len(cut.pairings) >= 1
+
+
+def test_lone_relocating_pairing_is_refused_two_are_kept():
+    # The robot's position is uncertain by 0.5 m (a loop closure): the predicted returns
+    # of precise landmarks are ten times less certain than the sensor. One return alone
+    # is not trusted to move the robot (it could be clutter or a neighbour inside the wide
+    # gate); two returns of different landmarks that agree on the pose are kept, and so is
+    # a lone return once the robot is well localized.
+    R = np.diag([0.03**2, np.radians(0.3) ** 2])
+    pts = [(5.0, 1.0), (6.0, -2.0)]
+    for sigma, n_seen, kept in ((0.5, 1, False), (0.5, 2, True), (0.02, 1, True)):
+        st, ids = map_state(np.zeros(3), np.diag([sigma**2, sigma**2, 1e-6]), pts, 1e-6)
+        ekf = Ekf(st)
+        ms = [observe(np.array([0.2, 0.1, 0.0]) if sigma > 0.1 else np.zeros(3), p, R, k)
+              for k, p in enumerate(pts[:n_seen])]
+        h = Jcbb(UNHURRIED).associate(ekf, ms)
+        off = Jcbb(AssociationConfig(time_budget=60.0, relocation_ratio=0.0)).associate(ekf, ms)
+        assert len(off.pairings) == n_seen  # every return is compatible with its landmark
+        if kept:
+            assert labels(h, st) == [(k, k) for k in range(n_seen)]
+            assert h.relocation_refused == ()
+        else:
+            assert h.pairings == () and h.relocation_refused == (0,)
+            assert h.gated == frozenset({0})
+
+
+def test_relocation_options_are_validated():
+    with pytest.raises(ConfigError, match="relocation_ratio"):
+        AssociationConfig(relocation_ratio=0.5)
+    with pytest.raises(ConfigError, match="min_relocation_pairings"):
+        AssociationConfig(min_relocation_pairings=0)

@@ -90,6 +90,17 @@ class AssociationConfig:
             probability of at least 0.9 against each rival); 0 disables the rule.
             Committing to a coin flip is irreversible in an EKF, leaving a return out only
             loses its information.
+        relocation_ratio: a pairing *relocates* when its predicted measurement is much
+            less certain than the measurement itself: the geometric mean of the std's of
+            ``S`` (``det(S)^(1/2k)``, k = measurement size) is more than this many times
+            that of ``R`` -- a feature re-observed after a long absence, a loop closure.
+            Default 4; 0 disables the relocation rule.
+        min_relocation_pairings: JCBB keeps relocating pairings only when its hypothesis
+            holds at least this many of them (distinct features): one return inside a wide
+            gate is as easily clutter or a neighbour as the feature, and it would move
+            the robot by the whole gate; two or more must agree on the pose (the joint
+            test). Default 2; fewer are left unpaired and held back from becoming
+            features, and counted in ``Hypothesis.relocation_refused``.
     """
 
     gate_probability: float = 0.99
@@ -102,6 +113,8 @@ class AssociationConfig:
     fov: float = 2.0 * math.pi
     unique_features: bool = True
     ambiguity_odds: float = 9.0
+    relocation_ratio: float = 4.0
+    min_relocation_pairings: int = 2
 
     def __post_init__(self) -> None:
         p = self.gate_probability
@@ -135,6 +148,16 @@ class AssociationConfig:
                 or not (a == 0.0 or a >= 1.0)):
             raise ConfigError(f"must be 0 (off) or a finite number >= 1, got {a!r}",
                               key="ambiguity_odds")
+
+        r = self.relocation_ratio
+        if (not isinstance(r, (int, float)) or isinstance(r, bool) or not math.isfinite(r)
+                or not (r == 0.0 or r >= 1.0)):
+            raise ConfigError(f"must be 0 (off) or a finite number >= 1, got {r!r}",
+                              key="relocation_ratio")
+        n = self.min_relocation_pairings
+        if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+            raise ConfigError(f"must be an integer >= 1, got {n!r}",
+                              key="min_relocation_pairings")
 
     @classmethod
     def from_mapping(
@@ -182,6 +205,8 @@ class Hypothesis:
         ambiguous: measurements that the search paired but that were left unpaired
             because a rival feature explained them nearly as well
             (``AssociationConfig.ambiguity_odds``); they are in ``unpaired`` and ``gated``.
+        relocation_refused: measurements whose relocating pairings were too few to keep
+            (``AssociationConfig.min_relocation_pairings``); in ``unpaired`` and ``gated``.
     """
 
     pairings: tuple[Pairing, ...] = ()
@@ -193,6 +218,7 @@ class Hypothesis:
     budget_hit: bool = False
     fallback: str | None = None
     ambiguous: tuple[int, ...] = ()
+    relocation_refused: tuple[int, ...] = ()
 
     @property
     def n_pairings(self) -> int:

@@ -178,6 +178,8 @@ def candidate_features(
     robot = state.robot.copy()
     heading_sigma = math.sqrt(max(float(state.cov[2, 2]), 0.0))
     widen = 2.0 * math.sqrt(float(chdtri(1, 1.0 - config.gate_probability))) * heading_sigma
+    n_sigma = math.sqrt(float(chdtri(2, 1.0 - config.gate_probability)))
+    robot_sigma = math.sqrt(max(float(np.linalg.eigvalsh(state.cov[:2, :2])[-1]), 0.0))
     views: dict[tuple[Hashable, bytes, float, float], Measurement] = {}
     for m in measurements:
         views.setdefault((m.kind, m.sensor.tobytes(), *_view_limits(m, config)), m)
@@ -187,7 +189,9 @@ def candidate_features(
     keep: set[int] = set()
     for name, group in by_type.items():
         ft = get_feature_type(name)
-        X = state.mean[np.array([e.offset for e in group])[:, None] + np.arange(group[0].dim)]
+        idx = np.array([e.offset for e in group])[:, None] + np.arange(group[0].dim)
+        X = state.mean[idx]
+        margins = _range_margins(state.cov, idx, ft.state_angles, robot_sigma, n_sigma)
         mask = np.zeros(len(group), dtype=bool)
         for (kind, _, max_range, fov), m in views.items():
             if kind not in ft.measurement_kinds:
@@ -197,9 +201,53 @@ def candidate_features(
                 mask[:] = True
                 break
             sp = geo.compose(robot, m.sensor)
-            mask |= np.asarray(ft.in_view(sp, X, max_range, fov, config.view_margin), dtype=bool)
+            for extra in np.unique(margins):
+                sel = np.flatnonzero(margins == extra)
+                mask[sel] |= np.asarray(ft.in_view(sp, X[sel], max_range + float(extra), fov,
+                                                   config.view_margin), dtype=bool)
         keep.update(e.id for e, k in zip(group, mask, strict=True) if k)
     return [e for e in ents if e.id in keep]
+
+
+#: the range extensions of :func:`candidate_features` are rounded up to multiples of this
+#: (m), so that features of similar uncertainty share one ``in_view`` call
+VIEW_MARGIN_STEP = 0.05
+
+
+def _range_margins(
+    P: Array, idx: NDArray[np.intp], angles: Sequence[int], robot_sigma: float,
+    n_sigma: float,
+) -> Array:
+    """Per-feature extension (m) of the sensor range in the view pre-filter: ``n_sigma``
+    times the feature's position uncertainty relative to the robot, rounded up to
+    :data:`VIEW_MARGIN_STEP` (the fixed ``view_margin`` comes on top).
+
+    For a type whose first two state components are a position (not angles) that is the
+    largest std of ``p_f - p_r``, covariance ``P_ff + P_rr - P_fr - P_rf`` (2 x 2 blocks of
+    the positions); for other types the largest std of the robot position plus that of
+    the feature's non-angle components. A feature re-observed after a long absence is
+    predicted where the uncertain robot and map put it: at the end of a lap (robot
+    position sigma 0.34 m) a landmark 11.9 m away was predicted 0.6 m beyond a 12 m range
+    plus a fixed 0.5 m margin, left out of the candidates, and its return became a
+    duplicate feature next to it. Only the range is extended: the angular test keeps the
+    fixed margin (widened by the heading uncertainty), since a margin in metres at a
+    close feature's distance is a wide angle, and a clutter return at the edge of the
+    view then paired with features that could not have produced it.
+    """
+    f, d = idx.shape
+    if d >= 2 and 0 not in angles and 1 not in angles:
+        pos = idx[:, :2]  # (f, 2)
+        Pff = P[pos[:, :, None], pos[:, None, :]]  # (f, 2, 2)
+        Pfr = P[pos][:, :, :2]  # (f, 2, 2): rows of the feature, robot x, y columns
+        C = Pff + P[:2, :2] - Pfr - np.swapaxes(Pfr, 1, 2)
+        a, b, c = C[:, 0, 0], C[:, 0, 1], C[:, 1, 1]
+        lam = 0.5 * (a + c) + np.sqrt(np.maximum(0.25 * (a - c) ** 2 + b * b, 0.0))
+        extra = n_sigma * np.sqrt(np.maximum(lam, 0.0))
+    else:
+        lin = [k for k in range(d) if k not in set(angles)]
+        var = P[idx[:, lin], idx[:, lin]] if lin else np.zeros((f, 1))
+        extra = n_sigma * (robot_sigma + np.sqrt(np.maximum(var.max(axis=1), 0.0)))
+    return np.ceil(extra / VIEW_MARGIN_STEP) * VIEW_MARGIN_STEP
 
 
 def _merge_mountings(

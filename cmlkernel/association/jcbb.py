@@ -76,59 +76,113 @@ class Jcbb(GatedAssociator):
             if cfg.fallback is FallbackPolicy.SCNN:
                 chosen, tests = sequential_compatibility(jc, res.levels, cfg.unique_features)
                 nodes += tests
-        kept, dropped = self.drop_ambiguous(jc, chosen)
+        kept, dropped, contested = self.drop_ambiguous(jc, chosen)
+        kept, refused = self.refuse_lone_relocations(jc, kept)
         hyp = hypothesis_from(jc.compat, jc, kept, nodes, res.budget_hit, fallback)
-        if not dropped:
+        if not dropped and not refused:
             return hyp
-        return dataclasses.replace(hyp, gated=hyp.gated | frozenset(dropped),
-                                   ambiguous=tuple(sorted(dropped)))
+        return dataclasses.replace(
+            hyp, gated=hyp.gated | frozenset(dropped) | contested | frozenset(refused),
+            ambiguous=tuple(sorted(dropped)), relocation_refused=tuple(sorted(refused)))
+
+    def refuse_lone_relocations(
+        self, jc: JointCompatibility, chosen: Sequence[int]
+    ) -> tuple[list[int], list[int]]:
+        """Drop the relocating pairings of ``chosen`` when fewer than
+        ``min_relocation_pairings`` (see :class:`AssociationConfig`): a pairing relocates
+        when ``(det S / det R)^(1/2k)`` exceeds ``relocation_ratio``, with ``S`` its
+        individual innovation covariance.
+
+        Returns:
+            the kept pairing indices and the measurements of the dropped ones.
+        """
+        cfg = self.config
+        if cfg.relocation_ratio == 0.0 or cfg.min_relocation_pairings <= 1 or not chosen:
+            return list(chosen), []
+        limit = math.log(cfg.relocation_ratio)
+        relocating = []
+        for q in chosen:
+            i, _ = jc.pairs[q]
+            s, k = int(jc.starts[q]), int(jc.sizes[q])
+            S = jc.S_all[s : s + k, s : s + k]
+            R = np.asarray(jc.compat.measurements[i].R, dtype=float)
+            ls, ld = np.linalg.slogdet(S)[1], np.linalg.slogdet(R)[1]
+            if (ls - ld) / (2 * k) > limit:
+                relocating.append(q)
+        if not relocating or len(relocating) >= cfg.min_relocation_pairings:
+            return list(chosen), []
+        drop = set(relocating)
+        return [q for q in chosen if q not in drop], [jc.pairs[q][0] for q in relocating]
 
     def drop_ambiguous(
         self, jc: JointCompatibility, chosen: Sequence[int]
-    ) -> tuple[list[int], list[int]]:
+    ) -> tuple[list[int], list[int], frozenset[int]]:
         """Split the pairing indices ``chosen`` into those kept and the measurements of
         the ambiguous ones (see the module docstring; ``ambiguity_odds``).
 
         Each rival is the whole hypothesis with one pairing ``(i, j)`` replaced by
         ``(i, j')`` for a candidate ``j'`` of measurement ``i`` not used by another pairing
-        (with ``unique_features``); its joint NIS and log-determinant come from one
-        Cholesky factorization of its stacked innovation covariance. All rivals are judged
-        against the same best hypothesis.
+        (with ``unique_features``), two pairings ``(i, j), (i', j')`` by ``(i, j'), (i', j)``
+        (cluster mates whose returns swap), or ``(i, j)`` by ``(i', j)`` for a measurement
+        ``i'`` left unpaired
+        by the hypothesis that is individually compatible with ``j`` (two returns competing
+        for one feature: a landmark next to a mapped one, seen for the first time); its
+        joint NIS and log-determinant come from one Cholesky factorization of its stacked
+        innovation covariance. All rivals are judged against the same best hypothesis.
 
         Returns:
-            the kept pairing indices (in the order of ``chosen``) and the measurement
-            indices left unpaired.
+            the kept pairing indices (in the order of ``chosen``), the measurement
+            indices left unpaired, and the unpaired measurements of the rivals that made
+            a pairing ambiguous (held back from initializing a feature).
         """
         odds = self.config.ambiguity_odds
         if odds == 0.0 or not chosen:
-            return list(chosen), []
+            return list(chosen), [], frozenset()
         margin = 2.0 * math.log(odds)
         compat = jc.compat
         used = {jc.pairs[q][1] for q in chosen}
+        paired = {jc.pairs[q][0] for q in chosen}
+        free = [i for i in range(len(compat.measurements)) if i not in paired]
         best = _nis_logdet(jc, chosen)
         if best is None:
-            return list(chosen), []
+            return list(chosen), [], frozenset()
         kept: list[int] = []
         dropped: list[int] = []
+        contested: set[int] = set()
+
+        def beaten(a: int, q_rival: int) -> bool:
+            rival = list(chosen)
+            rival[a] = q_rival
+            return _beats(jc, rival, best, margin)
+
         for a, q in enumerate(chosen):
             i, j = jc.pairs[q]
-            ambiguous = False
-            for jj in compat.candidates(i):
-                if jj == j or (self.config.unique_features and jj in used):
-                    continue
-                rival = list(chosen)
-                rival[a] = jc.index[(i, jj)]
-                alt = _nis_logdet(jc, rival)
-                if alt is None or alt[0] > jc.threshold(alt[2]):
-                    continue  # the rival is not jointly compatible
-                if (alt[0] + alt[1]) - (best[0] + best[1]) < margin:
-                    ambiguous = True
-                    break
+            ambiguous = any(
+                beaten(a, jc.index[(i, jj)]) for jj in compat.candidates(i)
+                if jj != j and not (self.config.unique_features and jj in used))
+            if not ambiguous:  # two pairings exchanging their features
+                for b, qb in enumerate(chosen):
+                    ib, jb = jc.pairs[qb]
+                    if (b == a or not compat.gate[i, jb] or not compat.gate[ib, j]
+                            or compat.measurements[ib].dim != compat.measurements[i].dim):
+                        continue
+                    rival = list(chosen)
+                    rival[a], rival[b] = jc.index[(i, jb)], jc.index[(ib, j)]
+                    if _beats(jc, rival, best, margin):
+                        ambiguous = True
+                        break
+            if not ambiguous:
+                for ii in free:
+                    if compat.gate[ii, j] and compat.measurements[ii].dim == \
+                            compat.measurements[i].dim and beaten(a, jc.index[(ii, j)]):
+                        ambiguous = True
+                        contested.add(ii)
+                        break
             if ambiguous:
                 dropped.append(i)
             else:
                 kept.append(q)
-        return kept, dropped
+        return kept, dropped, frozenset(contested)
 
     def search(self, jc: JointCompatibility) -> SearchResult:
         """The interpretation-tree search alone: the best hypothesis (pairing indices of
@@ -207,6 +261,16 @@ class SearchResult:
     nodes: int
     budget_hit: bool
     levels: list[int]
+
+
+def _beats(jc: JointCompatibility, rival: Sequence[int], best: tuple[float, float, int],
+           margin: float) -> bool:
+    """Whether the hypothesis ``rival`` is jointly compatible and its ``-2 ln`` likelihood
+    (joint NIS plus ``ln det S``) within ``margin`` of ``best``'s."""
+    alt = _nis_logdet(jc, rival)
+    if alt is None or alt[0] > jc.threshold(alt[2]):
+        return False
+    return (alt[0] + alt[1]) - (best[0] + best[1]) < margin
 
 
 def _nis_logdet(jc: JointCompatibility, hyp: Sequence[int]) -> tuple[float, float, int] | None:

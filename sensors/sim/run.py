@@ -74,7 +74,9 @@ class AssociationCounts:
 
     The association's pairings are counted in ``true_pairings`` / ``false_pairings``; the
     buffered measurements a delayed initializer pairs with each new feature, in
-    ``batch_true_pairings`` / ``batch_false_pairings``.
+    ``batch_true_pairings`` / ``batch_false_pairings``. Returns JCBB left unpaired because
+    a rival hypothesis explained them nearly as well are counted in ``ambiguous_refused``,
+    lone relocating pairings it refused in ``relocation_refused``.
     """
 
     true_pairings: int = 0
@@ -84,6 +86,8 @@ class AssociationCounts:
     budget_hits: int = 0
     batch_true_pairings: int = 0
     batch_false_pairings: int = 0
+    ambiguous_refused: int = 0
+    relocation_refused: int = 0
     world: World | None = field(default=None, repr=False, compare=False)
     _keys: dict[tuple[str, int], object] = field(default_factory=dict, repr=False,
                                                  compare=False)
@@ -135,6 +139,8 @@ class AssociationCounts:
             if cml.state.entity(fid).label is None:
                 self.spurious_as_features += 1
         self.budget_hits += bool(getattr(report.hypothesis, "budget_hit", False))
+        self.ambiguous_refused += len(getattr(report.hypothesis, "ambiguous", ()))
+        self.relocation_refused += len(getattr(report.hypothesis, "relocation_refused", ()))
 
     def _true(self, cml: Cml, p: Pairing, mapped_before: dict[int, tuple[str, int | None]]
               ) -> bool:
@@ -153,7 +159,9 @@ class AssociationCounts:
                 "spurious_as_features": self.spurious_as_features,
                 "budget_hits": self.budget_hits,
                 "batch_true_pairings": self.batch_true_pairings,
-                "batch_false_pairings": self.batch_false_pairings}
+                "batch_false_pairings": self.batch_false_pairings,
+                "ambiguous_refused": self.ambiguous_refused,
+                "relocation_refused": self.relocation_refused}
 
 
 @dataclass
