@@ -18,7 +18,7 @@ from cmlkernel.association import (
     SequentialCompatibilityNN,
     joint_nis,
 )
-from cmlkernel.ekf import Ekf, Linearization
+from cmlkernel.ekf import Ekf, Linearization, linearize_pairings
 from cmlkernel.errors import ConfigError
 from cmlkernel.feature import get_feature_type
 from cmlkernel.state import EntityKind, State
@@ -414,8 +414,9 @@ def test_incremental_joint_nis_equals_direct(seed, linearization):
             direct, dof = joint_nis(ekf, pairings)
             assert jc.M == dof
             assert abs(jc.nis - direct) <= 1e-9 * max(1.0, direct)
-            # the factor is the Cholesky factor of the EKF's joint innovation covariance
-            _, S = ekf.innovation_covariance(ekf.linearize(pairings))
+            # the factor is the Cholesky factor of the EKF's joint innovation covariance,
+            # linearized at the current estimate (FEJ gates at the estimate too)
+            _, S = ekf.innovation_covariance(linearize_pairings(ekf.state, pairings))
             np.testing.assert_allclose(jc.L @ jc.L.T, S, rtol=1e-10, atol=1e-12)
             checked += 1
         # popping restores the parent's NIS exactly
@@ -529,3 +530,21 @@ def test_relocation_options_are_validated():
         AssociationConfig(relocation_ratio=0.5)
     with pytest.raises(ConfigError, match="min_relocation_pairings"):
         AssociationConfig(min_relocation_pairings=0)
+
+
+def test_fej_gates_at_the_current_estimate():
+    # A feature whose estimate moved 1.5 m from its first estimate (a loop closure): the
+    # gate's S is that of the innovation at the estimate, as with standard linearization,
+    # so the feature's own return stays inside it.
+    R = np.diag([0.03**2, np.radians(0.5) ** 2])
+    d2 = {}
+    for lin in (Linearization.STANDARD, Linearization.FEJ):
+        st, (f0,) = map_state(np.zeros(3), np.diag([1e-4, 1e-4, 1e-6]), [(3.0, 0.0)], 1e-4)
+        st.mean[st.entity(f0).slice] = [3.0, 1.5]  # moved; first estimate stays (3, 0)
+        ekf = Ekf(st, lin)
+        m = observe(np.zeros(3), (3.0, 1.52), R, 0)
+        compat = Jcbb(UNHURRIED).compatibility(ekf, [m], None)
+        d2[lin] = compat.d2[0, 0]
+        assert compat.gate[0, 0]
+        assert joint_nis(ekf, [Pairing(m, f0)])[0] == pytest.approx(d2[lin], rel=1e-9)
+    assert d2[Linearization.FEJ] == pytest.approx(d2[Linearization.STANDARD], rel=1e-12)

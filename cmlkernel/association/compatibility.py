@@ -31,7 +31,7 @@ import itertools
 import math
 from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -121,11 +121,20 @@ class Compatibility:
 
 
 def jacobian_points(ekf: Ekf, ents: Sequence[Entity]) -> tuple[Array, Array] | None:
-    """Robot pose ``(3,)`` and feature states ``(f, d)`` where ``ekf`` evaluates measurement
-    Jacobians, or ``None`` when that is the current estimate (standard linearization)."""
+    """Robot pose ``(3,)`` and feature states ``(f, d)`` where association evaluates the
+    measurement Jacobians of its gates, or ``None`` for the current estimate.
+
+    The truth with ``ideal`` linearization; the current estimate with ``standard`` and
+    ``fej``. First-estimate Jacobians keep the filter's unobservable directions in its
+    *updates*, but a gate must describe the innovation it tests, which is computed at
+    the current estimate: once a loop closure has moved a feature (or the robot) away
+    from its first estimate, the relative vector in the first-estimate Jacobian points
+    elsewhere, the gate's ``S`` is oriented wrongly, the feature's returns fall outside it
+    and become duplicate features next to it.
+    """
     from cmlkernel.ekf import Linearization
 
-    if ekf.linearization is Linearization.STANDARD:
+    if ekf.linearization is not Linearization.IDEAL:
         return None
     robot = ekf.state.entity(ROBOT_ID)
     pose = np.asarray(ekf._lin_point(robot), dtype=float)  # same package: the EKF's rule
@@ -618,13 +627,24 @@ def _forward(L: Array, r: Array) -> Array:
     return out
 
 
+def _association_linearization(ekf: Ekf, pairings: Sequence[Pairing]) -> Any:
+    """:func:`~cmlkernel.ekf.linearize_pairings` at the points of
+    :func:`jacobian_points` (the truth for ``ideal``, else the current estimate)."""
+    from cmlkernel.ekf import Linearization, linearize_pairings
+
+    if ekf.linearization is Linearization.IDEAL:
+        return ekf.linearize(pairings)
+    return linearize_pairings(ekf.state, pairings, None)
+
+
 def joint_nis(ekf: Ekf, pairings: Sequence[Pairing]) -> tuple[float, int]:
     """Joint NIS ``nu^T S^-1 nu`` and its dof for ``pairings``, computed directly through
-    :meth:`Ekf.linearize` and :meth:`Ekf.innovation_covariance` (one Cholesky of the full
-    stacked ``S``). The reference for :class:`JointCompatibility`."""
+    the EKF's linearization (at the points of :func:`jacobian_points`) and
+    :meth:`Ekf.innovation_covariance` (one Cholesky of the full stacked ``S``). The
+    reference for :class:`JointCompatibility`."""
     if not pairings:
         return 0.0, 0
-    lin = ekf.linearize(pairings)
+    lin = _association_linearization(ekf, pairings)
     _, S = ekf.innovation_covariance(lin)
     try:
         L = cholesky(S, lower=True, check_finite=False)
