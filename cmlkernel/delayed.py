@@ -169,6 +169,14 @@ class DelayedConfig:
             baseline, ambiguous, no intersection, ...) is evaluated again only once the
             robot has moved this far (m): new views add information only with motion.
             Default 1 m.
+        min_separation: with label grouping, the alternative solutions of a multi-view
+            problem (mirror images across a straight baseline, the second circle
+            intersection) are told apart only when their predicted measurements differ,
+            in squared Mahalanobis distance with the pose and measurement uncertainty, by
+            at least this many times the one-dof chi-square quantile of
+            ``batch_gate_probability`` (26.5 with the defaults); the candidate is deferred
+            (ambiguous) until then, and then the better solution must win by a likelihood
+            ratio of that quantile. Default 4.
     """
 
     window: int = 40
@@ -187,6 +195,7 @@ class DelayedConfig:
     batch_iterations: int = 2
     refine_iterations: int = 3
     retry_spacing: float = 1.0
+    min_separation: float = 4.0
 
     def __post_init__(self) -> None:
         require(_int(self.window) and self.window >= 0, "window",
@@ -218,6 +227,8 @@ class DelayedConfig:
                 "refine_iterations", f"must be an integer >= 0, got {self.refine_iterations!r}")
         require(self.retry_spacing >= 0.0, "retry_spacing",
                 f"must be >= 0 m, got {self.retry_spacing!r}")
+        require(self.min_separation >= 0.0, "min_separation",
+                f"must be >= 0, got {self.min_separation!r}")
         for key, enum_t in (("keep", KeepPolicy), ("grouping", Grouping)):
             value = getattr(self, key)
             try:
@@ -307,6 +318,10 @@ class DelayedStats:
     trajectory_states_evicted: int = 0
     trajectory_states_max: int = 0
     buffered_max: int = 0
+    #: candidates deferred as ambiguous (several solutions the buffer cannot tell apart),
+    #: each counted once, and those of them initialized later
+    ambiguities_deferred: int = 0
+    ambiguities_resolved: int = 0
     #: one reason per candidate evaluation that gave no feature, and per dropped measurement
     refusals: Counter[str] = field(default_factory=Counter)
     #: every initializing subset refused, by reason
@@ -564,6 +579,47 @@ def _local_eigvals(A: Array, ft: FeatureType, x: Array, state: State,
     return np.linalg.eigvalsh(0.5 * (A + A.T))
 
 
+def pose_marginal_cost(state: State, ft: FeatureType, bs: Sequence[BufferedMeasurement],
+                       x: Array, x_ref: Array | None = None) -> float | None:
+    """``-2 ln`` likelihood (up to a constant) of the buffered measurements ``bs`` given a
+    feature state ``x`` ``(dim,)``, with the uncertainty of the poses they were taken from:
+    ``r^T C^-1 r`` with ``r`` the stacked innovations at the pose estimates and
+    ``C = H_p P_pp H_p^T + R`` (``H_p`` the Jacobians w.r.t. the trajectory states,
+    ``P_pp`` their joint covariance, cross terms included), by one Cholesky factorization.
+    None when ``C`` is not positive definite.
+
+    This is the score that tells the solutions of a multi-view problem apart (mirror
+    images across a straight baseline, the second circle intersection). Poses held fixed
+    at their estimates make the test overconfident: along a straight leg the estimated
+    poses wander sideways by the odometry's heading drift, which the mirror images
+    explain differently, and a mirror was taken with 30 ranges of 5 cm at a likelihood
+    ratio that the pose errors alone produce.
+    """
+    cols: dict[int, int] = {}
+    for b in bs:
+        cols.setdefault(b.pose_id, 3 * len(cols))
+    M = sum(b.measurement.dim for b in bs)
+    H = np.zeros((M, 3 * len(cols)))
+    r = np.zeros(M)
+    R = np.zeros((M, M))
+    row = 0
+    for b in bs:
+        m = b.measurement
+        pred = ft.predict(state.x(b.pose_id), np.asarray(x, dtype=float), m.kind, m.sensor)
+        k = m.dim
+        z = m.z if x_ref is None else np.asarray(ft.predict(
+            state.x(b.pose_id), np.asarray(x_ref, dtype=float), m.kind, m.sensor).z).reshape(k)
+        r[row : row + k] = ft.innovation(z, np.asarray(pred.z).reshape(k), m.kind)
+        c = cols[b.pose_id]
+        H[row : row + k, c : c + 3] = np.asarray(pred.H_pose).reshape(k, 3)
+        R[row : row + k, row : row + k] = m.R
+        row += k
+    idx = np.concatenate([np.arange(state.entity(pid).offset, state.entity(pid).offset + 3)
+                          for pid in cols])
+    C = H @ state.cov[np.ix_(idx, idx)] @ H.T + R
+    return _nis(0.5 * (C + C.T), r)
+
+
 def robust_fit(state: State, ft: FeatureType, bs: Sequence[BufferedMeasurement], x0: Array,
                steps: int, huber: float = 2.0, tol: float = 1e-6) -> tuple[Array, float, Array]:
     """Robust (Huber, threshold ``huber`` in whitened units) Gauss-Newton estimate of a
@@ -677,6 +733,8 @@ class DelayedInitializer:
         self.candidate_source = candidate_source
         self.buffer: dict[int, BufferedMeasurement] = {}
         self.stats = DelayedStats()
+        #: buffered ids of the candidates deferred as ambiguous and not initialized yet
+        self._deferred: set[int] = set()
         self._by_pose: dict[int, list[int]] = {}  # my trajectory states -> buffered ids
         self._pose_step: dict[int, int] = {}
         self._by_label: dict[tuple[str, Hashable], list[int]] = {}
@@ -919,10 +977,18 @@ class DelayedInitializer:
         options, reasons = self._options(cml, ft, members, x0, subsets)
         chosen, reason = self._choose(cml, ft, members, options, reasons, strict)
         tested = sum(o.sup is not None for o in options)
+        ids = {b.id for b in members}
         if chosen is None:
             reason = reason or Refusal.TOO_FEW
             self.stats.refusals[reason.value] += 1
+            if reason is Refusal.AMBIGUOUS:
+                if not ids & self._deferred:
+                    self.stats.ambiguities_deferred += 1
+                self._deferred |= ids
             return InitOutcome(None, reason, tested=tested)
+        if ids & self._deferred:
+            self.stats.ambiguities_resolved += 1
+            self._deferred -= ids
         return self._commit(cml, ft, chosen)
 
     # ---- options: initializing subsets and their solutions ------------------------------
@@ -1160,10 +1226,18 @@ class DelayedInitializer:
                    members: list[BufferedMeasurement]) -> bool:
         """Label grouping (every member comes from the feature): whether option ``o`` is
         clearly more likely than the alternative solution ``alt`` of its subset -- both
-        fitted (:func:`robust_fit`) to every member from their own first estimates, ``o``
-        with the lower cost by at least the one-dof chi-square quantile of
-        ``batch_gate_probability``, unless the two fits meet (within one standard
-        deviation of each other)."""
+        fitted (:func:`robust_fit`) to every member from their own first estimates and
+        scored with the poses' uncertainty (:func:`pose_marginal_cost`), ``o`` with the
+        lower cost by at least the one-dof chi-square quantile ``q`` of
+        ``batch_gate_probability`` (a likelihood ratio of 27 at 0.99), unless the two
+        fits meet (within one standard deviation of each other).
+
+        The views must also be able to tell the solutions apart: the squared
+        Mahalanobis distance between the two solutions' predicted measurements (pose and
+        measurement uncertainty) must be at least ``min_separation * q``. Along a straight
+        leg the mirror images predict nearly the same ranges, their cost gap is noise and
+        the pose errors' sideways wander, and one 8.6 in favour of the mirror was seen
+        with a separation of 7.3: the candidate waits for the turn."""
         key = frozenset((id(o), id(alt)))
         cached = self._fits.get(key)
         if cached is None:
@@ -1172,9 +1246,20 @@ class DelayedInitializer:
             x_a, c_a, _ = robust_fit(cml.state, ft, members, alt.init.x, steps)
             gap = ft.wrap_state(x_a - x_o)
             meet = float(gap @ A @ gap) < 1.0
-            cached = self._fits[key] = ({id(o): c_o, id(alt): c_a}, meet)
-        costs, meet = cached
-        return meet or costs[id(alt)] - costs[id(o)] >= self._chi2(1)
+            # the likelihoods with the poses' uncertainty (robust costs if singular)
+            m_o = pose_marginal_cost(cml.state, ft, members, x_o)
+            m_a = pose_marginal_cost(cml.state, ft, members, x_a)
+            if m_o is not None and m_a is not None:
+                c_o, c_a = m_o, m_a
+            # how far apart the two solutions' predictions are, in the same metric: the
+            # cost gap the data can be expected to show when one of them is true
+            sep = pose_marginal_cost(cml.state, ft, members, x_a, x_ref=x_o)
+            distinct = sep is not None and sep >= self.config.min_separation * self._chi2(1)
+            cached = self._fits[key] = ({id(o): c_o, id(alt): c_a}, meet, distinct)
+        costs, meet, distinct = cached
+        if meet:
+            return True
+        return distinct and costs[id(alt)] - costs[id(o)] >= self._chi2(1)
 
     def _evaluate(self, cml: Cml, ft: FeatureType, o: _Option,
                   members: list[BufferedMeasurement]) -> int:
@@ -1268,6 +1353,8 @@ class DelayedInitializer:
             "batch_updated_measurements": s.batch_updated_measurements,
             "buffered_max": s.buffered_max,
             "delayed_refusals": dict(sorted(s.refusals.items())),
+            "ambiguities_deferred": s.ambiguities_deferred,
+            "ambiguities_resolved": s.ambiguities_resolved,
         }
 
 

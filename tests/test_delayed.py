@@ -601,3 +601,40 @@ def test_batched_linearization_equals_the_ekf_linearization():
     assert np.array_equal(a.cols, b.cols)
     assert np.allclose(a.nu, b.nu, atol=1e-12) and np.allclose(a.H, b.H, atol=1e-12)
     assert np.array_equal(a.R, b.R) and a.rows == b.rows
+
+
+def _straight_leg_then_turn(seed, **options):
+    """A landmark 3 m beside a straight 10 m leg, then a turn; odometry with heading noise
+    of 0.0045 rad per step (as stated to the filter), 5 cm ranges. Returns the feature
+    estimates just before the turn and at the end, and the initializer's summary."""
+    p = np.array([6.0, 3.0])
+    rng = np.random.default_rng(seed)
+    cml = Cml(_delayed(min_spacing=0.0, **options), record=False)
+    true = np.zeros(3)
+    sig = np.array([0.01, 0.01, 0.0045])
+    before = []
+    for k in range(60):
+        u = np.array([0.25, 0.0, 0.08 if k >= 40 else 0.0])
+        true = geo.compose(true, u)
+        odo = Odometry(u + rng.normal(0, sig), np.diag(sig**2))
+        cml.step(odo, [_range(true, p, noise=rng.normal(0, SIG_R))])
+        if k == 39:
+            before = [cml.state.x(f.id) for f in cml.state.features()]
+    after = [cml.state.x(f.id) for f in cml.state.features()]
+    return p, before, after, cml.initializer.summary()
+
+
+def test_mirror_across_a_straight_leg_waits_for_the_turn():
+    # Along the straight leg the ranges cannot tell the landmark from its mirror image:
+    # nothing is initialized (the candidate is deferred as ambiguous); after the turn the
+    # landmark is initialized on its true side (the ambiguity resolved). Without the
+    # separation rule some seeds initialize the mirror image on the leg.
+    mirrored_without = 0
+    for seed in range(12):
+        p, before, after, s = _straight_leg_then_turn(seed)
+        assert before == [], seed
+        assert len(after) == 1 and np.hypot(*(after[0] - p)) < 0.5, seed
+        assert s["ambiguities_deferred"] == 1 and s["ambiguities_resolved"] == 1
+        _, before, _, _ = _straight_leg_then_turn(seed, min_separation=0.0)
+        mirrored_without += any(x[1] < 0 for x in before)
+    assert mirrored_without >= 2
