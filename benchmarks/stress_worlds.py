@@ -62,6 +62,7 @@ def clustered_loop(
     rate_hz: float = 5.0,
     sigma_v: float = 0.05,
     sigma_omega_deg: float = 2.0,
+    association_options: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """A square loop of ``side`` m, ``laps`` laps, landmarks in pairs and triples (cycle
     2, 2, 3) ``spacing`` m apart, cluster centres evenly along the loop, alternately
@@ -86,7 +87,8 @@ def clustered_loop(
         "sensors": [{"type": "range_bearing", "max_range": max_range, "fov_deg": 180,
                      "rate_hz": rate_hz, "sigma_range": sigma_range,
                      "sigma_bearing_deg": sigma_bearing_deg, "clutter": clutter}],
-        "filter": {"linearization": linearization, "association": association},
+        "filter": {"linearization": linearization, "association": association,
+                   "association_options": dict(association_options or {})},
     }
 
 
