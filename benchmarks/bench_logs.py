@@ -4,6 +4,15 @@ Usage::
 
     .venv/bin/python benchmarks/bench_logs.py [--only victoria-park utias carmen urg]
         [--out out/bench_logs] [--max-time S] [--carmen-frontend clusters]
+    .venv/bin/python benchmarks/bench_logs.py --carmen-dir DIR [--defects]
+
+``--carmen-dir DIR`` runs every ``*.log.gz`` (and ``*.log``) in ``DIR`` as a CARMEN log
+and tabulates, per log, the ATE and heading RMSE against its corrected poses, the median
+robot NEES, the relative pose errors, the scan-match refusals (increments that fell back
+to the wheels or had none), the odometry sources chosen and the health warnings (their
+kinds). ``--defects`` adds, for every log, the variants of :mod:`sensors.logs.defects`
+(zeroed stamps, zeroed odometry stamps, a clock jump that sticks at 4.29e9, six-digit
+stamps, no odometry around the largest turn), written to ``--out``.
 
 Each run goes through the same code as the ``cml run`` command with the packaged default
 configuration (``sensors/logs/configs/*.yaml``) and writes its outputs to ``--out``; the
@@ -16,6 +25,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -97,6 +107,63 @@ def time_readers(data: Path) -> None:
         print(f"| {name} | {n} | {med:.2f} | {n / med:,.0f} |", flush=True)
 
 
+CARMEN_COLUMNS = ["reference_ate_rmse_m", "reference_heading_rmse_deg",
+                  "reference_robot_nees_median", "rpe_trans_m", "rpe_rot_deg"]
+
+
+def _carmen_row(name: str, s: dict[str, Any]) -> str:
+    counts = s.get("odometry_counts", {})
+    refused = sum(v for k, v in counts.items() if k.startswith("fallback:"))
+    sources = ", ".join(f"{k.split(':', 1)[1]} {v}" for k, v in sorted(counts.items())
+                        if k.startswith("source:"))
+    health = s.get("log_health", {})
+    kinds = [k for k in health.get("warning_kinds", [])
+             if k.split(":")[1] not in ("repaired", "duplicates")]
+    cells = []
+    for c in CARMEN_COLUMNS:
+        v = s.get(c)
+        cells.append("-" if v is None else f"{v:.3g}" if isinstance(v, float) else str(v))
+    clock = "trusted" if health.get("clock_trusted", True) else "not trusted"
+    return (f"| {name} | " + " | ".join(cells) + f" | {refused} | {sources} | {clock} | "
+            f"{', '.join(kinds) or '-'} |")
+
+
+def carmen_suite(folder: Path, out: Path, defects: bool) -> int:
+    """Every CARMEN log in ``folder`` (and, with ``defects``, its defect variants)."""
+    from sensors.logs import defects as D
+
+    logs = sorted([*folder.glob("*.log.gz"), *folder.glob("*.log")])
+    if not logs:
+        print(f"{folder}: no *.log.gz or *.log files", file=sys.stderr)
+        return 2
+    runs: list[tuple[str, Path]] = []
+    for p in logs:
+        name = p.name.removesuffix(".gz").removesuffix(".log")
+        runs.append((name, p))
+        if defects:
+            lines = D.read_lines(p)
+            d = out / "defects"
+            d.mkdir(parents=True, exist_ok=True)
+            gap, turn = D.drop_odometry(lines, 3.0)
+            for tag, mutated in (("zero-times", D.zero_times(lines)),
+                                 ("zero-odometry-times", D.zero_odometry_times(lines)),
+                                 ("clock-jump", D.clock_jump(lines)),
+                                 ("six-digit-times", D.coarse_times(lines)),
+                                 (f"no-odometry-{math.degrees(turn):.0f}deg-turn", gap)):
+                runs.append((f"{name} {tag}", D.write_defect(mutated, d / f"{name}-{tag}.log")))
+    print("| log | ATE m | heading deg | NEES median | RPE m | RPE deg | refused | "
+          "odometry sources | clock | warning kinds |")
+    print("|---" * 10 + "|")
+    for name, path in runs:
+        try:
+            s = _one(Dataset.CARMEN, out / name.replace(" ", "-"), None, file=path)
+        except Exception as e:  # report and go on with the other logs
+            print(f"| {name} | failed: {e} |", flush=True)
+            continue
+        print(_carmen_row(name, s), flush=True)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--only", nargs="*", default=[d.value for d in Dataset])
@@ -105,7 +172,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robots", type=int, nargs="*", default=[1, 2, 3, 4, 5])
     p.add_argument("--carmen-frontend", default=None, help="segments or clusters")
     p.add_argument("--readers", action="store_true", help="time the readers alone and stop")
+    p.add_argument("--carmen-dir", type=Path, default=None,
+                   help="run every *.log.gz in this folder as a CARMEN log and stop")
+    p.add_argument("--defects", action="store_true",
+                   help="with --carmen-dir: also each log's defect variants")
     a = p.parse_args(argv)
+    if a.carmen_dir is not None:
+        return carmen_suite(a.carmen_dir, a.out, a.defects)
     from sensors.logs.common import resolve_data_dir
 
     data = resolve_data_dir()

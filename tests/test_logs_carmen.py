@@ -74,8 +74,9 @@ def test_fixture_messages(tmp_path, compress):
     # the time-0 ODOM re-bases the odometry: the next increment is from the corrected pose
     ref = np.array([0.45, 0.02, 0.01])
     np.testing.assert_allclose(ev[3].delta, geo.relative(ref, np.array([0.45, 1.02, 1.5807963])))
-    assert ev[3].time == 2.0  # 1.9 is clamped
-    assert r.stats[Reason.ODOMETRY_RESET] == 1 and r.stats[Reason.TIME_BACKWARDS] == 1
+    assert ev[3].time == 2.0  # 1.9 is placed into its scan interval by the health pass
+    assert r.stats[Reason.ODOMETRY_RESET] == 1 and r.stats[Reason.TIME_BACKWARDS] == 0
+    assert r.health is not None and r.health.clocks["odometry"].repaired == 1
     # RLASER looks backwards
     rl = ev[5]
     assert rl.sensor_id == "rear"

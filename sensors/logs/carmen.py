@@ -26,12 +26,26 @@ ending with ``ipc_timestamp ipc_hostname logger_timestamp``:
   ``sonar_max_range`` are no returns.
 
 Other message types (``NEFF``, ``SYNC``, ``TRUEPOS``, raw lasers, ...) are ignored and
-counted (``ignored_message:TYPE``). Time stamps that go backwards (the Intel log's
-odometry jitters by a few tenths of a second while the file order is the true order)
-are repaired and counted (``time_backwards``) so that the stream stays time-ordered:
-the odometry increments between two sensor lines are buffered and their stamps lowered
-to the next stamp that follows them (a running minimum from the next sensor line back),
-so a scan keeps its own stamp; a sensor stamp earlier than the last event is raised to it.
+counted (``ignored_message:TYPE``).
+
+Clock: before streaming, a first pass over the file reads every laser, odometry and
+sonar line's chosen stamp and its text's resolution, and :mod:`sensors.logs.health`
+checks and repairs them (:attr:`CarmenReader.health`): the laser stamps by
+:func:`~sensors.logs.health.repair_clock` (backwards steps, repeated or zero stamps and
+jumps replaced by the scan period, a clock too coarse for its period rebuilt from message
+order), the odometry and sonar stamps placed between the repaired laser stamps around
+them (:func:`~sensors.logs.health.retime_between`; the file order is the true order: the
+Intel log's odometry jitters by a few tenths of a second). The stream is then
+time-ordered; any stamp the rules still leave earlier than the last event is raised to it
+and counted (``time_backwards``).
+
+Odometry resets: in the corrected logs each laser line is followed by an ``ODOM`` that
+repeats the laser line's corrected pose, with time stamp 0 (or garbage: the Intel log has
+69 such lines stamped ``1e-42``, ``1.13``, ...). With ``reset_on_zero_time`` such a line
+(directly after a laser line, the same pose to ``1e-6``) re-bases the odometry whatever
+its stamp; an ``ODOM`` with time 0 anywhere else is an odometry reading with a missing
+stamp (a log whose odometry stamps are all 0 still moves instead of re-basing on every
+line).
 """
 
 from __future__ import annotations
@@ -49,6 +63,14 @@ from cmlkernel import geometry as geo
 from cmlkernel.errors import ConfigError
 from cmlkernel.types import GroundTruth, Odometry
 from sensors.laser import RangeNoise, Scan
+from sensors.logs.health import (
+    ClockReport,
+    HealthConfig,
+    LogHealth,
+    repair_clock,
+    retime_between,
+    stamp_resolution,
+)
 from sensors.logs.common import (
     Array,
     BadLine,
@@ -62,6 +84,9 @@ from sensors.logs.common import (
     integer,
     prevalidated,
 )
+
+
+_LASERS = ("FLASER", "RLASER", "ROBOTLASER1")
 
 
 @unique
@@ -86,10 +111,12 @@ class CarmenConfig:
             ``pi`` in ``n - 1`` steps).
         laser_pose_is_truth: treat the poses on laser lines as reference poses (true for
             the corrected logs: they hold the output of a laser SLAM system).
-        reset_on_zero_time: an ``ODOM`` with time stamp 0 re-bases the odometry.
+        reset_on_zero_time: the corrected logs' re-basing ``ODOM`` lines (module text)
+            re-base the odometry.
         sonar_max_range: sonar ranges at or beyond this are no-echo (m).
         range_noise: range noise of the lasers, attached to every scan for the feature
             extractors (the logs round ranges to 1 cm; SICK LMS about 1 cm, check).
+        health: the clock check and repair rules.
     """
 
     noise: IncrementNoise = field(default_factory=IncrementNoise)
@@ -100,6 +127,7 @@ class CarmenConfig:
     reset_on_zero_time: bool = True
     sonar_max_range: float = 10.7
     range_noise: RangeNoise = field(default_factory=lambda: RangeNoise(sigma=0.02))
+    health: HealthConfig = field(default_factory=HealthConfig)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "timestamp", TimeStamp(self.timestamp))
@@ -152,6 +180,8 @@ class CarmenReader:
         self.skip_bad_lines = skip_bad_lines
         self.stats = ReaderStats()
         self.params: dict[str, str] = {}
+        #: the clock's health and repairs (set when :meth:`events` starts)
+        self.health: LogHealth | None = None
 
     # ------------------------------------------------------------------ helpers
 
@@ -262,6 +292,117 @@ class CarmenReader:
             raise BadLine("PARAM: expected a name and a value")
         self.params[tk[1]] = tk[2]
 
+    # ------------------------------------------------------------------ clock
+
+    def _clock_pass(self) -> dict[int, float]:
+        """Read every laser, odometry and sonar line's stamp, check and repair them
+        (module text); the repaired stamp of each line by line number. Lines whose stamp
+        cannot be read are left to the streaming pass (which reports them)."""
+        cfg = self.config
+        idx = -3 if cfg.timestamp is TimeStamp.IPC else -1
+        laser_ln: list[int] = []
+        laser_t: list[float] = []
+        laser_res: list[float] = []
+        other_ln: list[int] = []
+        other_t: list[float] = []
+        other_slot: list[int] = []
+        other_kind: list[bool] = []  # True for odometry
+        resets = 0
+        after_laser: tuple[float, ...] | None = None
+        src = LineSource(self.path, ReaderStats(), True)
+        try:
+            for lineno, tk in src.lines():
+                kind = tk[0]
+                if kind not in _LASERS and kind not in ("ODOM", "SONAR") or len(tk) < 4:
+                    continue
+                try:
+                    t = float(tk[idx])
+                except ValueError:
+                    continue
+                if kind in _LASERS:
+                    laser_ln.append(lineno)
+                    laser_t.append(t)
+                    laser_res.append(stamp_resolution(tk[idx]))
+                    after_laser = self._laser_pose_tokens(tk)
+                    continue
+                if kind == "ODOM" and self._is_reset(tk, t, after_laser):
+                    resets += 1
+                    after_laser = None
+                    continue
+                after_laser = None
+                other_ln.append(lineno)
+                other_t.append(t)
+                other_slot.append(len(laser_ln) - 1)
+                other_kind.append(kind == "ODOM")
+        except (OSError, EOFError, ValueError):
+            pass  # an unreadable file is reported by the streaming pass
+        h = HealthConfig() if cfg.health is None else cfg.health
+        lt, laser_rep, kept = repair_clock(laser_t, laser_res, h, "laser")
+        raw = np.asarray(other_t, dtype=float)
+        slot = np.asarray(other_slot, dtype=np.intp)
+        ot, _ = retime_between(raw, slot, lt, np.asarray(laser_t, float), kept,
+                               laser_rep.period_s if laser_rep.period_s == laser_rep.period_s
+                               else h.nominal_period)
+        is_odom = np.asarray(other_kind, dtype=bool)
+        health = LogHealth(source=str(self.path))
+        if laser_t:
+            health.clocks["laser"] = laser_rep
+        if is_odom.any():
+            health.clocks["odometry"] = self._odometry_report(
+                raw[is_odom], ot[is_odom], h,
+                laser_rep.period_s if laser_rep.period_s == laser_rep.period_s else 0.0)
+            with_odo = np.unique(slot[is_odom])
+            n_int = max(len(laser_t) - 1, 0)
+            health.counts["scan_intervals_without_odometry"] = int(
+                n_int - np.count_nonzero((with_odo >= 0) & (with_odo < n_int)))
+        health.counts["odometry_resets"] = resets
+        self.health = health
+        out = dict(zip(laser_ln, lt.tolist()))
+        out.update(zip(other_ln, ot.tolist()))
+        return out
+
+    @staticmethod
+    def _odometry_report(raw: Array, repaired: Array, h: HealthConfig,
+                         scan_period: float) -> ClockReport:
+        """The odometry stamps' own health (the repair follows the laser clock); gaps are
+        intervals longer than both ``gap_factor`` odometry periods and a scan period (the
+        corrected logs skip the odometry of a standing robot)."""
+        d = np.diff(raw)
+        rep = ClockReport("odometry", n=int(raw.size), zero=int(np.count_nonzero(raw == 0)),
+                          backwards=int(np.count_nonzero(d < 0)),
+                          duplicates=int(np.count_nonzero(d == 0)))
+        dr = np.diff(repaired)
+        pos = dr[dr > 0]
+        if pos.size:
+            rep.period_s = float(np.median(pos))
+            gaps = dr > max(h.gap_factor * rep.period_s, scan_period)
+            rep.gaps = int(np.count_nonzero(gaps))
+            rep.max_gap_s = float(dr[gaps].max()) if rep.gaps else 0.0
+        rep.repaired = int(np.count_nonzero(repaired != raw))
+        rep.rule = ("placed between the laser stamps around them, evenly by message order "
+                    "where their own does not fit")
+        return rep
+
+    def _laser_pose_tokens(self, tk: list[str]) -> tuple[float, ...] | None:
+        """The ``x y theta`` of a laser line (robot pose for ROBOTLASER1), or None."""
+        try:
+            if tk[0] == "ROBOTLASER1":  # robot x y theta, then tv rv and three more fields
+                return tuple(float(v) for v in tk[len(tk) - 11:len(tk) - 8])
+            n = int(float(tk[1]))
+            return tuple(float(v) for v in tk[2 + n:5 + n])
+        except (ValueError, IndexError):
+            return None
+
+    def _is_reset(self, tk: list[str], t: float, laser_pose: tuple[float, ...] | None) -> bool:
+        """An ``ODOM`` that re-bases the odometry (module text)."""
+        if not self.config.reset_on_zero_time or laser_pose is None:
+            return False
+        try:
+            pose = [float(v) for v in tk[1:4]]
+        except ValueError:
+            return False
+        return len(laser_pose) == 3 and all(abs(a - b) <= 1e-6 for a, b in zip(pose, laser_pose))
+
     # ------------------------------------------------------------------ stream
 
     def __iter__(self) -> Iterator[Event]:
@@ -271,8 +412,10 @@ class CarmenReader:
         """The log as one time-ordered stream: odometry increments, reference poses,
         scans and sonar readings."""
         cfg = self.config
+        clock = self._clock_pass()
         src = LineSource(self.path, self.stats, self.skip_bad_lines)
         ref: Array | None = None
+        after_laser: tuple[float, ...] | None = None
         pending: list[tuple[float, Array]] = []  # odometry increments since the last sensor line
         last_t = -np.inf
 
@@ -304,17 +447,25 @@ class CarmenReader:
             try:
                 if kind == "ODOM":
                     t, pose = self._odom(tk)
-                    if cfg.reset_on_zero_time and t == 0.0 and ref is not None:
+                    reset = self._is_reset(tk, t, after_laser)
+                    after_laser = None
+                    if reset and ref is not None:
                         ref = pose
                         self.stats.add(Reason.ODOMETRY_RESET)
                         continue
+                    t = clock.get(lineno, t)
                     if ref is not None:
                         pending.append((t, geo.relative(ref, pose)))
                     ref = pose
-                elif kind in ("FLASER", "RLASER", "ROBOTLASER1"):
+                    continue
+                if kind in _LASERS:
                     t, scan, pose = (
                         self._flaser(tk) if kind != "ROBOTLASER1" else self._robotlaser(tk)
                     )
+                    after_laser = tuple(float(v) for v in pose)
+                    if lineno in clock and clock[lineno] != t:
+                        t = clock[lineno]
+                        scan = dataclasses.replace(scan, time=t)
                     yield from flush(t)
                     tt = stamp(t)
                     if tt != t:
@@ -323,7 +474,10 @@ class CarmenReader:
                         yield GroundTruth(time=tt, pose=pose)
                     yield scan
                 elif kind == "SONAR":
+                    after_laser = None
                     s = self._sonar(tk)
+                    if lineno in clock and clock[lineno] != s.time:
+                        s = dataclasses.replace(s, time=clock[lineno])
                     yield from flush(s.time)
                     tt = stamp(s.time)
                     if tt != s.time:

@@ -61,6 +61,7 @@ from cmlkernel.types import (
 from sensors.laser import Scan
 from sensors.logs.carmen import CarmenConfig, CarmenReader
 from sensors.logs.common import Event, PositionFix, resolve_data_dir
+from sensors.logs.health import ClockMonitor, LogHealth
 from sensors.logs.scan_odometry import ScanOdometryConfig, with_odometry
 from sensors.logs.urg import UrgConfig, UrgReader
 from sensors.logs.utias import UtiasConfig, UtiasReader
@@ -983,8 +984,10 @@ def execute(
     if dataset is Dataset.VICTORIA_PARK:
         vp = VictoriaParkReader(resolve_data_dir(args.data_dir), cfg.reader, skip)
         params = steer_bias_parameters(cfg.reader.steer_bias)
-        res = run_events(vp.events(), cfg.filter, cfg.run, _detections, progress=progress,
-                         parameters=params)
+        monitor = ClockMonitor(_stream_of)
+        res = run_events(monitor.watch(vp.events()), cfg.filter, cfg.run, _detections,
+                         progress=progress, parameters=params)
+        health = monitor.health("victoria-park")
         res.reader_stats = vp.stats.as_dict()
         summary = base_summary(dataset, res) | gps_figures(res) | parameter_figures(res)
         extras["fixes"] = res.fix_xy
@@ -992,9 +995,12 @@ def execute(
         if args.robot is None:
             raise ConfigError("--robot N is required for the utias dataset", "robot")
         ut = UtiasReader(args.robot, resolve_data_dir(args.data_dir), cfg.reader, skip)
+        monitor = ClockMonitor(_stream_of)
         res = run_events(
-            ut.events(), cfg.filter, cfg.run, _detections, start_from_truth=True, progress=progress
+            monitor.watch(ut.events()), cfg.filter, cfg.run, _detections,
+            start_from_truth=True, progress=progress
         )
+        health = monitor.health(f"utias robot {args.robot}")
         res.reader_stats = ut.stats.as_dict()
         lm = {s: l.xy for s, l in ut.landmarks.items()}
         summary = (
@@ -1020,7 +1026,8 @@ def execute(
             # laser scans only; sonar readings of CARMEN logs are not used by these runs
             return scan_measurements(ev, fe) if isinstance(ev, Scan) else None
 
-        events, scan_odo = with_odometry(reader.events(), cfg.odometry)
+        monitor = ClockMonitor(_stream_of)
+        events, scan_odo = with_odometry(monitor.watch(reader.events()), cfg.odometry)
         res = run_events(
             events,
             cfg.filter,
@@ -1030,6 +1037,7 @@ def execute(
             start_from_truth=dataset is Dataset.CARMEN and cfg.reader.laser_pose_is_truth,
         )
         res.reader_stats = reader.stats.as_dict()
+        health = getattr(reader, "health", None) or monitor.health(str(args.file))
         summary = (
             base_summary(dataset, res)
             | {"file": str(args.file), "odometry": cfg.odometry.source.value}
@@ -1039,7 +1047,35 @@ def execute(
         )
     else:  # pragma: no cover - argparse restricts the choices
         raise ConfigError(f"unknown dataset {dataset}", "dataset")
-    return summary, res, extras
+    return apply_health(summary, health), res, extras
+
+
+def _stream_of(ev: Event) -> str | None:
+    """The clock stream an event belongs to, for :class:`ClockMonitor`."""
+    if isinstance(ev, (Odometry, Velocity)):
+        return "motion"
+    if isinstance(ev, (GroundTruth, PositionFix)):
+        return "reference"
+    return "sensor"
+
+
+def apply_health(summary: dict[str, Any], health: LogHealth) -> dict[str, Any]:
+    """``summary`` with the log's health as ``log_health``, each warning on stderr (one
+    line per kind), and, when the clock cannot be trusted, without the figures that need
+    real seconds (log duration, real-time factors, relative pose errors)."""
+    import sys
+
+    for line in health.warnings():
+        print(line, file=sys.stderr)
+    out = dict(summary) | {"log_health": health.as_dict()}
+    if not health.trusted:
+        for k in ("log_duration_s", "realtime_factor", "realtime_factor_cpu"):
+            if k in out:
+                out[k] = None
+        for k in ("rpe_trans_m", "rpe_rot_deg", "rpe_pairs"):
+            out.pop(k, None)
+        out["clock_untrusted_reason"] = health.reason
+    return out
 
 
 def steer_bias_parameters(sb: SteerBiasConfig) -> list[ParameterSpec]:

@@ -1,0 +1,166 @@
+"""Defects of real CARMEN logs, made on purpose from sound ones (robustness checks).
+
+Each function takes the lines of a CARMEN log and returns new lines with one kind of
+defect that real logs show (see :mod:`sensors.logs.health`):
+
+* :func:`zero_times` -- every stamp 0 (a logger without a clock);
+* :func:`zero_odometry_times` -- every ``ODOM`` stamp 0;
+* :func:`clock_jump` -- the clock steps back by some seconds, runs on, then sticks at
+  ``4294967295`` (an unsigned 32-bit counter at its end);
+* :func:`coarse_times` -- the stamps as epoch seconds printed with six significant digits
+  (``1.13486e+09``);
+* :func:`drop_odometry` -- no odometry for the scan intervals around the largest turn of
+  the reference poses, ``seconds`` long at least.
+
+:func:`write_defect` writes one to a file. Stamps are the third token from the end (ipc)
+and the last (logger) of every data line.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from sensors.logs.common import open_text
+
+Lines = list[str]
+
+_DATA = ("ODOM", "FLASER", "RLASER", "ROBOTLASER1", "SONAR", "NEFF", "TRUEPOS")
+_LASERS = ("FLASER", "RLASER", "ROBOTLASER1")
+#: the value a stuck 32-bit clock reads
+STUCK = 4294967295.0
+
+
+def read_lines(path: str | os.PathLike[str]) -> Lines:
+    """The lines of a log (plain or gzip), without line ends."""
+    with open_text(path) as fh:
+        return [ln.rstrip("\n") for ln in fh]
+
+
+def _stamped(line: str) -> bool:
+    tk = line.split()
+    return bool(tk) and tk[0] in _DATA and len(tk) >= 4
+
+
+def _set_times(line: str, f: Callable[[float], str]) -> str:
+    tk = line.split()
+    for i in (-3, -1):
+        try:
+            tk[i] = f(float(tk[i]))
+        except ValueError:
+            pass
+    return " ".join(tk)
+
+
+def _map_times(lines: Sequence[str], f: Callable[[int, float], str],
+               kinds: tuple[str, ...] = _DATA) -> Lines:
+    out, k = [], 0
+    for ln in lines:
+        if _stamped(ln) and ln.split()[0] in kinds:
+            out.append(_set_times(ln, lambda t, k=k: f(k, t)))
+            k += 1
+        else:
+            out.append(ln)
+    return out
+
+
+def zero_times(lines: Sequence[str]) -> Lines:
+    """Every stamp of every data line 0."""
+    return _map_times(lines, lambda k, t: "0")
+
+
+def zero_odometry_times(lines: Sequence[str]) -> Lines:
+    """Every ``ODOM`` stamp 0."""
+    return _map_times(lines, lambda k, t: "0", ("ODOM",))
+
+
+def clock_jump(lines: Sequence[str], back_at: float = 0.3, back_s: float = 200.0,
+               stuck_at: float = 0.6) -> Lines:
+    """From ``back_at`` (fraction of the data lines) on, stamps ``back_s`` seconds early;
+    from ``stuck_at`` on, every stamp :data:`STUCK`. Stamps that are 0 stay 0."""
+    n = sum(1 for ln in lines if _stamped(ln))
+
+    def f(k: int, t: float) -> str:
+        if t == 0:
+            return "0"
+        if k >= stuck_at * n:
+            return f"{STUCK:.6f}"
+        if k >= back_at * n:
+            return f"{t - back_s:.6f}"
+        return f"{t:.6f}"
+
+    return _map_times(lines, f)
+
+
+def coarse_times(lines: Sequence[str], epoch: float = 1134863807.0) -> Lines:
+    """Stamps as ``epoch + t`` printed with six significant digits (0 stays 0)."""
+    return _map_times(lines, lambda k, t: "0" if t == 0 else f"{epoch + t:.6g}")
+
+
+def _laser_pose(tk: list[str]) -> tuple[float, float, float] | None:
+    if tk[0] == "ROBOTLASER1":
+        v = tk[len(tk) - 11:len(tk) - 8]
+    else:
+        n = int(float(tk[1]))
+        v = tk[2 + n:5 + n]
+    try:
+        return float(v[0]), float(v[1]), float(v[2])
+    except (ValueError, IndexError):
+        return None
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def largest_turn(lines: Sequence[str], seconds: float = 3.0) -> tuple[int, int, float]:
+    """Laser line indices ``(i, j)`` (j > i) of the span of at least ``seconds`` (by the
+    laser stamps; at least one interval) with the largest reference turn, and the turn
+    (rad)."""
+    poses, times = [], []
+    for ln in lines:
+        tk = ln.split()
+        if tk and tk[0] in _LASERS:
+            p = _laser_pose(tk)
+            if p is not None:
+                poses.append(p)
+                times.append(float(tk[-3]))
+    best = (0, 1, 0.0)
+    for i in range(len(poses) - 1):
+        j = i + 1
+        while j < len(poses) - 1 and times[j] - times[i] < seconds:
+            j += 1
+        turn = abs(_wrap(poses[j][2] - poses[i][2]))
+        if turn > best[2]:
+            best = (i, j, turn)
+    return best
+
+
+def drop_odometry(lines: Sequence[str], seconds: float = 3.0) -> tuple[Lines, float]:
+    """Remove every ``ODOM`` line (except the re-basing ones right after a laser line)
+    between the laser lines of :func:`largest_turn`; the lines and the turn (rad)."""
+    i, j, turn = largest_turn(lines, seconds)
+    out, k, prev_laser = [], -1, False
+    for ln in lines:
+        tk = ln.split()
+        kind = tk[0] if tk else ""
+        if kind in _LASERS:
+            k += 1
+            prev_laser = True
+            out.append(ln)
+            continue
+        if kind == "ODOM" and i <= k < j and not prev_laser:
+            continue
+        if kind == "ODOM":
+            prev_laser = False
+        out.append(ln)
+    return out, turn
+
+
+def write_defect(lines: Sequence[str], path: str | os.PathLike[str]) -> Path:
+    """Write ``lines`` as a plain-text log."""
+    p = Path(path)
+    p.write_text("\n".join(lines) + "\n")
+    return p

@@ -1,0 +1,166 @@
+"""Log health pass: clock report and repair rules, on synthetic stamps and on defects made
+from a shipped CARMEN log (zeroed stamps, a clock jump sticking at 4.29e9, six-digit
+stamps, zeroed odometry stamps)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cmlkernel.cli import main
+from cmlkernel.types import GroundTruth, Odometry
+from sensors.laser import Scan
+from sensors.logs import defects as D
+from sensors.logs.carmen import CarmenReader
+from sensors.logs.common import resolve_data_dir
+from sensors.logs.health import HealthConfig, repair_clock, stamp_resolution
+
+FIX = Path(__file__).parent / "fixtures" / "logs" / "carmen"
+
+
+def _aces() -> Path:
+    try:
+        p = resolve_data_dir() / "carmen" / "aces-corrected.log.gz"
+    except FileNotFoundError:
+        pytest.skip("no data folder")
+    if not p.exists():
+        pytest.skip("no aces log")
+    return p
+
+
+def test_stamp_resolution():
+    assert stamp_resolution("11.2459") == pytest.approx(1e-4)
+    assert stamp_resolution("1.13486e+09") == pytest.approx(1e4)
+    assert stamp_resolution("1234") == 1.0
+    assert stamp_resolution("1248272272.841") == pytest.approx(1e-3)
+    assert np.isnan(stamp_resolution("pippo"))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_repair_keeps_good_intervals_and_replaces_bad_ones(seed):
+    rng = np.random.default_rng(seed)
+    n = 400
+    dt = rng.uniform(0.5, 1.5, n - 1)
+    true = 100.0 + np.concatenate([[0], np.cumsum(dt)])
+    s = true.copy()
+    a, b = sorted(rng.choice(np.arange(50, 350), 2, replace=False))
+    s[a:] -= 80.0  # a step back
+    s[b:] = 4294967295.0  # stuck
+    z = int(rng.integers(10, 40))
+    s[z] = 0.0  # one zero stamp: mended from its neighbours
+    t, rep, kept = repair_clock(s, np.full(n, 1e-6), HealthConfig())
+    assert np.all(np.diff(t) > 0)
+    assert rep.backwards >= 1 and rep.jumps >= 1 and rep.zero == 1
+    assert rep.duplicates == n - 1 - b
+    assert t[z] == pytest.approx(0.5 * (true[z - 1] + true[z + 1]))
+    # every kept interval is the log's own, the rest are the period
+    own = kept.copy()
+    own[z - 1:z + 1] = False
+    np.testing.assert_allclose(np.diff(t)[own], np.diff(s)[own], atol=1e-5)
+    assert rep.period_s == pytest.approx(np.median(dt), rel=0.1)
+    np.testing.assert_allclose(np.diff(t)[~kept], rep.period_s, atol=1e-5)
+    assert not rep.trusted and "intervals replaced" in rep.reason
+    # a healthy clock is kept exactly and trusted
+    t2, rep2, _ = repair_clock(true, np.full(n, 1e-6), HealthConfig())
+    assert np.array_equal(t2, true) and rep2.trusted and rep2.repaired == 0
+
+
+def test_single_backward_stamp_is_mended_without_shifting_the_clock():
+    s = np.arange(100.0) * 2.0
+    s[40] = s[39] - 1.0
+    t, rep, _ = repair_clock(s, None, HealthConfig())
+    assert t[40] == pytest.approx(0.5 * (s[39] + s[41]))
+    assert np.array_equal(np.delete(t, 40), np.delete(s, 40)) and rep.trusted
+
+
+def test_coarse_stamps_rebuild_the_clock_from_message_order():
+    s = np.where(np.arange(300) < 200, 1.13486e9, 1.13487e9)
+    t, rep, _ = repair_clock(s, np.full(300, 1e4), HealthConfig(nominal_period=0.5))
+    assert rep.rebuilt and not rep.trusted
+    np.testing.assert_allclose(np.diff(t), 0.5)
+
+
+def _stream(path):
+    r = CarmenReader(path)
+    ev = list(r.events())
+    return r, ev
+
+
+def _content(ev):
+    """What a run uses besides the times: increments, reference poses, ranges."""
+    odo = np.array([e.delta for e in ev if isinstance(e, Odometry)])
+    gt = np.array([e.pose for e in ev if isinstance(e, GroundTruth)])
+    sc = [e.ranges for e in ev if isinstance(e, Scan)]
+    return odo, gt, sc
+
+
+def test_zeroed_odometry_times_do_not_re_base_every_line(tmp_path):
+    src = _aces()
+    r0, ev0 = _stream(src)
+    lines = D.read_lines(src)
+    r1, ev1 = _stream(D.write_defect(D.zero_odometry_times(lines), tmp_path / "z.log"))
+    n_scan = sum(isinstance(e, Scan) for e in ev0)
+    assert r1.stats["odometry_reset"] == r0.stats["odometry_reset"] == n_scan
+    o0, g0, _ = _content(ev0)
+    o1, g1, _ = _content(ev1)
+    # the same increments: the path still moves
+    assert o1.shape == o0.shape
+    np.testing.assert_allclose(o1, o0, atol=1e-12)
+    t = np.array([e.time for e in ev1])
+    assert np.all(np.diff(t) >= 0)
+    odo = r1.health.clocks["odometry"]
+    assert odo.zero == odo.n and r1.health.trusted  # the laser clock is intact
+
+
+@pytest.mark.parametrize("defect", ["zero", "jump", "coarse"])
+def test_broken_clocks_are_repaired_and_reported(tmp_path, defect):
+    src = _aces()
+    _, ev0 = _stream(src)
+    lines = D.read_lines(src)
+    mutated = {"zero": D.zero_times, "jump": D.clock_jump, "coarse": D.coarse_times}[defect]
+    r, ev = _stream(D.write_defect(mutated(lines), tmp_path / f"{defect}.log"))
+    t = np.array([e.time for e in ev])
+    assert np.all(np.diff(t) >= 0)
+    scans = np.array([e.time for e in ev if isinstance(e, Scan)])
+    assert np.all(np.diff(scans) > 0)  # no two scans at one instant
+    o0, g0, s0 = _content(ev0)
+    o1, g1, s1 = _content(ev)
+    np.testing.assert_allclose(g1, g0)
+    np.testing.assert_allclose(o1, o0, atol=1e-12)
+    h = r.health
+    assert not h.trusted and h.reason
+    laser = h.clocks["laser"]
+    kinds = h.kinds()
+    assert len(kinds) == len(set(kinds))
+    if defect == "zero":
+        assert laser.zero == laser.n and "laser:zero" in kinds
+    elif defect == "jump":
+        assert laser.backwards >= 1 and laser.jumps >= 1 and "laser:jumps" in kinds
+        # the part before the jump keeps its own stamps
+        t0 = np.array([e.time for e in ev0 if isinstance(e, Scan)])
+        head = int(0.25 * len(t0))
+        np.testing.assert_allclose(scans[:head], t0[:head])
+    else:
+        assert laser.rebuilt and laser.resolution_s == pytest.approx(1e4)
+
+
+def test_run_on_a_zeroed_clock_says_so_and_scores_the_rest(tmp_path, capsys):
+    log = D.write_defect(D.zero_times(D.read_lines(FIX / "small.log")), tmp_path / "z.log")
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("frontend:\n  kind: clusters\n  max_cluster_size: 10.0\n  min_points: 1\n")
+    out = tmp_path / "run"
+    code = main(["run", "--dataset", "carmen", str(log), "--config", str(cfg), "--out",
+                 str(out), "--no-progress", "--no-plot"])
+    assert code == 0
+    s = json.loads((out / "summary.json").read_text())
+    h = s["log_health"]
+    assert h["clock_trusted"] is False and "laser" in h["reason"]
+    assert s["log_duration_s"] is None and s["realtime_factor"] is None
+    assert "rpe_trans_m" not in s and s["clock_untrusted_reason"]
+    assert s["reference_n_truth_poses"] == 2 and s["reference_ate_rmse_m"] is not None
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("warning:")]
+    assert err and len(err) == len(set(err)) == len(h["warnings"])
+    assert any("laser clock: 3 of 3 stamps are 0" in ln for ln in err)
