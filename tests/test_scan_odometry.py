@@ -99,11 +99,13 @@ def test_refused_matches_fall_back_to_the_wheel_increment():
     u = np.array([0.4, 0.0, 0.05])
     seed = u + np.array([0.05, 0.0, 0.0])
     # a match moving the seed further than allowed is refused
-    strict = ScanOdometry(ScanOdometryConfig(source="icp", max_deviation_trans=0.01))
+    strict = ScanOdometry(ScanOdometryConfig(source="icp", max_deviation_trans=0.01,
+                                             global_search=False))
     strict.increment(scan(ROOM, a, 0.0, 0.005, rng), None)
     w = wheel(seed)
     odo = strict.increment(scan(ROOM, geo.compose(a, u), 1.0, 0.005, rng), w)
     assert strict.counts["fallback:deviation"] == 1 and "icp" not in strict.counts
+    assert strict.counts["source:wheel"] == 1 and strict.counts["source:none"] == 1
     np.testing.assert_array_equal(odo.delta, w.delta)
     np.testing.assert_array_equal(odo.cov, w.cov)
     # a scan with too few returns cannot be matched (nor become a reference)
@@ -203,3 +205,87 @@ def test_config_errors_name_the_key(tmp_path):
         load_run_config(Dataset.CARMEN, bad)
     for d in (Dataset.CARMEN, Dataset.URG):
         assert isinstance(load_run_config(d).odometry.source, OdometrySource)
+
+
+# a 12 x 9 m room with an L-shaped partition and a pillar: no rotational symmetry
+ASYM = np.array(
+    [
+        [[0, 0], [12, 0]], [[12, 0], [12, 9]], [[12, 9], [0, 9]], [[0, 9], [0, 0]],
+        [[3, 3], [6, 3]], [[6, 3], [6, 5.5]], [[8.5, 6], [9.3, 6]], [[9.3, 6], [9.3, 6.8]],
+        [[9.3, 6.8], [8.5, 6.8]], [[8.5, 6.8], [8.5, 6]], [[1.5, 7.8], [2.8, 6.7]],
+        [[10.8, 0.0], [12.0, 1.4]], [[6.8, 1.0], [7.4, 0.4]], [[11.1, 5.2], [12.0, 4.1]],
+        [[7.0, 6.2], [7.6, 7.4]],
+    ],
+    dtype=float,
+)
+
+
+def wide_scan(world, pose, time, noise, rng, max_range=30.0):
+    """A 361-beam, 180 degree sweep (0.5 degree steps, as the CSAIL log's)."""
+    ang = np.deg2rad(np.linspace(-90.0, 90.0, 361))
+    r = cast_rays(np.asarray(pose[:2], float), ang + pose[2], world, max_range=max_range).ranges
+    r = r + rng.normal(0.0, noise, r.shape)
+    from sensors.laser import RangeNoise
+
+    return Scan(time, ang, r, np.isfinite(r), np.zeros(3), noise=RangeNoise(sigma=noise))
+
+
+@pytest.mark.parametrize("seed", range(8))
+@pytest.mark.parametrize("wheel_kind", ["missing", "wrong"])
+def test_a_big_turn_without_a_usable_wheel_increment_is_found_by_the_global_search(
+        seed, wheel_kind):
+    """60-110 degree turns between two scans with no wheel increment, or one that says
+    the robot went straight: the coarse rotation search and the fine match recover the
+    turn (ICP seeded at the wheel increment cannot: it is gated to 20 degrees)."""
+    rng = np.random.default_rng(seed)
+    a = np.array([rng.uniform(7.5, 10.5), rng.uniform(1.5, 4.5), rng.uniform(-np.pi, np.pi)])
+    turn = np.deg2rad(rng.uniform(60, 110)) * rng.choice([-1, 1])
+    u = np.array([rng.uniform(0.2, 0.6), rng.uniform(-0.2, 0.2), turn])
+    b = geo.compose(a, u)
+    so = ScanOdometry(ICP)
+    so.increment(wide_scan(ASYM, a, 0.0, 0.01, rng), None)
+    w = None if wheel_kind == "missing" else wheel([u[0], u[1], 0.0])
+    odo = so.increment(wide_scan(ASYM, b, 3.0, 0.01, rng), w)
+    assert odo is not None
+    e = geo.pose_difference(odo.delta, u)
+    assert np.hypot(e[0], e[1]) < 0.03 and abs(e[2]) < np.deg2rad(0.5), (e, so.counts)
+    assert so.counts["global_search"] == 1
+    assert so.counts["source:global_icp"] + so.counts["source:dt_simplex"] == 1
+    assert float(e @ np.linalg.solve(odo.cov, e)) < 16.27
+    # without the search the same increment is the wheels' (or none)
+    off = ScanOdometry(ScanOdometryConfig(source="icp", global_search=False))
+    off.increment(wide_scan(ASYM, a, 0.0, 0.01, rng), None)
+    got = off.increment(wide_scan(ASYM, b, 3.0, 0.01, rng), w)
+    assert (got is None) if w is None else abs(geo.pose_difference(got.delta, u)[2]) > 1.0
+
+
+def test_the_quality_gate_adapts_to_the_range_and_refuses_a_wrong_pose():
+    """A 60 x 40 m hall seen from its middle at 0.5 degree steps: the far walls are sampled
+    every 10-25 cm, so the nearest-point residual of a correct match is well above 5 cm;
+    the adaptive test accepts the true increment and refuses one 0.3 m / 3 degrees off."""
+    from sensors.scanmatch.quality import match_quality
+
+    rng = np.random.default_rng(5)
+    hall = np.array([[[0, 0], [60, 0]], [[60, 0], [60, 40]], [[60, 40], [0, 40]],
+                     [[0, 40], [0, 0]], [[25, 14], [27, 14]], [[27, 14], [27, 16]]], float)
+    a = np.array([30.0, 20.0, 0.4])
+    u = np.array([0.8, 0.1, 0.05])
+    so = ScanOdometry(ICP)
+    s1 = wide_scan(hall, a, 0.0, 0.02, rng, max_range=50.0)
+    s2 = wide_scan(hall, geo.compose(a, u), 3.0, 0.02, rng, max_range=50.0)
+    so.increment(s1, None)
+    odo = so.increment(s2, wheel(u + [0.05, -0.03, 0.02]))
+    assert so.counts["source:icp"] == 1
+    e = geo.pose_difference(odo.delta, u)
+    assert np.hypot(e[0], e[1]) < 0.05 and abs(e[2]) < np.deg2rad(0.3)
+    pts1, sig1 = so._points(s1)
+    pts2, sig2 = so._points(s2)
+    ref = so._prepare(pts1, sig1)
+    cfg = so.config.quality
+    res = so.matcher.match(ref.icp, pts2, u)
+    assert res.residual > 0.05  # what a fixed 5 cm gate refused
+    good = match_quality(ref.quality, pts2, sig2, u, cfg)
+    assert good.accepted(cfg) and good.overlap > 0.8 and good.normalized_residual < 1.5
+    for off in ([0.3, 0.0, 0.0], [0.0, 0.0, np.deg2rad(3.0)], [-0.2, 0.25, 0.0]):
+        bad = match_quality(ref.quality, pts2, sig2, geo.compose(u, off), cfg)
+        assert not bad.accepted(cfg), (off, bad)

@@ -72,7 +72,7 @@ class HealthConfig:
     jump_factor: float = 50.0
     min_jump_s: float = 60.0
     max_resolution_fraction: float = 0.1
-    nominal_period: float = 1.0
+    nominal_period: float = 3.0
     min_kept_intervals: int = 10
     max_repaired_fraction: float = 0.01
 

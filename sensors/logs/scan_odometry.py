@@ -21,10 +21,22 @@ Covariance of a matched increment ``u`` (robot frame of the previous scan):
   constrain little (a corridor's axis) the Hessian is nearly singular, and the fused
   increment leans on the wheels in that direction.
 
-Fallback: the wheel increment is used unchanged, and the reason counted, when ICP is
-refused (too few points or correspondences, not converged, too few inliers), when its RMS
-inlier residual exceeds ``max_residual``, or when it moves further than
-``max_deviation_trans`` / ``max_deviation_rot`` from the wheel seed.
+Choice per increment, on the match quality (:mod:`sensors.scanmatch.quality`: the
+residuals against the noise expected at that range and point spacing, and the overlap):
+
+1. ICP seeded by the wheel increment: taken (``source:icp``) when its quality is accepted
+   and it stays within ``max_deviation_trans`` / ``max_deviation_rot`` of the seed;
+2. otherwise (the wheel increment is missing, or the match is refused or moves far from
+   it: the wheels disagree with the scans), with ``global_search``: a coarse rotation
+   (whole circle) and translation search on the distance transform of the previous scan,
+   then for each of the best candidates the distance-transform simplex fine match and ICP
+   from it (the simplex's answer when the ICP refinement is not accepted); the accepted
+   candidate with the most paired points (the one nearest the wheel increment among
+   near ties) is taken (``source:global_icp`` or ``source:dt_simplex``);
+3. otherwise the wheel increment unchanged (``source:wheel``, with the reason counted as
+   ``fallback:<reason>``), or no increment at all when there is none (``source:none``).
+
+``max_residual`` (off by default) adds an absolute cap on the RMS inlier residual.
 """
 
 from __future__ import annotations
@@ -45,7 +57,18 @@ from cmlkernel.ekf import motion_increment
 from cmlkernel.errors import ConfigError
 from cmlkernel.types import GroundTruth, Odometry, Velocity
 from sensors.laser import Scan
+from sensors.scanmatch.dt_simplex import DtSimplexConfig, DtSimplexMatcher
+from sensors.scanmatch.grid import DistanceGrid, GridConfig
 from sensors.scanmatch.icp import IcpConfig, IcpMatcher, IcpReference, IcpVariant
+from sensors.scanmatch.quality import (
+    GlobalSearchConfig,
+    MatchQuality,
+    QualityConfig,
+    QualityReference,
+    global_search,
+    match_quality,
+    quality_reference,
+)
 
 Array = NDArray[np.float64]
 #: the type of a reader's events (passed through unchanged)
@@ -87,9 +110,16 @@ class ScanOdometryConfig:
         degenerate_sigma_trans: ... as is one whose largest translation standard deviation
             exceeds this is degenerate (m) ...
         degenerate_sigma_rot: ... or whose heading standard deviation exceeds this (rad).
-        max_residual: RMS inlier residual above which the match is refused (m).
-        max_deviation_trans: match refused when it moves the wheel seed further (m) ...
-        max_deviation_rot: ... or turns it more than this (rad).
+        max_residual: RMS inlier residual above which a match is refused (m); None: no
+            absolute cap (the quality test judges).
+        max_deviation_trans: a wheel-seeded match moving the seed further (m) ...
+        max_deviation_rot: ... or turning it more than this (rad) disagrees with the
+            wheels (global search, or refused without it).
+        quality: acceptance of a match by its own statistics.
+        global_search: search rotation and translation globally when the wheel increment
+            is missing or disagrees with the scans.
+        search: the coarse search.
+        dt_simplex: the distance-transform simplex fine match after the coarse search.
     """
 
     source: OdometrySource = OdometrySource.WHEEL
@@ -105,9 +135,14 @@ class ScanOdometryConfig:
     degenerate_ratio: float = 0.02
     degenerate_sigma_trans: float = 0.1
     degenerate_sigma_rot: float = float(np.deg2rad(3.0))
-    max_residual: float = 0.05
+    max_residual: float | None = None
     max_deviation_trans: float = 0.5
     max_deviation_rot: float = float(np.deg2rad(20.0))
+    quality: QualityConfig = field(default_factory=QualityConfig)
+    global_search: bool = True
+    search: GlobalSearchConfig = field(default_factory=GlobalSearchConfig)
+    dt_simplex: DtSimplexConfig = field(default_factory=lambda: DtSimplexConfig(
+        grid=GridConfig(cell_size=0.05, margin=0.5), subsample_cell=0.1, max_iterations=400))
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "source", coerce_enum(OdometrySource, self.source, "source",
@@ -124,7 +159,6 @@ class ScanOdometryConfig:
             "degenerate_ratio",
             "degenerate_sigma_trans",
             "degenerate_sigma_rot",
-            "max_residual",
             "max_deviation_trans",
             "max_deviation_rot",
         ):
@@ -137,6 +171,10 @@ class ScanOdometryConfig:
                 raise ConfigError(f"must be finite and >= 0, got {v}", key=key)
         if self.trans_floor == 0 or self.rot_floor == 0:
             raise ConfigError("floors must be > 0 (the covariance must stay PD)", key="trans_floor")
+        if self.max_residual is not None and not (np.isfinite(self.max_residual)
+                                                  and self.max_residual > 0):
+            raise ConfigError(f"must be finite and > 0, got {self.max_residual}",
+                              key="max_residual")
         if self.max_valid_range is not None and not self.max_valid_range > 0:
             raise ConfigError(f"must be > 0, got {self.max_valid_range}", key="max_valid_range")
 
@@ -195,30 +233,70 @@ def degenerate(H: Array, cov: Array, cfg: ScanOdometryConfig) -> bool:
     )
 
 
+@dataclass(frozen=True)
+class _Reference:
+    """The previous scan, prepared for matching it."""
+
+    points: Array
+    icp: IcpReference
+    quality: QualityReference
+    grid: list[DistanceGrid]  # built on first use (global search)
+
+
 class ScanOdometry:
-    """Scan-to-scan ICP increments between successive scans of a log.
+    """Scan-to-scan increments between successive scans of a log (module text).
 
     Args:
-        config: the matcher, covariance model and fallback rules.
+        config: the matchers, covariance model and choice rules.
 
     Attributes:
-        counts: how each scan's increment was obtained (``icp``, ``wheel_first_scan`` and
-            ``fallback:<reason>``).
+        counts: how each scan's increment was obtained: ``source:<wheel|icp|global_icp|
+            dt_simplex|none>``, ``icp`` (wheel-seeded ICP taken), ``wheel_first_scan``,
+            ``fallback:<reason>`` (the wheel increment used: ``no_reference``, the ICP
+            status, ``quality``, ``residual``, ``deviation``, ``degenerate``),
+            ``global_search`` (searches run) and ``icp_fused_with_wheel``.
+        last_quality: the quality of the last taken match (None for wheel increments).
     """
 
     def __init__(self, config: ScanOdometryConfig | None = None):
         self.config = config or ScanOdometryConfig()
         self.matcher = IcpMatcher(self.config.icp)
+        self.dt = DtSimplexMatcher(self.config.dt_simplex)
         self.counts: Counter[str] = Counter()
-        self._ref: IcpReference | None = None
+        self.last_quality: MatchQuality | None = None
+        self._ref: _Reference | None = None
         self._started = False
 
-    def _points(self, scan: Scan) -> Array:
+    def _view(self, scan: Scan, pts: Array) -> tuple[Array, float, float, float]:
+        """The scanner's pose, first and last beam angle and longest used range."""
+        a = np.asarray(scan.angles, dtype=float)
+        rmax = float(np.max(np.hypot(*(pts - scan.sensor[:2]).T))) if len(pts) else 0.0
+        return (np.asarray(scan.sensor, dtype=float), float(a.min()), float(a.max()), rmax)
+
+    def _points(self, scan: Scan) -> tuple[Array, Array]:
+        """The scan's matchable returns in the robot frame ``(k, 2)`` and their range
+        standard deviations ``(k,)``."""
         v = scan.valid.copy()  # type: ignore[union-attr]
         if self.config.max_valid_range is not None:
             v &= scan.ranges < self.config.max_valid_range
         a, r = scan.angles[v], scan.ranges[v]
-        return geo.transform_point(scan.sensor, np.stack([r * np.cos(a), r * np.sin(a)], -1))
+        pts = geo.transform_point(scan.sensor, np.stack([r * np.cos(a), r * np.sin(a)], -1))
+        sigma = scan.range_std()[v] if scan.noise is not None else np.full(r.shape, 0.01)
+        return pts, np.asarray(sigma, dtype=float)
+
+    def _prepare(self, pts: Array, sigma: Array,
+                 view: tuple[Array, float, float, float] | None = None) -> _Reference | None:
+        if len(pts) < self.config.icp.min_points:
+            return None
+        icp = self.matcher.prepare(pts)
+        q = quality_reference(pts, icp.tree, icp.normals, icp.line_ok, sigma,
+                              self.config.quality, view)
+        return _Reference(pts, icp, q, [])
+
+    def _grid(self, ref: _Reference) -> DistanceGrid:
+        if not ref.grid:
+            ref.grid.append(DistanceGrid(ref.points, self.config.dt_simplex.grid))
+        return ref.grid[0]
 
     def increment(self, scan: Scan, wheel: Odometry | None) -> Odometry | None:
         """The increment from the previous scan to ``scan``, and remember ``scan``.
@@ -230,42 +308,122 @@ class ScanOdometry:
 
         Returns:
             The matched :class:`Odometry` (time of ``scan``), or ``wheel`` (retimed to the
-            scan) when this is the first scan or the match is refused; None when there is
+            scan) when this is the first scan or no match is accepted; None when there is
             neither.
         """
         cfg = self.config
-        pts = self._points(scan)
-        prev, self._ref = (
-            self._ref,
-            (self.matcher.prepare(pts) if len(pts) >= cfg.icp.min_points else None),
-        )
+        pts, sigma = self._points(scan)
+        prev, self._ref = self._ref, self._prepare(pts, sigma, self._view(scan, pts))
+        self.last_quality = None
         fallback = None if wheel is None else Odometry(wheel.delta, wheel.cov, float(scan.time))
         if prev is None:
             self.counts["fallback:no_reference" if self._started else "wheel_first_scan"] += 1
+            self.counts["source:wheel" if wheel is not None else "source:none"] += 1
             self._started = True
             return fallback
-        seed = np.zeros(3) if wheel is None else np.asarray(wheel.delta, float)
-        res = self.matcher.match(prev, pts, seed)
-        if not res.ok:
-            self.counts[f"fallback:{res.status.value}"] += 1
-            return fallback
-        if not res.residual <= cfg.max_residual:
-            self.counts["fallback:residual"] += 1
-            return fallback
-        dev = geo.pose_difference(res.pose, seed)
-        far = np.hypot(dev[0], dev[1]) > cfg.max_deviation_trans
-        if far or abs(dev[2]) > cfg.max_deviation_rot:
-            self.counts["fallback:deviation"] += 1
-            return fallback
-        got = self.covariance(prev, pts, res.pose)
-        if got is None:
-            self.counts["fallback:degenerate"] += 1
-            return fallback
-        cov, weak = got
-        mean = res.pose.copy()
-        if wheel is not None and (cfg.fuse_wheel or weak):
+        seed = None if wheel is None else np.asarray(wheel.delta, float)
+        reason = "no_wheel"
+        if seed is not None:
+            res = self.matcher.match(prev.icp, pts, seed)
+            if not res.ok:
+                reason = res.status.value
+            elif cfg.max_residual is not None and not res.residual <= cfg.max_residual:
+                reason = "residual"
+            else:
+                q = match_quality(prev.quality, pts, sigma, res.pose, cfg.quality)
+                if not q.accepted(cfg.quality):
+                    reason = "quality"
+                elif not self._near(res.pose, seed):
+                    reason = "deviation"
+                else:
+                    out = self._take(prev, pts, res.pose, wheel, "icp", q, scan)
+                    if out is not None:
+                        self.counts["icp"] += 1
+                        return out
+                    reason = "degenerate"
+        if cfg.global_search and len(pts) >= cfg.icp.min_points:
+            found = self._search(prev, pts, sigma, seed, wheel)
+            if found is not None:
+                pose, source, q = found
+                out = self._take(prev, pts, pose, wheel, source, q, scan)
+                if out is not None:
+                    return out
+                reason = "degenerate"
+            elif reason == "no_wheel":
+                reason = "search_refused"
+        if wheel is not None:
+            self.counts[f"fallback:{reason}"] += 1
+            self.counts["source:wheel"] += 1
+        else:
+            self.counts["source:none"] += 1
+        return fallback
+
+    def _near(self, pose: Array, seed: Array) -> bool:
+        dev = geo.pose_difference(pose, seed)
+        return bool(np.hypot(dev[0], dev[1]) <= self.config.max_deviation_trans
+                    and abs(dev[2]) <= self.config.max_deviation_rot)
+
+    def _search(self, prev: _Reference, pts: Array, sigma: Array, seed: Array | None,
+                wheel: Odometry | None) -> tuple[Array, str, MatchQuality] | None:
+        """The global search (module text): the chosen pose, its source and quality."""
+        cfg = self.config
+        self.counts["global_search"] += 1
+        grid = self._grid(prev)
+        center = np.zeros(3) if seed is None else np.array([seed[0], seed[1], seed[2]])
+        accepted: list[tuple[Array, str, MatchQuality]] = []
+        for pose0, _ in global_search(grid, pts, center, cfg.search):
+            dt = self.dt.match(grid, pts, pose0)
+            start = dt.pose if dt.ok else pose0
+            # the ICP refinement when it is accepted, else the simplex's own answer
+            for src, pose in (("global_icp", self._icp_from(prev, pts, start)),
+                              ("dt_simplex", dt.pose if dt.ok else None)):
+                if pose is None:
+                    continue
+                q = match_quality(prev.quality, pts, sigma, pose, cfg.quality)
+                if q.accepted(cfg.quality):
+                    accepted.append((pose, src, q))
+                    break
+        if not accepted:
+            return None
+        # the most points paired wins (an overlap ratio can grow by pushing points out of
+        # the reference's view); near ties go to the one nearest the wheel increment
+        best = max(a[2].n_paired for a in accepted)
+        near = [a for a in accepted if a[2].n_paired >= 0.97 * best]
+        if wheel is not None:
             try:
-                info_w = _spd_inverse(np.asarray(wheel.cov, float))
+                info = _spd_inverse(np.asarray(wheel.cov, float))
+            except LinAlgError:
+                info = np.eye(3)
+
+            def to_wheel(a: tuple[Array, str, MatchQuality]) -> float:
+                e = geo.pose_difference(a[0], np.asarray(wheel.delta, float))
+                return float(e @ info @ e)
+
+            return min(near, key=to_wheel)
+        return min(near, key=lambda a: a[2].normalized_residual)
+
+    def _icp_from(self, prev: _Reference, pts: Array, start: Array) -> Array | None:
+        res = self.matcher.match(prev.icp, pts, start)
+        if not res.ok:
+            return None
+        if self.config.max_residual is not None and not res.residual <= self.config.max_residual:
+            return None
+        return res.pose
+
+    def _take(self, prev: _Reference, pts: Array, pose: Array, wheel: Odometry | None,
+              source: str, q: MatchQuality, scan: Scan) -> Odometry | None:
+        """The matched increment at ``pose`` with its covariance (fused with the wheels
+        when degenerate and the wheels agree); None when the covariance is undefined."""
+        cfg = self.config
+        got = self.covariance(prev.icp, pts, pose)
+        if got is None:
+            return None
+        cov, weak = got
+        mean = np.asarray(pose, dtype=float).copy()
+        seed = None if wheel is None else np.asarray(wheel.delta, float)
+        if seed is not None and (cfg.fuse_wheel or weak) and self._near(mean, seed):
+            try:
+                info_w = _spd_inverse(np.asarray(wheel.cov, float))  # type: ignore[union-attr]
                 info_i = _spd_inverse(cov)
             except LinAlgError:
                 info_w = None
@@ -274,7 +432,8 @@ class ScanOdometry:
                 cov = _spd_inverse(info_i + info_w)
                 mean = mean + cov @ info_w @ geo.pose_difference(seed, mean)
                 mean[2] = float(geo.wrap_angle(mean[2]))
-        self.counts["icp"] += 1
+        self.counts[f"source:{source}"] += 1
+        self.last_quality = q
         return Odometry(delta=mean, cov=0.5 * (cov + cov.T), time=float(scan.time))
 
     def covariance(self, ref: IcpReference, pts: Array, pose: Array) -> tuple[Array, bool] | None:

@@ -26,8 +26,10 @@ odometry:
   trans_floor: 0.02         # m
   rot_per_rad: 0.01         # rad / sqrt(rad)
   rot_floor: 0.0052         # rad (0.3 deg)
-  # refuse a match (use the wheels) above this RMS inlier residual or this far from the seed
-  max_residual: 0.05        # m
+  # A match is accepted on its own statistics (odometry.quality: overlap and residuals
+  # against the noise expected at that range and point spacing), not a fixed residual.
+  # A wheel-seeded match this far from the seed, or a missing wheel increment, starts a
+  # global rotation/translation search (odometry.global_search).
   max_deviation_trans: 0.5  # m
   max_deviation_rot: 0.35   # rad (20 deg)
 filter:
