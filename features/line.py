@@ -350,7 +350,15 @@ class LineFeature(FeatureType):
         observed endpoints (or sonar foot point), all projected on ``x`` (SPMap). An end
         is closed when a closed endpoint (mapped or observed) lies within
         ``overlap_tolerance`` of it: a surface seen ending stays ended, and an endpoint
-        seen again a few centimetres further out does not reopen it."""
+        seen again a few centimetres further out does not reopen it.
+
+        The extent grows only with paired support: an observed segment that lies apart
+        from the mapped extent along the line, by more than
+        ``overlap_tolerance`` (a pairing across a gap the scan did not see, see
+        :meth:`pregate`), updates the line but leaves the extent as it was; nothing is
+        known of the wall between the two, and a union would bridge open space and
+        rooms with one line. (Sonar foot points are sparse by nature, a specular echo
+        per firing, and extend it as before.)"""
         old = None if extent is None else np.asarray(extent, dtype=float)
         old_closed = np.array(extent_closed(extent), dtype=bool)
         facing = getattr(extent, "facing", None)
@@ -362,6 +370,10 @@ class LineFeature(FeatureType):
         new_closed = np.array(_closed_ends(measurement)[:e.shape[0]], dtype=bool)
         if old is None:
             return self._span(x, project(x, e), new_closed, facing)
+        a, b = along(x, project(x, e)), along(x, project(x, old))
+        tol = self.config.overlap_tolerance
+        if measurement.kind == _LINE and (a.min() > b.max() + tol or a.max() < b.min() - tol):
+            return self._span(x, project(x, old), old_closed, facing)
         return self._span(x, project(x, np.vstack([old, e])),
                           np.concatenate([old_closed, new_closed]), facing)
 

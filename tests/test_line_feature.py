@@ -190,6 +190,29 @@ def test_extent_grows_spmap_style():
     assert FT.new_extent(x, _meas([2.0, 0.0]), s1) is None
 
 
+def test_extent_grows_only_with_paired_support():
+    """A segment paired across an unseen gap (its facing end open) updates the line but
+    does not stretch the extent over the gap; a segment adjoining it (within the overlap
+    tolerance) extends it, and later pieces that close the gap step by step extend it up
+    to the far one."""
+    ft = LineFeature(LineFeatureConfig(overlap_tolerance=0.5))
+    x = np.array([2.0, np.pi / 2])
+    s = np.array([0.0, 0.0, 0.0])
+    ext = ft.new_extent(x, _seg_with_ends(s, (0.0, 2.0), (3.0, 2.0), (True, True)), s)
+    far = _seg_with_ends(s, (20.0, 2.0), (24.0, 2.0), (True, True))
+    assert ft.pregate(x, ext, far, s)  # the gap was not seen: the pairing is allowed
+    kept = ft.update_extent(ext, x, far, s)
+    np.testing.assert_allclose(np.sort(np.asarray(kept)[:, 0]), [0.0, 3.0], atol=1e-9)
+    near = _seg_with_ends(s, (3.4, 2.0), (6.0, 2.0), (True, True))
+    grown = ft.update_extent(kept, x, near, s)
+    np.testing.assert_allclose(np.sort(np.asarray(grown)[:, 0]), [0.0, 6.0], atol=1e-9)
+    for lo in range(6, 20, 2):  # the wall in between, seen piece by piece
+        grown = ft.update_extent(grown, x, _seg_with_ends(s, (lo + 0.3, 2.0),
+                                                          (lo + 2.0, 2.0), (True, True)), s)
+    grown = ft.update_extent(grown, x, far, s)
+    np.testing.assert_allclose(np.sort(np.asarray(grown)[:, 0]), [0.0, 24.0], atol=1e-9)
+
+
 def test_pregate_requires_overlap():
     ft = LineFeature(LineFeatureConfig(overlap_tolerance=0.5))
     x = np.array([2.0, np.pi / 2])

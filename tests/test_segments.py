@@ -324,3 +324,40 @@ def test_corner_point_goes_to_neither_wall(jamb, long_wall, pose):
     assert seen >= 80
     # the end at the corner: within 5 cm (about a beam spacing there) nearly always
     assert np.mean(np.array(gaps) < 0.05) >= 0.95 and np.max(gaps) < 0.15
+
+
+def test_no_segment_bridges_a_gap_in_its_supporting_points():
+    """A wall 10-14 m ahead with a recess 0.8-1.5 m wide and 0.25 m deep: the few recess
+    returns (one degree beams: 4-6 of them) stay in the wall's cluster and are too few for
+    a segment of their own, so the merge joins the wall either side across the recess.
+    With the support-gap rule no extracted segment spans the recess, and the wall either
+    side is still found; without it most of these layouts give one bridging segment."""
+    from sensors.laser import RangeNoise, Scan
+
+    bridged_without = 0
+    for seed in range(8):
+        rng = np.random.default_rng(seed)
+        d = rng.uniform(10.0, 14.0)
+        lo = rng.uniform(-1.5, 1.0)
+        width = rng.uniform(0.8, 1.1) * d / 10.0
+        ang = np.deg2rad(np.arange(-60.0, 60.0, 1.0))
+        # the wall x = d in the sensor frame, the recess at x = d + 0.25
+        along = d * np.tan(ang)
+        inside = (along > lo) & (along < lo + width)
+        x = np.where(inside, d + 0.25, d)
+        rr = x / np.cos(ang) + rng.normal(0, 0.01, ang.size)
+        scan = Scan(0.0, ang, rr, np.ones(ang.size, bool), np.zeros(3),
+                    noise=RangeNoise(sigma=0.01))
+        assert 3 <= int(inside.sum()) <= 6
+
+        def spans(cfg):
+            return [np.sort(sg.endpoints[:, 1])
+                    for sg in SegmentExtractor(cfg).segments(scan)]
+
+        on = spans(SegmentExtractorConfig())
+        assert not any(a < lo and b > lo + width for a, b in on), (seed, on)
+        assert any(abs(b - lo) < 0.3 for _, b in on) and any(
+            abs(a - lo - width) < 0.3 for a, _ in on), (seed, on)
+        off = spans(SegmentExtractorConfig(max_gap_spacings=float("inf")))
+        bridged_without += any(a < lo and b > lo + width for a, b in off)
+    assert bridged_without >= 5

@@ -30,7 +30,14 @@ extractors. The steps, all in the sensor frame:
    end-on tilts it by several stds). The first and last inlier beams are then
    intersected with the fitted line and moved half a beam outwards (half way to the
    other segment's first beam at a corner).
-7. **Gates**: too few inliers, a direction std above ``max_sigma_theta``, or a
+7. **Support gaps**: no segment bridges a gap in its supporting points: where two
+   successive inliers (in order along the line) lie further apart than
+   ``max_gap_spacings`` times the spacing the scanner leaves between neighbouring beams
+   there (``r * resolution / |cos(incidence)|``, the smaller of the two) plus three stds
+   of their range noise along the line, the segment is cut and both sides are fitted again (a wall seen through a
+   doorway, two collinear walls either side of a room, points a robust fit gave no
+   weight to).
+8. **Gates**: too few inliers, a direction std above ``max_sigma_theta``, or a
    ``(rho, theta)`` Gaussian too curved to be honest (``max_curvature``: a short face
    far away, whose direction error moves ``rho`` by ``rho d^2 / 2`` beyond the linear
    model) drop a segment.
@@ -119,6 +126,8 @@ class SegmentExtractorConfig:
             instead of intersecting its beam with it.
         half_beam: move each endpoint half a beam outwards (the true end lies between the
             last beam on the segment and the next one).
+        max_gap_spacings: a segment is cut where two successive inliers lie further apart
+            than this many beam spacings at that range and incidence (``inf`` never).
     """
 
     breakpoint_distance: float = 0.2
@@ -138,6 +147,7 @@ class SegmentExtractorConfig:
     min_length: float = 0.2
     max_sigma_theta: float = 0.05
     max_curvature: float = 0.3
+    max_gap_spacings: float = 4.0
     tukey_c: float = 4.685
     robust_iterations: int = 3
     inlier_weight: float = 0.5
@@ -167,6 +177,7 @@ class SegmentExtractorConfig:
             "min_length": self.min_length >= 0,
             "max_sigma_theta": self.max_sigma_theta > 0,
             "max_curvature": self.max_curvature > 0,
+            "max_gap_spacings": self.max_gap_spacings > 1,
             "tukey_c": self.tukey_c > 0,
             "robust_iterations": self.robust_iterations >= 1,
             "inlier_weight": 0 <= self.inlier_weight < 1,
@@ -823,6 +834,12 @@ class SegmentExtractor:
         sel = np.flatnonzero(good)
         if sel.size == 0:
             return []
+        res = scan_resolution(scan)
+        if math.isfinite(c.max_gap_spacings) and res > 0:
+            cut = self._support_gaps(sel, offs, cnt, inl, t, R, X, Y, S, theta, res)
+            if cut:
+                return self._refit(scan, idx, r, phi, x, y, sig_r, spans, inits, labels,
+                                   targets, cut)
         first, last = first[sel], last[sel]
         b0, b1 = idx[ii[first]], idx[ii[last]]
         # the beams the ends move towards: the next one out, or the one beyond the corner
@@ -855,6 +872,71 @@ class SegmentExtractor:
                                    int(n_in[j]), (int(b0[k]), int(b1[k])), label,
                                    (bool(open0[k]), bool(open1[k]))))
         return out
+
+    def _support_gaps(self, sel: IntArray, offs: IntArray, cnt: IntArray,
+                      inl: NDArray[np.bool_], t: Array, R: Array, X: Array, Y: Array,
+                      S: Array, theta: Array, res: float) -> dict[int, list[int]]:
+        """For each segment (index into the spans) whose inliers leave a gap wider than
+        ``max_gap_spacings`` beam spacings (module text), the positions within its span
+        after which it is cut."""
+        c = self.config
+        out: dict[int, list[int]] = {}
+        for j in sel:
+            lo = int(offs[j])
+            pos = np.flatnonzero(inl[lo:lo + int(cnt[j])])
+            if pos.size < 2:
+                continue
+            # positions along the line, in order: near grazing incidence the range noise
+            # moves neighbouring returns along the line past each other
+            order = np.argsort(t[lo + pos], kind="stable")
+            p_s = pos[order]
+            tt = t[lo + p_s]
+            rr = R[lo + p_s]
+            proj = (X[lo + p_s] * math.cos(float(theta[j]))
+                    + Y[lo + p_s] * math.sin(float(theta[j])))
+            cos_inc = np.clip(np.abs(proj) / rr, 0.05, 1.0)  # incidence on the line
+            spacing = rr * res / cos_inc
+            along = S[lo + p_s] * np.sqrt(1.0 - cos_inc**2)  # range noise along the line
+            near = np.minimum(spacing[:-1], spacing[1:])
+            noise = 3.0 * np.hypot(along[:-1], along[1:])
+            gap = np.diff(tt) > c.max_gap_spacings * near + noise
+            if gap.any():
+                # cut between the beams either side of each gap (scan order)
+                cuts = {int(max(p_s[k], p_s[k + 1])) for k in np.flatnonzero(gap)}
+                out[int(j)] = sorted(cuts)
+        return out
+
+    def _refit(self, scan: Scan, idx: IntArray, r: Array, phi: Array, x: Array, y: Array,
+               sig_r: Array, spans: list[tuple[int, int]], inits: list[Array],
+               labels: NDArray[np.int64] | None, targets: list[tuple[int, int]] | None,
+               cut: dict[int, list[int]]) -> list[LineSegment]:
+        """:meth:`_fit` again with the spans in ``cut`` split at the given positions (the
+        inner ends of the pieces move to the next beam out)."""
+        c = self.config
+        new_spans: list[tuple[int, int]] = []
+        new_inits: list[Array] = []
+        new_targets: list[tuple[int, int]] = []
+        for j, (a, b) in enumerate(spans):
+            tg = targets[j] if targets is not None else (-1, -1)
+            if j not in cut:
+                new_spans.append((a, b))
+                new_inits.append(inits[j])
+                new_targets.append(tg)
+                continue
+            edges = [a] + [a + k for k in cut[j]] + [b]
+            for k in range(len(edges) - 1):
+                s0, s1 = edges[k], edges[k + 1]
+                if s1 - s0 < c.min_points:
+                    continue
+                w = 1.0 / sig_r[s0:s1] ** 2
+                new_spans.append((s0, s1))
+                new_inits.append(_moments(x[s0:s1], y[s0:s1], w).sum(axis=0))
+                new_targets.append((tg[0] if k == 0 else -1,
+                                    tg[1] if k == len(edges) - 2 else -1))
+        if not new_spans:
+            return []
+        return self._fit(scan, idx, r, phi, x, y, sig_r, new_spans, new_inits, labels,
+                         new_targets)
 
     def _open_end(self, scan: Scan, rho: Array, theta: Array, nb: IntArray) -> NDArray[np.bool_]:
         """Whether each segment's end next to beam ``nb`` ``(k,)`` is open (see

@@ -32,7 +32,11 @@ residuals against the noise expected at that range and point spacing, and the ov
    then for each of the best candidates the distance-transform simplex fine match and ICP
    from it (the simplex's answer when the ICP refinement is not accepted); the accepted
    candidate with the most paired points (the one nearest the wheel increment among
-   near ties) is taken (``source:global_icp`` or ``source:dt_simplex``);
+   near ties) is taken (``source:global_icp`` or ``source:dt_simplex``). Without a wheel
+   increment the relaxed quality test applies (the overlap within the previous scan's
+   view: after a large turn most of the scan lies outside it); with one, a candidate
+   passing only the relaxed test is taken when it pairs at least twice the points the
+   wheel increment pairs (the wheels disagree with the scans);
 3. otherwise the wheel increment unchanged (``source:wheel``, with the reason counted as
    ``fallback:<reason>``), or no increment at all when there is none (``source:none``).
 
@@ -370,7 +374,8 @@ class ScanOdometry:
         self.counts["global_search"] += 1
         grid = self._grid(prev)
         center = np.zeros(3) if seed is None else np.array([seed[0], seed[1], seed[2]])
-        accepted: list[tuple[Array, str, MatchQuality]] = []
+        strict: list[tuple[Array, str, MatchQuality]] = []
+        relaxed: list[tuple[Array, str, MatchQuality]] = []
         for pose0, _ in global_search(grid, pts, center, cfg.search):
             dt = self.dt.match(grid, pts, pose0)
             start = dt.pose if dt.ok else pose0
@@ -380,15 +385,22 @@ class ScanOdometry:
                 if pose is None:
                     continue
                 q = match_quality(prev.quality, pts, sigma, pose, cfg.quality)
-                if q.accepted(cfg.quality):
-                    accepted.append((pose, src, q))
+                if q.accepted(cfg.quality, relaxed=True):
+                    (strict if q.accepted(cfg.quality) else relaxed).append((pose, src, q))
                     break
+        accepted = strict
+        if not accepted and seed is None:
+            accepted = relaxed  # nothing else to check a match against
+        elif not accepted and relaxed:
+            # the scans disagree with the wheels only when a candidate pairs far more
+            # points than the wheel increment does
+            qw = match_quality(prev.quality, pts, sigma, seed, cfg.quality)
+            accepted = [a for a in relaxed if a[2].n_paired >= 2 * qw.n_paired]
         if not accepted:
             return None
-        # the most points paired wins (an overlap ratio can grow by pushing points out of
-        # the reference's view); near ties go to the one nearest the wheel increment
+        # the most points paired wins; near ties go to the one nearest the wheel increment
         best = max(a[2].n_paired for a in accepted)
-        near = [a for a in accepted if a[2].n_paired >= 0.97 * best]
+        near = [a for a in accepted if a[2].n_paired >= 0.94 * best]
         if wheel is not None:
             try:
                 info = _spd_inverse(np.asarray(wheel.cov, float))
@@ -413,7 +425,7 @@ class ScanOdometry:
     def _take(self, prev: _Reference, pts: Array, pose: Array, wheel: Odometry | None,
               source: str, q: MatchQuality, scan: Scan) -> Odometry | None:
         """The matched increment at ``pose`` with its covariance (fused with the wheels
-        when degenerate and the wheels agree); None when the covariance is undefined."""
+        when degenerate); None when the covariance is undefined."""
         cfg = self.config
         got = self.covariance(prev.icp, pts, pose)
         if got is None:
@@ -421,7 +433,9 @@ class ScanOdometry:
         cov, weak = got
         mean = np.asarray(pose, dtype=float).copy()
         seed = None if wheel is None else np.asarray(wheel.delta, float)
-        if seed is not None and (cfg.fuse_wheel or weak) and self._near(mean, seed):
+        # fused in information form: along a direction the scans leave free (a corridor's
+        # axis) the wheels decide, wherever the match slid to
+        if seed is not None and (cfg.fuse_wheel or weak):
             try:
                 info_w = _spd_inverse(np.asarray(wheel.cov, float))  # type: ignore[union-attr]
                 info_i = _spd_inverse(cov)

@@ -15,15 +15,19 @@ allow, and when enough of them find a partner at all:
   surface, uniform within half a spacing either side);
 * a point is *paired* when ``d_i <= gate_sigmas * sqrt(v_i + s_j^2 / 4)`` (the gate widens
   with the spacing: a far wall is sampled coarsely);
-* ``overlap`` is the paired share of the current points that the reference scan could
-  have seen (moved into its field of view and within its longest range; all of them when
-  fewer than ``min_visible`` of the points are), ``normalized_residual`` the
+* ``overlap`` is the paired share of the current points, ``overlap_visible`` that of the
+  points the reference scan could have seen (moved into its field of view and within
+  its longest range; all of them when fewer than ``min_visible`` of the points are:
+  after a large turn most of a scan lies outside the previous one's view),
+  ``normalized_residual`` the
   robust RMS of the paired residuals in units of their expected standard deviations
   (``sqrt(median(z^2) / 0.455)``, 0.455 the median of chi-square with one degree of
   freedom).
 
 A match is accepted when ``overlap >= min_overlap`` and ``normalized_residual <=
-max_normalized_residual``. In a large hall (sparse far returns) the gate and the
+max_normalized_residual``; the *relaxed* test (for a match that no odometry can check)
+takes ``overlap_visible`` instead. A pose that pushes points out of the view raises
+``overlap_visible``, so the relaxed test ranks candidates by their paired points. In a large hall (sparse far returns) the gate and the
 expected residual grow with the spacing, where a fixed 5 cm refuses most good matches.
 
 **Global search** (:func:`global_search`): when no trustworthy seed exists (the wheel
@@ -92,24 +96,29 @@ class MatchQuality:
     """The statistics of one match (module text).
 
     Attributes:
-        overlap: paired share of the current points in the reference's view.
+        overlap: paired share of the current points.
         normalized_residual: robust RMS of the paired residuals in expected standard
             deviations (``inf`` with fewer than 3 pairs).
         n_points: current points.
         n_paired: of those, paired.
+        overlap_visible: paired share of the points in the reference's view.
     """
 
     overlap: float
     normalized_residual: float
     n_points: int
     n_paired: int
+    overlap_visible: float = math.nan
 
-    def accepted(self, cfg: QualityConfig) -> bool:
-        return bool(self.overlap >= cfg.min_overlap
+    def accepted(self, cfg: QualityConfig, relaxed: bool = False) -> bool:
+        ov = self.overlap_visible if relaxed and self.overlap_visible == self.overlap_visible \
+            else self.overlap
+        return bool(ov >= cfg.min_overlap
                     and self.normalized_residual <= cfg.max_normalized_residual)
 
     def as_dict(self) -> dict[str, float]:
-        return {"overlap": self.overlap, "normalized_residual": self.normalized_residual}
+        return {"overlap": self.overlap, "overlap_visible": self.overlap_visible,
+                "normalized_residual": self.normalized_residual}
 
 
 @dataclass(frozen=True)
@@ -179,15 +188,15 @@ def match_quality(ref: QualityReference, current: Array, sigma: Array, pose: Arr
     vis = int(np.count_nonzero(_visible(ref, moved, cfg) | paired))
     base = vis if vis >= max(cfg.min_visible * k, 3) else k
     if n < 3:
-        return MatchQuality(n / base, math.inf, k, n)
+        return MatchQuality(n / k, math.inf, k, n, n / base)
     jj = j[paired]
     line = ref.line_ok[jj]
     r = np.where(line, np.abs(np.einsum("ij,ij->i", ref.normals[jj],
                                         moved[paired] - ref.points[jj])), d[paired])
     var = v[paired] + np.where(line, 0.0, s[paired] ** 2 / 12.0)
     z2 = r * r / var
-    return MatchQuality(n / base, float(math.sqrt(float(np.median(z2)) / CHI2_1_MEDIAN)),
-                        k, n)
+    return MatchQuality(n / k, float(math.sqrt(float(np.median(z2)) / CHI2_1_MEDIAN)),
+                        k, n, n / base)
 
 
 @dataclass(frozen=True)
