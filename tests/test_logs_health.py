@@ -89,6 +89,14 @@ def _stream(path):
     return r, ev
 
 
+@pytest.fixture(scope="module")
+def aces():
+    """The shipped ACES log: path, lines, reader and events (read once)."""
+    src = _aces()
+    r, ev = _stream(src)
+    return src, D.read_lines(src), r, ev
+
+
 def _content(ev):
     """What a run uses besides the times: increments, reference poses, ranges."""
     odo = np.array([e.delta for e in ev if isinstance(e, Odometry)])
@@ -97,10 +105,8 @@ def _content(ev):
     return odo, gt, sc
 
 
-def test_zeroed_odometry_times_do_not_re_base_every_line(tmp_path):
-    src = _aces()
-    r0, ev0 = _stream(src)
-    lines = D.read_lines(src)
+def test_zeroed_odometry_times_do_not_re_base_every_line(tmp_path, aces):
+    _, lines, r0, ev0 = aces
     r1, ev1 = _stream(D.write_defect(D.zero_odometry_times(lines), tmp_path / "z.log"))
     n_scan = sum(isinstance(e, Scan) for e in ev0)
     assert r1.stats["odometry_reset"] == r0.stats["odometry_reset"] == n_scan
@@ -116,10 +122,8 @@ def test_zeroed_odometry_times_do_not_re_base_every_line(tmp_path):
 
 
 @pytest.mark.parametrize("defect", ["zero", "jump", "coarse"])
-def test_broken_clocks_are_repaired_and_reported(tmp_path, defect):
-    src = _aces()
-    _, ev0 = _stream(src)
-    lines = D.read_lines(src)
+def test_broken_clocks_are_repaired_and_reported(tmp_path, defect, aces):
+    _, lines, _, ev0 = aces
     mutated = {"zero": D.zero_times, "jump": D.clock_jump, "coarse": D.coarse_times}[defect]
     r, ev = _stream(D.write_defect(mutated(lines), tmp_path / f"{defect}.log"))
     t = np.array([e.time for e in ev])

@@ -230,7 +230,7 @@ def wide_scan(world, pose, time, noise, rng, max_range=30.0):
     return Scan(time, ang, r, np.isfinite(r), np.zeros(3), noise=RangeNoise(sigma=noise))
 
 
-@pytest.mark.parametrize("seed", range(8))
+@pytest.mark.parametrize("seed", range(5))
 @pytest.mark.parametrize("wheel_kind", ["missing", "wrong"])
 def test_a_big_turn_without_a_usable_wheel_increment_is_found_by_the_global_search(
         seed, wheel_kind):

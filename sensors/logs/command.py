@@ -905,6 +905,9 @@ def run(args: argparse.Namespace) -> int:
     if smoothing:
         summary["smoothing"] = smoothing_figures(dataset, res, out, args,
                                                  extras.get("landmark_truth"))
+        if not summary.get("log_health", {}).get("clock_trusted", True):
+            for k in ("rpe_trans_m", "rpe_rot_deg", "rpe_pairs"):
+                summary["smoothing"].pop(k, None)
     write_json(out / "summary.json", summary)
     print(format_summary(summary))
     print(f"outputs in {out}/")

@@ -30,7 +30,7 @@ residuals against the noise expected at that range and point spacing, and the ov
    it: the wheels disagree with the scans), with ``global_search``: a coarse rotation
    (whole circle) and translation search on the distance transform of the previous scan,
    then for each of the best candidates the distance-transform simplex fine match and ICP
-   from it (the simplex's answer when the ICP refinement is not accepted); the accepted
+   from it (both answers where they differ, as along a corridor); the accepted
    candidate with the most paired points (the one nearest the wheel increment among
    near ties) is taken (``source:global_icp`` or ``source:dt_simplex``). Without a wheel
    increment the relaxed quality test applies (the overlap within the previous scan's
@@ -379,15 +379,19 @@ class ScanOdometry:
         for pose0, _ in global_search(grid, pts, center, cfg.search):
             dt = self.dt.match(grid, pts, pose0)
             start = dt.pose if dt.ok else pose0
-            # the ICP refinement when it is accepted, else the simplex's own answer
-            for src, pose in (("global_icp", self._icp_from(prev, pts, start)),
-                              ("dt_simplex", dt.pose if dt.ok else None)):
+            # the ICP refinement and the simplex's own answer; the simplex's only where it
+            # differs (a slide along a corridor), the choice below decides between them
+            icp_pose = self._icp_from(prev, pts, start)
+            for src, pose in (("global_icp", icp_pose), ("dt_simplex", dt.pose if dt.ok else None)):
                 if pose is None:
                     continue
+                if src == "dt_simplex" and icp_pose is not None:
+                    e = geo.pose_difference(pose, icp_pose)
+                    if np.hypot(e[0], e[1]) < 0.05 and abs(e[2]) < np.deg2rad(1.0):
+                        continue
                 q = match_quality(prev.quality, pts, sigma, pose, cfg.quality)
                 if q.accepted(cfg.quality, relaxed=True):
                     (strict if q.accepted(cfg.quality) else relaxed).append((pose, src, q))
-                    break
         accepted = strict
         if not accepted and seed is None:
             accepted = relaxed  # nothing else to check a match against
