@@ -25,7 +25,9 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -43,18 +45,33 @@ from cmlkernel.state import ROBOT_ID, Entity, EntityKind, State
 Array = NDArray[np.float64]
 
 #: a between-maps search stops after this many interpretation-tree nodes (best found kept)
-NODE_BUDGET = 20_000
+NODE_BUDGET = 3_000
+#: searches for shared features per join (each after fusing what the one before found)
+PASSES = 3
+#: pairings with uncertain features (a loop) a hypothesis must hold to keep them
+MIN_LOOP_PAIRINGS = 3
+#: rigid transforms sampled for the consensus order of a loop's candidates
+CONSENSUS_SAMPLES = 400
+#: ``Entity.info`` key of a feature that may duplicate one of its own map's: it takes
+#: part in the next join's search on the other map's side
+PENDING = "join_pending"
 
 
 @dataclass
 class JoinStats:
     """What one join did: the features fused as shared, the search's nodes and whether
-    its budget ran out, and the CPU-independent wall time (ms)."""
+    its budget ran out, and its wall and CPU time (ms)."""
 
     shared: int
     nodes: int
     budget_hit: bool
     ms: float
+    cpu_ms: float = 0.0
+
+
+@lru_cache(maxsize=4096)
+def _gate(dof: int, probability: float) -> float:
+    return chi2_bound(dof, probability)
 
 
 def _check_map(s: State, name: str) -> None:
@@ -162,6 +179,9 @@ class SharedFeatures:
     nis: float
     nodes: int
     budget_hit: bool
+    #: B features whose only candidates were uncertain (a loop not yet closed) and that
+    #: paired with none: they may be shared, and are searched again at the next join
+    unresolved: list[int] = field(default_factory=list)
 
 
 def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
@@ -184,17 +204,21 @@ def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
     for e in ents_a:
         by_type.setdefault(e.ftype or "", []).append(e)
     trees = {}
+    spacing = []
     for ftype, group in by_type.items():
         ft = get_feature_type(ftype)
         pos = np.stack([ft.position(s.x(e.id), e.extent) for e in group])
         tr = np.array([np.trace(P[e.slice, e.slice]) for e in group])
-        trees[ftype] = (cKDTree(pos), group, float(np.sqrt(tr.max())))
+        tree = cKDTree(pos)
+        trees[ftype] = (tree, group, float(np.sqrt(tr.max())))
+        if len(group) > 1:
+            spacing.append(tree.query(pos, k=2)[0][:, 1])
     for eb in ents_b:
         if eb.ftype not in trees:
             continue
         tree, group, sa = trees[eb.ftype or ""]
         ft = get_feature_type(eb.ftype or "")
-        g = chi2_bound(eb.dim, probability)
+        g = _gate(eb.dim, probability)
         radius = np.sqrt(g) * (sa + np.sqrt(np.trace(P[eb.slice, eb.slice])))
         cands = []
         for k in tree.query_ball_point(ft.position(s.x(eb.id), eb.extent), radius):
@@ -209,11 +233,78 @@ def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
             v = solve_triangular(L, d, lower=True, check_finite=False)
             d2 = float(v @ v)
             if d2 <= g:
-                cands.append((d2, ea))
+                pos_a = ft.position(s.x(ea.id), ea.extent)
+                cands.append((d2, ea, float(np.trace(S)), pos_a))
         if cands:
             cands.sort(key=lambda c: c[0])
-            levels.append((eb, cands))
-    return _search(s, levels, probability, node_budget)
+            levels.append((eb, cands, ft.position(s.x(eb.id), eb.extent)))
+    radius = 0.5 * float(np.median(np.concatenate(spacing))) if spacing else 0.0
+    levels = _order_levels(levels, radius)
+    hyp = _search(s, [(eb, [(c[0], c[1]) for c in cs]) for eb, cs, _ in levels],
+                  probability, node_budget)
+    # a loop closure of one or two pairings is not verified by the joint test: those wait
+    # for a later join that shares more of the loop
+    loose = {eb.id for eb, cs, _ in levels if min(c[2] for c in cs) > radius * radius}
+    n_loose = sum(1 for _, b in hyp.pairs if b in loose)
+    if 0 < n_loose < MIN_LOOP_PAIRINGS:
+        hyp.pairs = [(a, b) for a, b in hyp.pairs if b not in loose]
+    paired = {b for _, b in hyp.pairs}
+    hyp.unresolved = [b for b in loose if b not in paired]
+    return hyp
+
+
+def _order_levels(levels: list[tuple[Entity, list[Any], Array]], radius: float,
+                  samples: int = CONSENSUS_SAMPLES) -> list[tuple[Entity, list[Any], Array]]:
+    """The search order: levels, and the candidates within each level.
+
+    Where the two maps meet, a feature's pairing is certain (the relative uncertainty
+    ``sqrt(tr S)`` under ``radius``, half the median spacing of the features): those
+    levels come first. Elsewhere a loop closes with one rigid drift: the true pairings'
+    positions agree with one rotation and translation of B's estimates onto A's, while
+    wrong ones scatter. A consensus transform is sampled (two uncertain levels and one
+    candidate each give a rigid transform; the one under which most levels have a
+    candidate within ``radius`` wins, ``samples`` draws from a fixed seed), each
+    uncertain level's candidates are ordered by their residual under it, and the levels
+    it explains come next. The first dive of the search then follows the consensus,
+    which pins the drift before the other uncertain levels are tried; nearest neighbours
+    alone would pair features that a drift of one spacing has swapped.
+    """
+    levels.sort(key=lambda lv: lv[1][0][2])
+    if radius <= 0:
+        return levels
+    sure = [lv for lv in levels if lv[1][0][2] <= radius * radius]
+    loose = [lv for lv in levels if lv[1][0][2] > radius * radius]
+    if len(loose) < MIN_LOOP_PAIRINGS:
+        return levels
+    pa = np.concatenate([np.stack([c[3] for c in cs]) for _, cs, _ in loose])  # (C, 2)
+    owner = np.concatenate([np.full(len(cs), k) for k, (_, cs, _) in enumerate(loose)])
+    pb = np.stack([p for _, _, p in loose])[owner]  # (C, 2), each candidate's B position
+    rng = np.random.default_rng(0)
+    best_votes, best = 0, (np.eye(2), np.zeros(2))
+    for _ in range(samples):
+        i, j = rng.integers(0, owner.size, 2)
+        if owner[i] == owner[j]:
+            continue
+        db, da = pb[j] - pb[i], pa[j] - pa[i]
+        if np.hypot(*db) < 2 * radius:
+            continue
+        ang = np.arctan2(da[1], da[0]) - np.arctan2(db[1], db[0])
+        R = geo.rotation(ang)
+        t = pa[i] - R @ pb[i]
+        hit = np.hypot(*(pb @ R.T + t - pa).T) <= radius
+        votes = np.unique(owner[hit]).size
+        if votes > best_votes:
+            best_votes, best = votes, (R, t)
+    if best_votes < MIN_LOOP_PAIRINGS:
+        return levels
+    R, t = best
+    agree, rest = [], []
+    for lv in loose:
+        eb, cs, p = lv
+        moved = R @ p + t
+        cs.sort(key=lambda c: float(np.hypot(*(c[3] - moved))))
+        (agree if np.hypot(*(cs[0][3] - moved)) <= radius else rest).append(lv)
+    return sure + agree + rest
 
 
 def _search(s: State, levels: list[tuple[Entity, list[tuple[float, Entity]]]],
@@ -243,7 +334,7 @@ def _search(s: State, levels: list[tuple[Entity, list[tuple[float, Entity]]]],
         Sqq = (P[np.ix_(ia, ia)] + P[np.ix_(ib, ib)] - P[np.ix_(ia, ib)] - P[np.ix_(ib, ia)])
         m = L.shape[0]
         if m:
-            ha = np.concatenate(idx_a)
+            ha = np.concatenate(idx_a)  # the hypothesis' state indices (A side, B side)
             hb = np.concatenate(idx_b)
             B = (P[np.ix_(ia, ha)] - P[np.ix_(ia, hb)] - P[np.ix_(ib, ha)] + P[np.ix_(ib, hb)])
             L21 = solve_triangular(L, B.T, lower=True, check_finite=False).T
@@ -258,7 +349,7 @@ def _search(s: State, levels: list[tuple[Entity, list[tuple[float, Entity]]]],
             return None
         v2 = solve_triangular(L22, r, lower=True, check_finite=False)
         new_nis = nis + float(v2 @ v2)
-        if new_nis > chi2_bound(m + ea.dim, probability):
+        if new_nis > _gate(m + ea.dim, probability):
             return None
         Ln = np.zeros((m + ea.dim, m + ea.dim))
         Ln[:m, :m] = L
@@ -370,10 +461,46 @@ def fuse(s: State, pairs: Sequence[tuple[int, int]]) -> None:
 def join(a: State, b: State, probability: float = 0.99,
          node_budget: int = NODE_BUDGET) -> tuple[State, JoinStats]:
     """Join map ``b`` (base: ``a``'s robot pose) into map ``a``: stack both with their
-    cross-covariances, find the shared features by JCBB between the maps, fuse them."""
-    t0 = time.perf_counter()
+    cross-covariances, find the shared features by JCBB between the maps, fuse them.
+
+    Features of ``a`` that an earlier join left unresolved (uncertain candidates, too few
+    to close a loop; ``Entity.info[PENDING]``) are then searched against the rest of
+    ``a``; whatever stays unresolved is marked for the next join.
+    """
+    t0, c0 = time.perf_counter(), time.process_time()
     s, ids_a, ids_b = stack(a, b)
-    hyp = shared_features(s, ids_a, ids_b, probability, node_budget)
-    fuse(s, hyp.pairs)
-    ms = (time.perf_counter() - t0) * 1e3
-    return s, JoinStats(len(hyp.pairs), hyp.nodes, hyp.budget_hit, ms)
+    pending = [i for i in ids_a if s.entity(i).info.pop(PENDING, False)]
+    stats = JoinStats(0, 0, False, 0.0)
+    unresolved = _resolve(s, ids_a, ids_b, probability, node_budget, stats)
+    pending = [i for i in pending if i in s]
+    if pending:
+        rest = [i for i in ids_a if i in s and i not in set(pending)]
+        unresolved += _resolve(s, rest, pending, probability, node_budget, stats)
+    for i in unresolved:
+        if i in s:
+            s.entity(i).info[PENDING] = True
+    stats.ms = (time.perf_counter() - t0) * 1e3
+    stats.cpu_ms = (time.process_time() - c0) * 1e3
+    return s, stats
+
+
+def _resolve(s: State, ids_a: list[int], ids_b: list[int], probability: float,
+             node_budget: int, stats: JoinStats) -> list[int]:
+    """Find and fuse the features ``ids_b`` share with ``ids_a``, searching again after
+    each fusion (which re-linearizes the rest) until nothing more pairs; returns the
+    ``ids_b`` left unresolved."""
+    unresolved: list[int] = []
+    for _ in range(PASSES):
+        hyp = shared_features(s, ids_a, ids_b, probability, node_budget)
+        stats.nodes += hyp.nodes
+        stats.budget_hit |= hyp.budget_hit
+        unresolved = hyp.unresolved
+        if not hyp.pairs:
+            break
+        fuse(s, hyp.pairs)
+        stats.shared += len(hyp.pairs)
+        done_a = {a_ for a_, _ in hyp.pairs}
+        done_b = {b_ for _, b_ in hyp.pairs}
+        ids_a = [i for i in ids_a if i not in done_a]
+        ids_b = [i for i in ids_b if i not in done_b]
+    return unresolved

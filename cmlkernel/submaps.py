@@ -99,6 +99,7 @@ class SubmapStats:
     join_ms_total: float = 0.0
     shared_features_fused: int = 0
     budget_hits: int = 0
+    join_cpu_ms_total: float = 0.0
 
     def as_dict(self) -> dict[str, Any]:
         return {"submaps": self.submaps, "joins": self.joins,
@@ -156,6 +157,7 @@ class LocalMaps:
         joined, js = join(a, b, self.config.gate_probability, self.config.node_budget)
         self.stats.joins += 1
         self.stats.join_ms_total += js.ms
+        self.stats.join_cpu_ms_total += js.cpu_ms
         self.stats.shared_features_fused += js.shared
         self.stats.budget_hits += js.budget_hit
         return joined

@@ -173,6 +173,7 @@ class SimulationResult:
     nis: list[tuple[int, float, int]] = field(default_factory=list)  #: (step, nis, dof)
     cml: Cml | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    step_cpu_ms: Array | None = None  #: (K,) CPU time of each filter step
 
     def landmark_nees(self) -> Array:
         """NEES (2 dof) of each mapped feature that has a true position (points)."""
@@ -259,6 +260,7 @@ def simulate(
     cov = np.zeros((K + 1, 3, 3))
     nees = np.full(K + 1, np.nan)
     step_ms = np.zeros(K)
+    step_cpu_ms = np.zeros(K)
     est[0], cov[0] = cml.robot_pose()
     counts = AssociationCounts(world=world)
     nis_log: list[tuple[int, float, int]] = []
@@ -275,9 +277,10 @@ def simulate(
             meas = [dataclasses.replace(m, R=m.R * r_scale2) for m in meas]
         mapped_before = counts.mapped(cml)
         truth = StepTruth(traj.poses[k], traj.poses[k + 1], true_feature)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         rep = cml.step(motion, meas, truth, time_s=t)
         step_ms[k] = (time.perf_counter() - t0) * 1e3
+        step_cpu_ms[k] = (time.process_time() - c0) * 1e3
         counts.add(cml, rep, meas, mapped_before)
         if on_step is not None:
             on_step(k + 1, cml, rep, truth)
@@ -299,7 +302,8 @@ def simulate(
     times = np.arange(K + 1, dtype=np.float64) * dt
     return SimulationResult(scenario, world, traj, times, est, cov, nees,
                             step_ms, cml.map(), counts, nis_log, cml if keep_cml else None,
-                            extra={**initializer_summary(cml), **cml.submap_summary()})
+                            extra={**initializer_summary(cml), **cml.submap_summary()},
+                            step_cpu_ms=step_cpu_ms)
 
 
 def _progress(total: int, enabled: bool, desc: str) -> Any:
