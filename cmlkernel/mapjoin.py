@@ -24,6 +24,7 @@ are those of the local map in which the feature was first made.
 from __future__ import annotations
 
 import time
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -47,7 +48,7 @@ Array = NDArray[np.float64]
 #: a between-maps search stops after this many interpretation-tree nodes (best found kept)
 NODE_BUDGET = 3_000
 #: searches for shared features per join (each after fusing what the one before found)
-PASSES = 3
+PASSES = 4
 #: pairings with uncertain features (a loop) a hypothesis must hold to keep them
 MIN_LOOP_PAIRINGS = 3
 #: rigid transforms sampled for the consensus order of a loop's candidates
@@ -239,6 +240,15 @@ def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
             cands.sort(key=lambda c: c[0])
             levels.append((eb, cands, ft.position(s.x(eb.id), eb.extent)))
     radius = 0.5 * float(np.median(np.concatenate(spacing))) if spacing else 0.0
+    # where the maps meet, a pairing both of whose features have no other candidate and
+    # whose relative uncertainty is under half the spacing is certain: fused first, by
+    # the individual test alone (a joint test over many such pairings of slightly
+    # overconfident maps refuses true ones), and the rest searched once re-linearized
+    uses = Counter(c[1].id for _, cs, _ in levels for c in cs)
+    direct = [(cs[0][1].id, eb.id) for eb, cs, _ in levels
+              if len(cs) == 1 and uses[cs[0][1].id] == 1 and cs[0][2] <= radius * radius]
+    if direct:
+        return SharedFeatures(direct, 0.0, 0, False)
     levels = _order_levels(levels, radius)
     hyp = _search(s, [(eb, [(c[0], c[1]) for c in cs]) for eb, cs, _ in levels],
                   probability, node_budget)

@@ -246,3 +246,33 @@ def test_submaps_refuse_delayed_initialization():
     data["filter"]["initialization"] = "delayed"
     with pytest.raises(ConfigError, match="submaps"):
         scenario_from_mapping(data, "s.yaml")
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_thousand_landmark_loop_closes_without_duplicates(seed):
+    """A 640 m loop through 1000 landmarks (1 per 40 m^2, 15 m range), local maps of 60
+    features joined sequentially: the joined map holds each landmark once, the start seen
+    again included, and the robot's global estimate is consistent. (Divide and conquer on
+    the same worlds: ``benchmarks/bench_scale.py``.)"""
+    joining = "sequential"
+    from sensors.sim.run import simulate
+    from sensors.sim.scale import scale_scenario
+
+    sc = scale_scenario(1000, "loop", seed=seed,
+                        submaps={"max_features": 60, "joining": joining})
+    res = simulate(sc, record=False)
+    summary = res.summary()
+    labels = [f.label for f in res.features]
+    assert len(labels) == len(set(labels))
+    assert summary["submaps"] >= 10
+    assert summary["shared_features_fused"] > 150
+    # the loop closure: the landmarks seen in the first and in the last 10 % of the run
+    traj = res.trajectory.poses
+    start, end = traj[: len(traj) // 10, :2], traj[-len(traj) // 10 :, :2]
+    marks = res.world.landmarks
+    near = lambda path: {i for i, p in enumerate(marks)  # noqa: E731
+                         if np.min(np.hypot(*(path - p).T)) < 10.0}
+    revisited = near(start) & near(end) & set(labels)
+    assert len(revisited) >= 5  # the loop closed over several landmarks
+    assert summary["robot_nees_fraction_in_95"] >= 0.8
+    assert summary["landmark_nees_mean"] < 20.0
