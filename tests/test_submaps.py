@@ -12,13 +12,7 @@ import pytest
 
 from cmlkernel import geometry as geo
 from cmlkernel.errors import ConfigError
-from cmlkernel.feature import (
-    FeatureType,
-    Initialization,
-    Prediction,
-    get_feature_type,
-    register_feature,
-)
+from cmlkernel.feature import Initialization, get_feature_type, register_feature
 from cmlkernel.mapjoin import join, shared_features, stack
 from cmlkernel.pipeline import Cml, FilterConfig
 from cmlkernel.state import ROBOT_ID, EntityKind, State
@@ -27,25 +21,16 @@ from cmlkernel.types import Measurement, Odometry
 from features.line import LineFeature
 from features.point import PointFeature
 from sensors.sim.scenario import scenario_from_mapping
+from tests.test_ekf import OffsetFeature
 
 
 @register_feature
-class _LinearOffset(FeatureType):
+class _LinearOffset(OffsetFeature):
     """A point measured as its offset from the sensor in the map's axes: linear while the
     heading is exactly known (zero), so the EKF is the exact Gaussian posterior."""
 
     name: ClassVar[str] = "test_submap_offset"
-    dim: ClassVar[int] = 2
     measurement_kinds: ClassVar[frozenset[Hashable]] = frozenset({"submap_offset"})
-
-    def measure(self, sensor_pose, x, kind):
-        s = np.asarray(sensor_pose, float)
-        x = np.asarray(x, float)
-        z = x - s[..., :2]
-        shape = z.shape[:-1]
-        Hs = np.zeros(shape + (2, 3))
-        Hs[..., 0, 0] = Hs[..., 1, 1] = -1.0
-        return Prediction(z, Hs, np.broadcast_to(np.eye(2), shape + (2, 2)).copy())
 
     def invert(self, sensor_pose, measurement):
         G_s = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
