@@ -235,9 +235,12 @@ def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
             d2 = float(v @ v)
             if d2 <= g:
                 pos_a = ft.position(s.x(ea.id), ea.extent)
-                cands.append((d2, ea, float(np.trace(S)), pos_a))
+                cands.append((d2, ea, float(np.trace(S)), pos_a,
+                              2.0 * float(np.sum(np.log(np.diag(L))))))
         if cands:
-            cands.sort(key=lambda c: c[0])
+            # by likelihood, -2 ln p = d2 + ln det S: an uncertain feature is not the
+            # better candidate for being Mahalanobis-near
+            cands.sort(key=lambda c: c[0] + c[4])
             levels.append((eb, cands, ft.position(s.x(eb.id), eb.extent)))
     radius = 0.5 * float(np.median(np.concatenate(spacing))) if spacing else 0.0
     # where the maps meet, a pairing both of whose features have no other candidate and
@@ -325,6 +328,7 @@ def _search(s: State, levels: list[tuple[Entity, list[tuple[float, Entity]]]],
     L_max = len(levels)
     best: list[tuple[int, int]] = []
     best_nis = np.inf
+    best_score = np.inf  # -2 ln p of the best hypothesis (its NIS + ln det S)
     nodes = 0
     budget_hit = False
     # the path: per level the chosen candidate (None: unpaired) with the factor state
@@ -334,11 +338,12 @@ def _search(s: State, levels: list[tuple[Entity, list[tuple[float, Entity]]]],
     L = np.zeros((0, 0))
     v = np.zeros(0)
     nis = 0.0
+    logdet = 0.0
     idx_a: list[NDArray[np.intp]] = []
     idx_b: list[NDArray[np.intp]] = []
-    frames: list[tuple[Array, Array, float]] = []  # factor state before each push
+    frames: list[tuple[Array, Array, float, float]] = []  # factor state before each push
 
-    def extend(ea: Entity, eb: Entity) -> tuple[Array, Array, float] | None:
+    def extend(ea: Entity, eb: Entity) -> tuple[Array, Array, float, float] | None:
         ia, ib = np.arange(ea.offset, ea.offset + ea.dim), np.arange(eb.offset, eb.offset + eb.dim)
         d = _difference(s, ea, eb)
         Sqq = (P[np.ix_(ia, ia)] + P[np.ix_(ib, ib)] - P[np.ix_(ia, ib)] - P[np.ix_(ib, ia)])
@@ -365,7 +370,8 @@ def _search(s: State, levels: list[tuple[Entity, list[tuple[float, Entity]]]],
         Ln[:m, :m] = L
         Ln[m:, :m] = L21
         Ln[m:, m:] = L22
-        return Ln, np.concatenate([v, v2]), new_nis
+        return Ln, np.concatenate([v, v2]), new_nis, logdet + 2.0 * float(
+            np.sum(np.log(np.diag(L22))))
 
     # explicit stack: (level, next candidate index to try; len(cands) = the star branch)
     stack: list[list[int]] = [[0, 0]]
@@ -373,10 +379,13 @@ def _search(s: State, levels: list[tuple[Entity, list[tuple[float, Entity]]]],
         level, choice = stack[-1]
         paired = len(idx_a)
         if level == L_max:
-            if paired > len(best) or (paired == len(best) and nis < best_nis):
+            # the most pairings, then the most likely (NIS + ln det S: between hypotheses
+            # of one size, the NIS alone favours pairing uncertain features)
+            if paired > len(best) or (paired == len(best) and nis + logdet < best_score):
                 best = [(a.id, b.id) for a, b in zip(hyp_a, hyp_b, strict=True)
                         if a is not None]
                 best_nis = nis
+                best_score = nis + logdet
             stack.pop()
             _undo = True
         else:
@@ -395,7 +404,7 @@ def _search(s: State, levels: list[tuple[Entity, list[tuple[float, Entity]]]],
                     break
                 if choice == len(cands):  # star branch: this level unpaired
                     stack.append([level + 1, 0])
-                    frames.append((L, v, nis))
+                    frames.append((L, v, nis, logdet))
                     hyp_a.append(None)  # type: ignore[arg-type]
                     hyp_b.append(None)  # type: ignore[arg-type]
                     continue
@@ -406,8 +415,8 @@ def _search(s: State, levels: list[tuple[Entity, list[tuple[float, Entity]]]],
                 ext = extend(ea, eb)
                 if ext is None:
                     continue
-                frames.append((L, v, nis))
-                L, v, nis = ext
+                frames.append((L, v, nis, logdet))
+                L, v, nis, logdet = ext
                 hyp_a.append(ea)
                 hyp_b.append(eb)
                 used.add(ea.id)
@@ -420,7 +429,7 @@ def _search(s: State, levels: list[tuple[Entity, list[tuple[float, Entity]]]],
                 _undo = True
         if _undo and stack:
             # leave the level just finished: restore its parent's factor state
-            L, v, nis = frames.pop()
+            L, v, nis, logdet = frames.pop()
             a = hyp_a.pop()
             hyp_b.pop()
             if a is not None:

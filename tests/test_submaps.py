@@ -261,3 +261,42 @@ def test_thousand_landmark_loop_closes_without_duplicates(seed):
     assert len(revisited) >= 5  # the loop closed over several landmarks
     assert summary["robot_nees_fraction_in_95"] >= 0.8
     assert summary["landmark_nees_mean"] < 20.0
+
+
+def test_cml_simulate_with_local_maps_writes_the_joining_figures(tmp_path, capsys):
+    import json
+
+    import yaml
+
+    from cmlkernel.cli import main
+    from tests.test_cli import SMALL
+
+    data = {**SMALL, "filter": {**SMALL["filter"],
+                                "submaps": {"max_distance": 12.0,
+                                            "joining": "divide_and_conquer"}}}
+    sc = tmp_path / "small.yaml"
+    sc.write_text(yaml.safe_dump(data))
+    out = tmp_path / "out"
+    assert main(["simulate", str(sc), "--out", str(out), "--no-plot"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["submaps"] >= 3
+    assert s["joins"] == s["submaps"] - 1
+    assert s["join_ms_total"] > 0
+    assert s["shared_features_fused"] >= 3
+    assert s["n_features_mapped"] == 6  # every landmark once in the joined map
+    assert s["landmark_nees_mean"] < 10
+    # the resolved scenario keeps the key and reproduces the run
+    saved = yaml.safe_load((out / "scenario.yaml").read_text())
+    assert saved["filter"]["submaps"]["joining"] == "divide_and_conquer"
+    again = tmp_path / "again"
+    assert main(["simulate", str(out / "scenario.yaml"), "--out", str(again), "--no-plot"]) == 0
+    s2 = json.loads((again / "summary.json").read_text())
+    assert s2["ate_rmse_m"] == pytest.approx(s["ate_rmse_m"], rel=1e-9)
+    # a bad bound: one line naming the key, exit 2, before anything runs
+    data["filter"]["submaps"] = {"max_features": -1}
+    sc.write_text(yaml.safe_dump(data))
+    capsys.readouterr()
+    assert main(["simulate", str(sc), "--out", str(tmp_path / "bad"), "--no-plot"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "filter.submaps.max_features" in err[0]
+    assert not (tmp_path / "bad" / "summary.json").exists()
