@@ -12,13 +12,7 @@ import pytest
 
 from cmlkernel import geometry as geo
 from cmlkernel.errors import ConfigError
-from cmlkernel.feature import (
-    FeatureType,
-    Initialization,
-    Prediction,
-    get_feature_type,
-    register_feature,
-)
+from cmlkernel.feature import Initialization, get_feature_type, register_feature
 from cmlkernel.mapjoin import join, shared_features, stack
 from cmlkernel.pipeline import Cml, FilterConfig
 from cmlkernel.state import ROBOT_ID, EntityKind, State
@@ -27,25 +21,16 @@ from cmlkernel.types import Measurement, Odometry
 from features.line import LineFeature
 from features.point import PointFeature
 from sensors.sim.scenario import scenario_from_mapping
+from tests.test_ekf import OffsetFeature
 
 
 @register_feature
-class _LinearOffset(FeatureType):
+class _LinearOffset(OffsetFeature):
     """A point measured as its offset from the sensor in the map's axes: linear while the
     heading is exactly known (zero), so the EKF is the exact Gaussian posterior."""
 
     name: ClassVar[str] = "test_submap_offset"
-    dim: ClassVar[int] = 2
     measurement_kinds: ClassVar[frozenset[Hashable]] = frozenset({"submap_offset"})
-
-    def measure(self, sensor_pose, x, kind):
-        s = np.asarray(sensor_pose, float)
-        x = np.asarray(x, float)
-        z = x - s[..., :2]
-        shape = z.shape[:-1]
-        Hs = np.zeros(shape + (2, 3))
-        Hs[..., 0, 0] = Hs[..., 1, 1] = -1.0
-        return Prediction(z, Hs, np.broadcast_to(np.eye(2), shape + (2, 2)).copy())
 
     def invert(self, sensor_pose, measurement):
         G_s = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
@@ -246,3 +231,72 @@ def test_submaps_refuse_delayed_initialization():
     data["filter"]["initialization"] = "delayed"
     with pytest.raises(ConfigError, match="submaps"):
         scenario_from_mapping(data, "s.yaml")
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_thousand_landmark_loop_closes_without_duplicates(seed):
+    """A 640 m loop through 1000 landmarks (1 per 40 m^2, 15 m range), local maps of 60
+    features joined sequentially: the joined map holds each landmark once, the start seen
+    again included, and the robot's global estimate is consistent. (Divide and conquer on
+    the same worlds: ``benchmarks/bench_scale.py``.)"""
+    joining = "sequential"
+    from sensors.sim.run import simulate
+    from sensors.sim.scale import scale_scenario
+
+    sc = scale_scenario(1000, "loop", seed=seed,
+                        submaps={"max_features": 60, "joining": joining})
+    res = simulate(sc, record=False)
+    summary = res.summary()
+    labels = [f.label for f in res.features]
+    assert len(labels) == len(set(labels))
+    assert summary["submaps"] >= 10
+    assert summary["shared_features_fused"] > 150
+    # the loop closure: the landmarks seen in the first and in the last 10 % of the run
+    traj = res.trajectory.poses
+    start, end = traj[: len(traj) // 10, :2], traj[-len(traj) // 10 :, :2]
+    marks = res.world.landmarks
+    near = lambda path: {i for i, p in enumerate(marks)  # noqa: E731
+                         if np.min(np.hypot(*(path - p).T)) < 10.0}
+    revisited = near(start) & near(end) & set(labels)
+    assert len(revisited) >= 5  # the loop closed over several landmarks
+    assert summary["robot_nees_fraction_in_95"] >= 0.8
+    assert summary["landmark_nees_mean"] < 20.0
+
+
+def test_cml_simulate_with_local_maps_writes_the_joining_figures(tmp_path, capsys):
+    import json
+
+    import yaml
+
+    from cmlkernel.cli import main
+    from tests.test_cli import SMALL
+
+    data = {**SMALL, "filter": {**SMALL["filter"],
+                                "submaps": {"max_distance": 12.0,
+                                            "joining": "divide_and_conquer"}}}
+    sc = tmp_path / "small.yaml"
+    sc.write_text(yaml.safe_dump(data))
+    out = tmp_path / "out"
+    assert main(["simulate", str(sc), "--out", str(out), "--no-plot"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["submaps"] >= 3
+    assert s["joins"] == s["submaps"] - 1
+    assert s["join_ms_total"] > 0
+    assert s["shared_features_fused"] >= 3
+    assert s["n_features_mapped"] == 6  # every landmark once in the joined map
+    assert s["landmark_nees_mean"] < 10
+    # the resolved scenario keeps the key and reproduces the run
+    saved = yaml.safe_load((out / "scenario.yaml").read_text())
+    assert saved["filter"]["submaps"]["joining"] == "divide_and_conquer"
+    again = tmp_path / "again"
+    assert main(["simulate", str(out / "scenario.yaml"), "--out", str(again), "--no-plot"]) == 0
+    s2 = json.loads((again / "summary.json").read_text())
+    assert s2["ate_rmse_m"] == pytest.approx(s["ate_rmse_m"], rel=1e-9)
+    # a bad bound: one line naming the key, exit 2, before anything runs
+    data["filter"]["submaps"] = {"max_features": -1}
+    sc.write_text(yaml.safe_dump(data))
+    capsys.readouterr()
+    assert main(["simulate", str(sc), "--out", str(tmp_path / "bad"), "--no-plot"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "filter.submaps.max_features" in err[0]
+    assert not (tmp_path / "bad" / "summary.json").exists()
