@@ -120,9 +120,12 @@ def _convert(value: Any, tp: Any, path: str, allow_inf: bool = False) -> Any:
             raise errors[0][1]
         # the branch of the value's own kind explains best what is wrong inside it
         same_kind = [e for a, e in errors if _same_kind(value, a)]
-        if len(same_kind) == 1:
-            raise same_kind[0]
         forms = " or ".join(_describe(a) for a in args if a is not type(None))
+        if len(same_kind) == 1:
+            e = same_kind[0]
+            if e.key is not None and e.key.rsplit(".", 1)[0] == path:  # a key of this level
+                raise ConfigError(f"{e.message}; {path} is {forms}", e.key) from None
+            raise e
         raise ConfigError(f"expected {forms}; got {_short(value)}", path)
     if origin is typing.Literal:
         allowed = get_args(tp)
@@ -298,8 +301,11 @@ def read_mapping(path: str | Path) -> dict[str, Any]:
         except yaml.YAMLError as e:
             mark = getattr(e, "problem_mark", None)
             where = f" (line {mark.line + 1})" if mark is not None else ""
-            raise ConfigError(f"not valid YAML{where}: {getattr(e, 'problem', e)}",
-                              source=str(path)) from None
+            if isinstance(e, yaml.reader.ReaderError):
+                problem = f"character {e.character!r} at offset {e.position} is not allowed"
+            else:
+                problem = " ".join(str(getattr(e, "problem", None) or e).split())
+            raise ConfigError(f"not valid YAML{where}: {problem}", source=str(path)) from None
     if data is None:
         data = {}
     if not isinstance(data, dict):

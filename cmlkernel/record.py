@@ -133,15 +133,24 @@ class RunRecord:
 
     @classmethod
     def load(cls, path: str | Path) -> RunRecord:
+        """Read a record written by :meth:`save`.
+
+        Every number the smoother uses (poses, increments, measurements, covariances,
+        feature means) must be finite and of its shape.
+
+        Raises:
+            DataFormatError: naming the file and line: not UTF-8 text, not JSON, a missing
+                key, a wrong shape or a non-finite number.
+        """
         path = Path(path)
-        with path.open() as f:
+        with path.open("rb") as f:
             lines = iter(enumerate(f, 1))
             try:
                 _, first = next(lines)
             except StopIteration:
                 raise DataFormatError("empty run record", str(path), 1) from None
             try:
-                head = json.loads(first)
+                head = _json_line(first)
                 rec = cls(head["initial_pose"], head["initial_cov"],
                           landmarks_true={int(k): v for k, v in
                                           head.get("landmarks_true", {}).items()},
@@ -149,19 +158,97 @@ class RunRecord:
                           final_map=[RecordedFeature(int(f["feature_id"]), f["ftype"], f["x"],
                                                      f["cov"], f.get("label"))
                                      for f in head.get("final_map", [])])
-            except (KeyError, ValueError, TypeError) as e:
-                raise DataFormatError(f"bad record header: {e}", str(path), 1) from None
+                _check_header(rec)
+            except (KeyError, ValueError, TypeError, AttributeError) as e:
+                raise DataFormatError(f"bad record header: {_reason(e)}", str(path), 1) from None
             for no, line in lines:
                 if not line.strip():
                     continue
                 try:
-                    rec.steps.append(_step_from_json(json.loads(line)))
-                except (KeyError, ValueError, TypeError) as e:
-                    raise DataFormatError(f"bad step record: {e}", str(path), no) from None
+                    step = _step_from_json(_json_line(line))
+                    _check_step(step)
+                except (KeyError, ValueError, TypeError, AttributeError) as e:
+                    raise DataFormatError(f"bad step record: {_reason(e)}", str(path),
+                                          no) from None
+                rec.steps.append(step)
         return rec
 
     def __iter__(self) -> Iterator[StepRecord]:
         return iter(self.steps)
+
+
+def _json_line(raw: bytes) -> Any:
+    """One JSON object of a record line (UTF-8); the record's own lines are objects."""
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ValueError("not UTF-8 text") from None
+    d = json.loads(text)
+    if not isinstance(d, dict):
+        raise ValueError(f"expected a JSON object, got {type(d).__name__}")
+    return d
+
+
+def _reason(e: Exception) -> str:
+    if isinstance(e, KeyError):
+        return f"missing key {e}"
+    return str(e) or type(e).__name__
+
+
+def _numbers(value: Any, what: str, ndim: int, size: int | None = None) -> Array:
+    """``value`` as a finite float array of ``ndim`` dimensions (each of ``size`` when
+    given; square when 2-D), or ``ValueError`` naming ``what``."""
+    if not _all_numbers(value):
+        raise ValueError(f"{what}: not an array of numbers")
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what}: not an array of numbers") from None
+    if a.ndim != ndim or (size is not None and any(n != size for n in a.shape)) or (
+            ndim == 2 and a.shape[0] != a.shape[1]):
+        raise ValueError(f"{what}: shape {a.shape} is not {'square ' if ndim == 2 else ''}"
+                         f"{ndim}-D" + (f" of size {size}" if size is not None else ""))
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{what}: non-finite value")
+    return a
+
+
+def _all_numbers(value: Any) -> bool:
+    if isinstance(value, list):
+        return all(_all_numbers(v) for v in value)
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _check_measurement(m: RecordedMeasurement, what: str) -> None:
+    z = _numbers(m.z, f"{what}.z", 1)
+    _numbers(m.R, f"{what}.R", 2, z.size)
+    _numbers(m.sensor, f"{what}.sensor", 1, 3)
+
+
+def _check_header(rec: RunRecord) -> None:
+    x = _numbers(rec.initial_pose, "initial_pose", 1)
+    _numbers(rec.initial_cov, "initial_cov", 2, x.size)
+    for i, f in enumerate(rec.final_map):
+        fx = _numbers(f.x, f"final_map[{i}].x", 1)
+        _numbers(f.cov, f"final_map[{i}].cov", 2, fx.size)
+
+
+def _check_step(s: StepRecord) -> None:
+    if not np.isfinite(s.time):
+        raise ValueError("time: non-finite value")
+    if (s.delta is None) != (s.delta_cov is None):
+        raise ValueError("delta and delta_cov come together")
+    if s.delta is not None:
+        _numbers(s.delta, "delta", 1, 3)
+        _numbers(s.delta_cov, "delta_cov", 2, 3)
+    for i, p in enumerate(s.pairings):
+        _check_measurement(p.measurement, f"pairings[{i}].measurement")
+    for i, init in enumerate(s.inits):
+        _numbers(init.x, f"inits[{i}].x", 1)
+        for j, m in enumerate(init.measurements):
+            _check_measurement(m, f"inits[{i}].measurements[{j}]")
+    if s.robot is not None:
+        _numbers(s.robot, "robot", 1)
 
 
 def _meas_from(d: dict[str, Any]) -> RecordedMeasurement:

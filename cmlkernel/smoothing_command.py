@@ -51,6 +51,7 @@ def add_options(p: argparse.ArgumentParser) -> None:
 def require_check(args: argparse.Namespace) -> None:
     """Refuse the cross-check options of ``cml simulate`` / ``cml run`` without
     ``--smoothing-check`` (they would be ignored)."""
+    check_threshold(args)
     if getattr(args, "smoothing_check", False):
         return
     given = [flag for flag, on in (
@@ -64,6 +65,18 @@ def require_check(args: argparse.Namespace) -> None:
 
         verb = "needs" if len(given) == 1 else "need"
         raise ConfigError(f"{', '.join(given)} {verb} --smoothing-check", given[0].lstrip("-"))
+
+
+def check_threshold(args: argparse.Namespace) -> None:
+    """Refuse a ``--robust-threshold`` that is not a finite number > 0, before any run."""
+    import math
+
+    t = getattr(args, "robust_threshold", None)
+    if t is not None and not (math.isfinite(t) and t > 0):
+        from cmlkernel.errors import ConfigError
+
+        raise ConfigError(f"must be a finite number > 0 (standard deviations), got {t}",
+                          "--robust-threshold")
 
 
 def smoothing_config(args: argparse.Namespace) -> Any:
@@ -100,6 +113,7 @@ def run(args: argparse.Namespace) -> int:
     from cmlkernel.record import RunRecord
     from cmlkernel.smoothing import cross_check, write_cross_check
 
+    check_threshold(args)
     path: Path = args.record
     if not path.is_file():
         raise DataFormatError("no such run record", str(path))

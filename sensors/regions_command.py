@@ -24,6 +24,7 @@ from sensors import regions_run
 from sensors.region_outputs import plot_regions, write_changes, write_regions
 from sensors.regions_config import RegionMode
 from sensors.regions_eval import DeletionAudit, change_detection
+from sensors.sim.limits import add_force_option, check_resources, check_seed
 from sensors.sim.scenario import load_scenario
 
 
@@ -39,14 +40,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     p.add_argument("--progress", action="store_true", help="show a progress bar")
     p.add_argument("--no-plot", action="store_true", help="skip regions.png")
+    add_force_option(p)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``cml regions`` (the module must not export another ``run_regions``: the CLI
     dispatches to ``run_<command>`` first)."""
+    check_seed(args.seed)
     sc = load_scenario(args.scenario)
     if args.seed is not None:
         sc.seed = args.seed
+    check_resources(sc, force=args.force, source=str(args.scenario))
     try:  # refuse a scenario without a laser before any output
         regions_run.laser_sensor(sc)
     except ConfigError as e:

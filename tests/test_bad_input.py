@@ -273,3 +273,172 @@ def test_failed_run_leaves_nothing(tmp_path, capsys):
     one_error_line(capsys, "run")
     assert not out.exists() or list(out.iterdir()) == []
     assert [p for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _patched(path: str, value) -> dict:
+    import copy
+
+    data = copy.deepcopy(SMALL)
+    d = data
+    keys = path.split(".")
+    for k in keys[:-1]:
+        d = d[int(k)] if k.isdigit() else d[k]
+    d[keys[-1]] = value
+    return data
+
+
+INF = float("inf")
+
+
+@pytest.mark.parametrize("path,value,key,message", [
+    ("trajectory.speed", INF, "trajectory.speed", "must be finite"),
+    ("trajectory.speed", 1.0e9, "trajectory", "a run of 0 steps"),
+    ("trajectory.circle", {"radius": 1e-9}, "trajectory", "a run of 0 steps"),
+    ("trajectory.dt", 1.0e-9, "trajectory", "above the limit of 1,000,000"),
+    ("trajectory.loops", 1.0e12, "trajectory", "above the limit of 1,000,000"),
+    ("world.landmarks", {"random": {"count": 10_000_000, "region": [0, 0, 9, 9]}},
+     "world.landmarks", "10,000,000 landmarks, above the limit of 5,000"),
+    ("world.landmarks", {"random": {"count": 100_000, "region": [0, 0, 9, 9]}},
+     "world.landmarks", "above the limit"),
+    ("sensors.0.clutter", 1.0e7, "sensors[0]", "detections per scan"),
+    ("seed", -1, "seed", "must be >= 0"),
+    ("world.landmarks", [[INF, 5.0]], "world.landmarks[0][0]", "must be finite"),
+    ("world.landmarks", [[float("nan"), 5.0]], "world.landmarks[0][0]", "NaN"),
+    ("sensors.0.sigma_range", INF, "sensors[0].sigma_range", "must be finite"),
+    ("robot", {"sigma_v": -INF}, "robot.sigma_v", "must be finite"),
+    ("world.landmarks", {"grid": 3}, "world.landmarks.grid", "a list or a mapping {random}"),
+    ("world.landmarks", 5, "world.landmarks", "expected a list or a mapping {random}"),
+    ("world.changes", [{"step": 3, "action": "remove", "id": "nope"}], "world.changes[0].id",
+     "no polygon 'nope' at step 3"),
+    ("world.changes", [{"step": 3, "action": "move", "id": "P", "by": [1, 0]}],
+     "world.changes[0].id", "no polygon 'P'"),
+])
+def test_impossible_scenarios_refused_before_running(path, value, key, message, tmp_path,
+                                                     capsys):
+    data = _patched(path, value)
+    if path == "trajectory.circle":
+        data["trajectory"].pop("waypoints")
+        data["trajectory"]["speed"] = 1.0
+    sc = tmp_path / "bad.yaml"
+    sc.write_text(yaml.safe_dump(data))
+    out = tmp_path / "out"
+    assert main(["simulate", str(sc), "--out", str(out), "--no-plot"]) == 2
+    line = one_error_line(capsys, "simulate")
+    assert f"{sc}: {key}" in line and message in line, line
+    assert not out.exists()
+
+
+def test_limits_give_way_to_force(tmp_path, capsys):
+    data = _patched("sensors.0.clutter", 2500.0)
+    data["trajectory"]["max_steps"] = 3
+    sc = tmp_path / "clutter.yaml"
+    sc.write_text(yaml.safe_dump(data))
+    assert main(["simulate", str(sc), "--out", str(tmp_path / "a"), "--no-plot"]) == 2
+    assert "--force" in one_error_line(capsys, "simulate")
+    assert main(["simulate", str(sc), "--out", str(tmp_path / "b"), "--no-plot",
+                 "--force"]) == 0
+    assert json.loads((tmp_path / "b" / "summary.json").read_text())["steps"] >= 1
+
+
+def test_yaml_numbers_and_duplicated_keys(tmp_path, capsys):
+    text = yaml.safe_dump(SMALL).replace("speed: 2.0", "speed: 2.0e0")
+    sc = tmp_path / "exp.yaml"
+    sc.write_text(text.replace("dt: 0.1", "dt: 1.0e-1"))
+    from sensors.sim.scenario import load_scenario
+
+    s = load_scenario(sc)
+    assert s.trajectory.speed == 2.0 and s.trajectory.dt == 0.1
+    sc.write_text(text + "seed: 4\n")
+    assert main(["simulate", str(sc), "--no-plot", "--out", str(tmp_path / "o")]) == 2
+    line = one_error_line(capsys, "simulate")
+    assert "duplicated key 'seed'" in line and str(sc) in line
+
+
+@pytest.mark.parametrize("argv,flag", [
+    (["simulate", "{sc}", "--seed", "-1"], "--seed"),
+    (["nees", "{sc}", "--seed", "-3", "--runs", "2"], "--seed"),
+    (["nees", "{sc}", "--runs", "1000000000"], "--runs"),
+    (["run", "--dataset", "carmen", str(CARMEN), "--max-time", "nan"], "--max-time"),
+    (["run", "--dataset", "carmen", str(CARMEN), "--max-time", "-1"], "--max-time"),
+    (["run", "--dataset", "carmen", str(CARMEN), "--smoothing-check", "--robust", "huber",
+      "--robust-threshold", "inf"], "--robust-threshold"),
+    (["simulate", "{sc}", "--smoothing-check", "--robust", "huber", "--robust-threshold",
+      "-1"], "--robust-threshold"),
+    (["cross-check", "{rec}", "--robust", "huber", "--robust-threshold", "nan"],
+     "--robust-threshold"),
+    (["bench", "--scenarios", "{suite}", "--runs", "100000"], "--runs"),
+])
+def test_impossible_options_refused_up_front(argv, flag, inputs, tmp_path, capsys,
+                                             monkeypatch):
+    import sensors.sim.run as sim_run
+
+    def no_run(*a, **kw):
+        raise AssertionError("ran")
+
+    monkeypatch.setattr(sim_run, "simulate", no_run)
+    subs = {"{sc}": str(inputs["scenario"]), "{rec}": str(inputs["record"]),
+            "{suite}": str(inputs["suite"])}
+    out = tmp_path / "out"
+    argv = [subs.get(a, a) for a in argv] + ["--out", str(out)]
+    assert main(argv) == 2
+    line = one_error_line(capsys, argv[0])
+    assert flag in line, line
+    assert not out.exists()
+
+
+def test_wrong_format_and_empty_logs_name_file_and_format(tmp_path, capsys):
+    empty = tmp_path / "empty.log"
+    empty.write_text("")
+    assert main(["run", "--dataset", "carmen", str(empty), "--out", str(tmp_path / "o"),
+                 "--no-progress"]) == 2
+    line = one_error_line(capsys, "run")
+    assert str(empty) in line and "CARMEN log" in line
+    assert main(["run", "--dataset", "carmen", str(URG), "--out", str(tmp_path / "o"),
+                 "--no-progress"]) == 2
+    line = one_error_line(capsys, "run")
+    assert str(URG) in line and "not a CARMEN message type" in line
+
+
+# ----------------------------------------------------------------------------- readers
+
+
+def test_truncated_gzip_names_the_last_line(tmp_path, capsys, caplog):
+    import gzip
+
+    text = CARMEN.read_text() * 40
+    data = gzip.compress(text.encode())
+    cut = tmp_path / "cut.log.gz"
+    cut.write_bytes(data[: len(data) // 2])
+    assert main(["run", "--dataset", "carmen", str(cut), "--out", str(tmp_path / "o"),
+                 "--no-progress", "--no-plot"]) == 2
+    line = one_error_line(capsys, "run")
+    assert f"{cut}:" in line and "truncated" in line
+    last = int(line.split(f"{cut}:")[1].split(":")[0])
+    assert 0 < last < text.count("\n")
+    out = tmp_path / "skip"
+    assert main(["run", "--dataset", "carmen", str(cut), "--out", str(out), "--no-progress",
+                 "--no-plot", "--skip-bad-lines"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["reader"]["counts"]["truncated"] == 1
+    assert any("the log ends there" in r.getMessage() for r in caplog.records)
+
+
+def test_line_of_random_bytes_is_a_bad_line(tmp_path, capsys):
+    lines = CARMEN.read_bytes().splitlines(keepends=True)
+    junk = bytes([0xC3, 0x28, 0x9F, 0x80, 0x41, 0x01, 0xFE]) + b" 1 2\n"
+    bad = tmp_path / "junk.log"
+    bad.write_bytes(b"".join(lines[:3]) + junk + b"".join(lines[3:]))
+    assert main(["run", "--dataset", "carmen", str(bad), "--out", str(tmp_path / "o"),
+                 "--no-progress", "--no-plot"]) == 2
+    line = one_error_line(capsys, "run")
+    assert f"{bad}:4:" in line and "not a line of text" in line
+    out = tmp_path / "skip"
+    assert main(["run", "--dataset", "carmen", str(bad), "--out", str(out), "--no-progress",
+                 "--no-plot", "--skip-bad-lines"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    counts = summary["reader"]["counts"]
+    assert counts["bad_line"] == 1
+    assert all(k.isascii() and k.isprintable() for k in counts), counts

@@ -157,6 +157,14 @@ class RunOptions:
     record: bool = False
     min_step_interval: float = 0.0
 
+    def __post_init__(self) -> None:
+        if self.max_time is not None and not (math.isfinite(self.max_time)
+                                              and self.max_time > 0):
+            raise ConfigError(f"must be a finite number > 0, got {self.max_time}", "max_time")
+        if not self.min_step_interval >= 0:
+            raise ConfigError(f"must be >= 0, got {self.min_step_interval}",
+                              "min_step_interval")
+
 
 @dataclass(frozen=True)
 class VictoriaParkRun:
@@ -874,6 +882,9 @@ def run(args: argparse.Namespace) -> int:
     dataset = Dataset(args.dataset)
     cfg = load_run_config(dataset, args.config)
     if args.max_time is not None:
+        if not (math.isfinite(args.max_time) and args.max_time > 0):
+            raise ConfigError(f"must be a finite number > 0, got {args.max_time}",
+                              "--max-time")
         cfg = _replace_run(cfg, max_time=args.max_time)
     require_check(args)
     smoothing = bool(getattr(args, "smoothing_check", False))

@@ -349,11 +349,12 @@ class LineSource:
                         continue
                     yield lineno, [t.strip() for t in s.split(self.delimiter)]
             except (EOFError, OSError, zlib.error) as e:
-                message = f"compressed data truncated or corrupt after line {lineno} ({e})"
+                after = f"after line {lineno}" if lineno else "before the first line"
+                message = f"compressed data truncated or corrupt {after} ({e})"
                 if not self.skip_bad_lines:
-                    raise DataFormatError(message, str(self.path), lineno) from None
+                    raise DataFormatError(message, str(self.path), lineno or None) from None
                 self.stats.add(Reason.TRUNCATED)
-                _log.warning("%s:%d: %s; the log ends there", self.path, lineno, message)
+                _log.warning("%s: %s; the log ends there", self.path, message)
 
     def fail(self, message: str, lineno: int | None) -> None:
         """Raise (or count) a malformed line at ``lineno``."""

@@ -32,6 +32,7 @@ import numpy as np
 from cmlkernel.errors import ConfigError
 from cmlkernel.montecarlo import SweepConfig, SweepInterrupted, sweep_statistics
 from cmlkernel.outputs import atomic_write, safe_name, staged_outputs, write_json
+from sensors.sim.limits import add_force_option, check_resources, check_runs
 from sensors.sim.nees_command import markdown_table, plain_log_axis, run_scenario_sweep
 from sensors.sim.scenario import Scenario, load_scenario
 
@@ -68,6 +69,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=2, help="local worker processes (2)")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address tcp://HOST:PORT")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_force_option(p)
 
 
 def load_suite(folder: Path) -> list[tuple[Path, Scenario]]:
@@ -86,7 +88,12 @@ def run(args: argparse.Namespace) -> int:
     max_steps = base.max_steps if args.max_steps is None else args.max_steps
     if runs < 1:
         raise ConfigError(f"must be >= 1, got {runs}", "--runs")
+    if max_steps is not None and max_steps < 1:
+        raise ConfigError(f"must be >= 1, got {max_steps}", "--max-steps")
+    check_runs(runs, args.force)
     suite = load_suite(args.scenarios)
+    for path, sc in suite:  # every scenario is checked before the first runs
+        check_resources(sc, runs, args.force, str(path), max_steps)
     stamp = datetime.date.today().isoformat() + ("-quick" if args.quick else "")
     out = args.out or Path("benchmarks") / "results" / stamp
     # finished runs are kept in place in out/runs; the tables and figures are staged

@@ -17,6 +17,7 @@ from cmlkernel.outputs import plot_map, safe_name, staged_outputs, write_json, w
 from cmlkernel.smoothing_command import add_options as add_smoothing_options
 from cmlkernel.smoothing_command import require_check
 from cmlkernel.smoothing_command import simulation_hook as smoothing_hook
+from sensors.sim.limits import add_force_option, check_resources, check_seed
 from sensors.sim.scenario import Scenario, load_scenario
 
 DEMO = "demo.yaml"
@@ -44,6 +45,7 @@ def add_simulate_arguments(p: argparse.ArgumentParser) -> None:
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--progress", action="store_true", help="show a progress bar")
     p.add_argument("--no-plot", action="store_true", help="skip map.png")
+    add_force_option(p)
     p.add_argument("--smoothing-check", action="store_true",
                    help="cross-check the run with GTSAM smoothing (smoothing.json)")
     add_smoothing_options(p)
@@ -54,17 +56,19 @@ def run_demo(args: argparse.Namespace) -> int:
 
 
 def run_simulate(args: argparse.Namespace) -> int:
+    check_seed(args.seed)
     sc = load_scenario(args.scenario)
     if args.seed is not None:
         sc.seed = args.seed
     out = args.out or Path("out") / safe_name(sc.name or args.scenario.stem)
-    return _run(sc, out, args)
+    return _run(sc, out, args, source=str(args.scenario))
 
 
-def _run(sc: Scenario, out: Path, args: argparse.Namespace) -> int:
+def _run(sc: Scenario, out: Path, args: argparse.Namespace, source: str | None = None) -> int:
     from sensors.sim.run import simulate
 
     require_check(args)
+    check_resources(sc, force=args.force, source=source)
     with staged_outputs(out, args.command) as folder:
         stage = folder.path
         save_yaml(sc, stage / "scenario.yaml")

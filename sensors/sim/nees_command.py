@@ -50,6 +50,7 @@ from cmlkernel.montecarlo import (
     sweep_statistics,
 )
 from cmlkernel.outputs import atomic_write, safe_name, staged_outputs, write_json
+from sensors.sim.limits import add_force_option, check_resources, check_runs, check_seed
 from cmlkernel.pipeline import Cml, StepReport, StepTruth
 from sensors.sim.scenario import Scenario, load_scenario
 
@@ -261,6 +262,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="probability of the chi-square bounds (0.95)")
     p.add_argument("--retry-failed", action="store_true", help="recompute failed runs")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_force_option(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -270,8 +272,12 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"must be >= 1, got {args.max_steps}", "--max-steps")
     if not 0 < args.probability < 1:
         raise ConfigError(f"must be in (0, 1), got {args.probability}", "--probability")
+    check_seed(args.seed)
     variants = parse_variants(args.variants)
+    check_runs(args.runs * len(variants), args.force, "--runs x variants")
     scenario = load_scenario(args.scenario)  # a bad file stops here, before any run
+    check_resources(scenario, args.runs * len(variants), args.force, str(args.scenario),
+                    args.max_steps)
     name = scenario.name or args.scenario.stem
     out = args.out or Path("out") / "nees" / safe_name(name)
     cfg = SweepConfig(workers=args.workers, scheduler=args.scheduler,

@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cmlkernel.consistency import chi2_bound, mahalanobis2, pose_nees
-from cmlkernel.errors import CovarianceError
+from cmlkernel.errors import ConfigError, CovarianceError
 from cmlkernel.feature import get_feature_type
 from cmlkernel.metrics import ate_rmse, heading_rmse
 from cmlkernel.pipeline import Cml, MappedFeature, StepReport, StepTruth
@@ -238,6 +238,10 @@ def simulate(
     world_ss, motion_ss, *sensor_ss = seq.spawn(2 + len(scenario.sensors))
     world = World.build(scenario.world, np.random.default_rng(world_ss))
     traj = generate(scenario.trajectory)
+    if traj.steps == 0:
+        raise ConfigError("the trajectory has 0 steps (its first waypoint ends the loop: "
+                          "waypoints farther apart than switch_distance are needed)",
+                          "trajectory")
     dt = traj.dt
     sensors = [c.make(world) for c in scenario.sensors]
     sensor_rngs = [np.random.default_rng(s) for s in sensor_ss]

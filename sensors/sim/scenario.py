@@ -86,6 +86,7 @@ class Scenario:
 
     def __post_init__(self) -> None:
         require(len(self.sensors) > 0, "sensors", "at least one sensor is needed")
+        require(self.seed >= 0, "seed", f"must be >= 0, got {self.seed}")
         require(self.measurement_noise_scale > 0, "measurement_noise_scale", "must be > 0")
 
 

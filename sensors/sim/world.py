@@ -11,6 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cmlkernel.config import require
+from sensors.sim.limits import check_changes
 
 Array = NDArray[np.float64]
 
@@ -85,6 +86,7 @@ class WorldConfig:
             require(p[2] > 0, f"pillars[{i}]", f"radius must be > 0, got {p[2]}")
         ids = [p.id for p in self.polygons]
         require(len(ids) == len(set(ids)), "polygons", "polygon ids must be unique")
+        check_changes(ids, self.changes)
 
 
 @dataclass

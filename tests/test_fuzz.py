@@ -1,0 +1,98 @@
+"""Bounded fuzzing of the input boundary (a few seconds per target; the deep profile is
+``benchmarks/bench_fuzz.py``): the scenario loader, every log reader, the SCIP decoder and
+the run-record loader give a result of finite numbers or the project's own one-line error
+naming the place, never another exception or a hang (see :mod:`tests.fuzz_targets`)."""
+
+from __future__ import annotations
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from tests import fuzz_targets as ft
+
+BOUNDED = settings(max_examples=60, deadline=None, derandomize=True, database=None,
+                   suppress_health_check=list(HealthCheck))
+PER_INPUT_S = 20.0
+
+
+@pytest.fixture(scope="module")
+def work():
+    w = ft.Workdir()
+    yield w
+    w.close()
+
+
+def test_scenario_loader(work):
+    outcomes = []
+
+    @BOUNDED
+    @given(ft.scenario_texts())
+    def one(text):
+        with ft.deadline(PER_INPUT_S):
+            outcomes.append(ft.scenario_target(work, text))
+
+    one()
+    assert "refused" in outcomes  # the mutations reach the validation
+
+
+@pytest.mark.parametrize("reader", sorted(ft.LOG_SEEDS))
+def test_log_readers(work, reader):
+    outcomes = []
+
+    @settings(BOUNDED, max_examples=40)
+    @given(ft.log_inputs(reader), st.booleans())
+    def one(data_gz, skip):
+        data, _ = data_gz
+        with ft.deadline(PER_INPUT_S):
+            outcomes.append(ft.log_target(work, reader, data, skip))
+
+    one()
+    assert set(outcomes) <= {"ok", "refused"}
+
+
+def test_scip_decoder():
+    outcomes = []
+
+    @settings(BOUNDED, max_examples=200)
+    @given(ft.scip_replies())
+    def one(lines):
+        with ft.deadline(PER_INPUT_S):
+            outcomes.append(ft.scip_target(lines))
+
+    one()
+    assert {"ok", "refused"} <= set(outcomes)
+
+
+def test_record_loader(work, tmp_path_factory):
+    seed = ft.make_record(tmp_path_factory.mktemp("record"))
+    outcomes = []
+
+    @BOUNDED
+    @given(ft.record_inputs(seed))
+    def one(data):
+        with ft.deadline(PER_INPUT_S):
+            outcomes.append(ft.record_target(work, data))
+
+    one()
+    assert "refused" in outcomes
+
+
+@pytest.mark.parametrize("line", [
+    b'{"step": 1, "time": NaN, "delta": [0, 0, 0], "delta_cov": [[1,0,0],[0,1,0],[0,0,1]]}',
+    b'{"step": 1, "time": 0.1, "delta": [Infinity, 0, 0], '
+    b'"delta_cov": [[1,0,0],[0,1,0],[0,0,1]]}',
+    b'{"step": 1, "time": 0.1, "delta": [0, 0], "delta_cov": [[1,0],[0,1]]}',
+    b'[1, 2, 3]',
+    b'\xff\xfe{"step": 1}',
+])
+def test_record_loader_refuses_bad_steps(work, tmp_path_factory, line):
+    seed = ft.make_record(tmp_path_factory.mktemp("record"))
+    head = seed.split(b"\n")[0]
+    path = work.path / "bad.jsonl"
+    path.write_bytes(head + b"\n" + line + b"\n")
+    from cmlkernel.errors import DataFormatError
+    from cmlkernel.record import RunRecord
+
+    with pytest.raises(DataFormatError, match=rf"{path}:2: bad step record"):
+        RunRecord.load(path)
