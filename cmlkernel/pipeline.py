@@ -24,6 +24,7 @@ from cmlkernel.config import require
 from cmlkernel.delayed import DelayedConfig
 from cmlkernel.ekf import Ekf, Linearization, UpdateResult, motion_increment
 from cmlkernel.feature import FeatureType, Initialization, feature_type_for, get_feature_type
+from cmlkernel.health import check_health
 from cmlkernel.record import (
     RecordedFeature,
     RecordedInit,
@@ -60,6 +61,9 @@ class FilterConfig:
         initial_sigma_xy: std of the initial robot position (m).
         initial_sigma_theta_deg: std of the initial heading (deg).
         delayed: delayed-mapping options (:class:`~cmlkernel.delayed.DelayedConfig`).
+        check_health: after every step, check that the covariance is symmetric positive
+            definite and the mean finite (:func:`cmlkernel.health.check_health`; raises
+            naming the step).
     """
 
     linearization: Linearization = Linearization.STANDARD
@@ -71,6 +75,7 @@ class FilterConfig:
     initial_sigma_xy: float = 0.0
     initial_sigma_theta_deg: float = 0.0
     delayed: DelayedConfig = field(default_factory=DelayedConfig)
+    check_health: bool = False
 
     def __post_init__(self) -> None:
         # options built in code may be given as strings: coerce, naming the key when bad
@@ -201,6 +206,8 @@ class Cml:
         # 5. prune: release what nobody needs any more (trajectory states, ...)
         self.initializer.prune(self)
         t.lap("prune")
+        if self.config.check_health:
+            check_health(self.state, self.step_index)
         self._end_record()
         return StepReport(self.step_index, self.time, len(measurements), tuple(hyp.pairings),
                           tuple(new), result, hyp, t.laps, batch)

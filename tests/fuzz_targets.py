@@ -204,8 +204,10 @@ def scenario_texts(draw: st.DrawFn) -> bytes:
     """A small scenario with a few values replaced (numbers, strings, lists, mappings),
     keys dropped or duplicated, written as YAML; or its YAML text mutated as bytes."""
     data = copy.deepcopy(SMALL_SCENARIO)
-    paths = list(_leaf_paths(data))
     for _ in range(draw(st.integers(1, 3))):
+        paths = list(_leaf_paths(data))  # again: an edit may replace a whole subtree
+        if not paths:
+            break
         path = draw(st.sampled_from(paths))
         parent = data
         for k in path[:-1]:

@@ -442,3 +442,47 @@ def test_line_of_random_bytes_is_a_bad_line(tmp_path, capsys):
     counts = summary["reader"]["counts"]
     assert counts["bad_line"] == 1
     assert all(k.isascii() and k.isprintable() for k in counts), counts
+
+
+# ----------------------------------------------------------------------------- long runs
+
+
+def test_check_health_passes_a_good_run_and_names_the_step_of_a_bad_one(tmp_path, capsys,
+                                                                        monkeypatch):
+    import numpy as np
+
+    from cmlkernel.errors import HealthError
+    from cmlkernel.health import check_health
+    from cmlkernel.pipeline import Cml
+
+    data = {**SMALL, "filter": {"check_health": True}}
+    sc = tmp_path / "healthy.yaml"
+    sc.write_text(yaml.safe_dump(data))
+    assert main(["simulate", str(sc), "--out", str(tmp_path / "ok"), "--no-plot"]) == 0
+    capsys.readouterr()
+
+    real_step = Cml.step
+
+    def corrupting_step(self, *a, **kw):  # a covariance update gone wrong at step 7
+        if self.step_index == 6:
+            self.state.cov[0, 0] = -1.0
+        return real_step(self, *a, **kw)
+
+    monkeypatch.setattr(Cml, "step", corrupting_step)
+    out = tmp_path / "bad"
+    assert main(["simulate", str(sc), "--out", str(out), "--no-plot"]) == 2
+    line = one_error_line(capsys, "simulate")
+    assert "step 7: state covariance is not positive definite" in line, line
+    assert not out.exists()
+
+    from cmlkernel.state import State
+
+    s = State(np.zeros(3), np.eye(3) * 0.01)
+    check_health(s, 1)
+    s.cov[0, 1] = 1e-3  # asymmetric
+    with pytest.raises(HealthError, match="step 2: .* not symmetric"):
+        check_health(s, 2)
+    s.cov[0, 1] = 0.0
+    s.mean[1] = np.nan
+    with pytest.raises(HealthError, match="step 3: .* non-finite"):
+        check_health(s, 3)
