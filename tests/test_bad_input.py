@@ -486,3 +486,60 @@ def test_check_health_passes_a_good_run_and_names_the_step_of_a_bad_one(tmp_path
     s.mean[1] = np.nan
     with pytest.raises(HealthError, match="step 3: .* non-finite"):
         check_health(s, 3)
+
+
+#: summary keys that differ between any two runs (timings) or say how the run went
+NOT_RESULTS = {"processing_s", "processing_cpu_s", "realtime_factor", "realtime_factor_cpu",
+               "checkpoints_written", "resumed_from_step"}
+
+
+def _comparable(summary: dict) -> dict:
+    assert {"n_features_mapped", "n_pairings", "reader", "odometry_counts"} <= set(summary)
+    return {k: v for k, v in summary.items() if k not in NOT_RESULTS}
+
+
+def test_interrupted_run_resumes_to_identical_results(real_data, tmp_path, capsys,
+                                                      monkeypatch):
+    """cml run checkpoints every N steps; a run interrupted after its 4th checkpoint and
+    resumed with --resume gives the same trajectory, map figures and reader counts as an
+    uninterrupted run."""
+    from cmlkernel.pipeline import Cml
+
+    log = real_data / "urg04lx" / "exp1.dat"
+    base = ["run", "--dataset", "urg", str(log), "--max-time", "12", "--no-plot",
+            "--no-progress", "--checkpoint-every", "15"]
+    full = tmp_path / "full"
+    assert main([*base, "--out", str(full)]) == 0
+    assert not (full / "checkpoint.pkl").exists()
+
+    real_step = Cml.step
+
+    def interrupted(self, *a, **kw):
+        if self.step_index == 67:
+            raise KeyboardInterrupt
+        return real_step(self, *a, **kw)
+
+    out = tmp_path / "resumed"
+    monkeypatch.setattr(Cml, "step", interrupted)
+    assert main([*base, "--out", str(out)]) == 130
+    assert (out / "checkpoint.pkl").is_file() and not (out / "summary.json").exists()
+    monkeypatch.setattr(Cml, "step", real_step)
+    assert main([*base, "--out", str(out), "--resume"]) == 0
+    assert not (out / "checkpoint.pkl").exists()
+    assert (out / "trajectory.tum").read_bytes() == (full / "trajectory.tum").read_bytes()
+    a = json.loads((full / "summary.json").read_text())
+    b = json.loads((out / "summary.json").read_text())
+    assert a["steps"] > 60 and a["resumed_from_step"] == 0
+    assert b["resumed_from_step"] == 60  # checkpoints after steps 15, 30, 45, 60
+    assert _comparable(a) == _comparable(b)
+    capsys.readouterr()
+    # a checkpoint of another run is refused
+    other = tmp_path / "other"
+    monkeypatch.setattr(Cml, "step", interrupted)
+    assert main([*base, "--out", str(other)]) == 130
+    monkeypatch.setattr(Cml, "step", real_step)
+    capsys.readouterr()
+    assert main([*base[:5], "11", *base[6:], "--out", str(other), "--resume"]) == 2
+    assert "other inputs or configuration" in one_error_line(capsys, "run")
+    assert main([*base, "--out", str(tmp_path / "none"), "--resume"]) == 2
+    assert "no checkpoint" in one_error_line(capsys, "run")

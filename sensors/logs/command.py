@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import math
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -41,6 +42,7 @@ from numpy.typing import NDArray
 from scipy.linalg import cho_factor, cho_solve
 
 from cmlkernel import geometry as geo
+from cmlkernel.checkpoint import CHECKPOINT_NAME, Checkpointer
 from cmlkernel.config import from_mapping, read_mapping, save_yaml
 from cmlkernel.ekf import motion_increment
 from cmlkernel.errors import CmlError, ConfigError, DataFormatError, NoEventsError
@@ -507,6 +509,7 @@ def run_events(
     start_from_truth: bool = False,
     progress: bool = False,
     parameters: Sequence[ParameterSpec] = (),
+    checkpoint: Checkpointer | None = None,
 ) -> RunResult:
     """Run CML over an event stream.
 
@@ -522,6 +525,9 @@ def run_events(
         progress: show a progress bar (log seconds).
         parameters: model parameters added to the state when the filter starts; motion
             events' extra Jacobians keyed by their names are re-keyed to them.
+        checkpoint: saves the loop's state every N steps and, when resuming, restores it
+            and skips the events it had consumed (:mod:`cmlkernel.checkpoint`); the
+            resumed run's results are identical to an uninterrupted run's.
 
     Returns:
         The :class:`RunResult`.
@@ -569,7 +575,15 @@ def run_events(
                 walks[eid] = np.asarray(spec.random_walk, dtype=float)
         return c
 
+    consumed = 0
+    resumed = checkpoint.restore() if checkpoint is not None else None
+    if resumed is not None:
+        (init, cml, acc, times, poses, t_truth, est_truth, truth, nees, t_fix, est_fix, fix_xy,
+         fix_jump, pairs, t_first, t_end, last_step, ids, walks, t_state) = resumed.state
+        consumed = resumed.events
+        events = itertools.islice(events, consumed, None)
     for ev in events:
+        consumed += 1
         t = float(ev.time)
         if t_first is None:
             t_first = t_shown = t
@@ -625,6 +639,10 @@ def run_events(
             pairs.append((pr.measurement.label, label))
         times.append(t)
         poses.append(s.robot.copy())
+        if checkpoint is not None and checkpoint.due(len(times)):
+            checkpoint.save(consumed, len(times), (
+                init, cml, acc, times, poses, t_truth, est_truth, truth, nees, t_fix, est_fix,
+                fix_xy, fix_jump, pairs, t_first, t_end, last_step, ids, walks, t_state))
     wall = time.perf_counter() - wall0
     cpu = time.process_time() - cpu0
     if bar is not None:
@@ -869,6 +887,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-plot", action="store_true", help="skip map.png")
+    p.add_argument("--checkpoint-every", type=int, default=1000, metavar="N",
+                   help="save the run's state every N steps to DIR/checkpoint.pkl (default "
+                   "1000; 0: never); removed when the run completes")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run from DIR/checkpoint.pkl (same inputs "
+                   "and configuration); the results equal an uninterrupted run's")
     p.add_argument(
         "--smoothing-check",
         action="store_true",
@@ -898,10 +922,15 @@ def run(args: argparse.Namespace) -> int:
     )
     from threadpoolctl import threadpool_limits
 
+    ckpt = Checkpointer(out / CHECKPOINT_NAME, args.checkpoint_every,
+                        run_identity(dataset, cfg, args), resume=args.resume)
     with staged_outputs(out, "run") as folder, threadpool_limits(1):  # small matrices
         stage = folder.path
         save_yaml(cfg, stage / "config.yaml")
-        summary, res, extras = execute(dataset, cfg, args)
+        folder.final.mkdir(parents=True, exist_ok=True)  # the checkpoint is kept in DIR
+        summary, res, extras = execute(dataset, cfg, args, ckpt)
+        summary["checkpoints_written"] = ckpt.saved
+        summary["resumed_from_step"] = ckpt.resumed_steps
         write_tum(stage / "trajectory.tum", res.times, res.poses)
         if res.truth_times.size:
             write_tum(stage / "trajectory_reference.tum", res.truth_times, res.truth_poses)
@@ -913,9 +942,23 @@ def run(args: argparse.Namespace) -> int:
             summary["smoothing"] = smoothing_figures(dataset, res, stage, args,
                                                      extras.get("landmark_truth"))
         write_json(stage / "summary.json", summary)
+    ckpt.remove()  # the run is complete
     print(format_summary(summary))
     print(f"outputs in {out}/")
     return 0
+
+
+def run_identity(dataset: Dataset, cfg: Any, args: argparse.Namespace) -> dict[str, Any]:
+    """What makes a ``cml run`` the same run (its checkpoint fingerprint): the dataset,
+    the input file or folder (path, size and modification time), the robot, the reader
+    mode and the resolved configuration."""
+    from cmlkernel.config import to_mapping
+
+    src = args.file if args.file is not None else resolve_data_dir(args.data_dir)
+    st = Path(src).stat()
+    return {"dataset": dataset.value, "input": str(Path(src).resolve()), "size": st.st_size,
+            "mtime_ns": st.st_mtime_ns, "robot": args.robot,
+            "skip_bad_lines": bool(args.skip_bad_lines), "config": to_mapping(cfg)}
 
 
 def smoothing_figures(
@@ -969,7 +1012,7 @@ def _replace_run(cfg: Any, **kw: Any) -> Any:
 
 
 def execute(
-    dataset: Dataset, cfg: Any, args: argparse.Namespace
+    dataset: Dataset, cfg: Any, args: argparse.Namespace, checkpoint: Checkpointer | None = None
 ) -> tuple[dict[str, Any], RunResult, dict[str, Any]]:
     """Run ``dataset`` with ``cfg``; returns the summary, the result and plot extras.
 
@@ -978,7 +1021,7 @@ def execute(
             a file of another format), naming the file and the format expected.
     """
     try:
-        return _execute(dataset, cfg, args)
+        return _execute(dataset, cfg, args, checkpoint)
     except NoEventsError:
         where = args.file if dataset in (Dataset.CARMEN, Dataset.URG) else args.data_dir
         raise DataFormatError(f"no {dataset.value} events in this input (expected "
@@ -996,7 +1039,7 @@ EXPECTED_FORMAT: dict[Dataset, str] = {
 
 
 def _execute(
-    dataset: Dataset, cfg: Any, args: argparse.Namespace
+    dataset: Dataset, cfg: Any, args: argparse.Namespace, checkpoint: Checkpointer | None
 ) -> tuple[dict[str, Any], RunResult, dict[str, Any]]:
     progress = not getattr(args, "no_progress", False)
     skip = bool(getattr(args, "skip_bad_lines", False))
@@ -1005,7 +1048,7 @@ def _execute(
         vp = VictoriaParkReader(resolve_data_dir(args.data_dir), cfg.reader, skip)
         params = steer_bias_parameters(cfg.reader.steer_bias)
         res = run_events(vp.events(), cfg.filter, cfg.run, _detections, progress=progress,
-                         parameters=params)
+                         parameters=params, checkpoint=checkpoint)
         res.reader_stats = vp.stats.as_dict()
         summary = base_summary(dataset, res) | gps_figures(res) | parameter_figures(res)
         extras["fixes"] = res.fix_xy
@@ -1014,7 +1057,8 @@ def _execute(
             raise ConfigError("--robot N is required for the utias dataset", "robot")
         ut = UtiasReader(args.robot, resolve_data_dir(args.data_dir), cfg.reader, skip)
         res = run_events(
-            ut.events(), cfg.filter, cfg.run, _detections, start_from_truth=True, progress=progress
+            ut.events(), cfg.filter, cfg.run, _detections, start_from_truth=True, progress=progress,
+            checkpoint=checkpoint,
         )
         res.reader_stats = ut.stats.as_dict()
         lm = {s: l.xy for s, l in ut.landmarks.items()}
@@ -1049,6 +1093,7 @@ def _execute(
             of,
             progress=progress,
             start_from_truth=dataset is Dataset.CARMEN and cfg.reader.laser_pose_is_truth,
+            checkpoint=checkpoint,
         )
         res.reader_stats = reader.stats.as_dict()
         summary = (
