@@ -65,6 +65,8 @@ class Registry:
         return deco
 
     def get(self, name: str, key: str) -> type:
+        if not isinstance(name, str):
+            raise ConfigError(f"expected a {self.what} type name, got {_short(name)}", key)
         if name not in self._types:
             known = ", ".join(sorted(self._types))
             raise ConfigError(f"unknown {self.what} type {name!r} (known: {known})", key)

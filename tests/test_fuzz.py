@@ -96,3 +96,18 @@ def test_record_loader_refuses_bad_steps(work, tmp_path_factory, line):
 
     with pytest.raises(DataFormatError, match=rf"{path}:2: bad step record"):
         RunRecord.load(path)
+
+
+@pytest.mark.parametrize("patch", [
+    {"sensors": [{"type": {}}]}, {"sensors": [{"type": [1]}]}, {"seed": {}},
+    {"world": {"changes": [{"step": {}, "action": "move", "id": "box", "by": [1, 0]}]}},
+    {"world": {"polygons": [{"id": [], "points": [[0, 0], [1, 0], [1, 1]]}]}},
+    {"filter": {"association": {}}}, {"filter": {"linearization": []}},
+])
+def test_scenario_loader_found_cases(work, patch):
+    """Inputs the deep profile found or that sit next to them: unhashable values where a
+    name is expected."""
+    import yaml
+
+    data = {**ft.SMALL_SCENARIO, **patch}
+    assert ft.scenario_target(work, yaml.safe_dump(data).encode()) == "refused"

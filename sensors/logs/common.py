@@ -352,7 +352,8 @@ class LineSource:
                 after = f"after line {lineno}" if lineno else "before the first line"
                 message = f"compressed data truncated or corrupt {after} ({e})"
                 if not self.skip_bad_lines:
-                    raise DataFormatError(message, str(self.path), lineno or None) from None
+                    raise DataFormatError(f"{message}; --skip-bad-lines reads the log up to "
+                                          "there", str(self.path), lineno or None) from None
                 self.stats.add(Reason.TRUNCATED)
                 _log.warning("%s: %s; the log ends there", self.path, message)
 
