@@ -21,7 +21,6 @@ thread.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from collections import Counter

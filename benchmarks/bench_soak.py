@@ -10,12 +10,12 @@ about 160 laps) with a range-bearing sensor at every step; the filter
 (:class:`cmlkernel.pipeline.Cml`, no run record: a record grows with the run by design)
 maps the landmarks in the first lap and then re-observes them for the rest of the run.
 Every block of ``--block`` steps the script prints the resident memory (RSS, from
-``/proc/self/statm``), the Python heap in use (with ``--trace-heap``), and the median and 95th percentile
-step time, wall (``perf_counter``) and CPU (``process_time``); at the end the slowest
-block's median as a ratio to the first block's, and the median CPU step time as a ratio to
-the covariance-update floor
-measured in the same run (``scipy.linalg.blas.dsyrk`` in place on the lower triangle of a
-state-sized matrix with one update's rank). BLAS is pinned to one thread.
+``/proc/self/statm``), the Python heap in use (with ``--trace-heap``) and the median and
+95th percentile step time, wall (``perf_counter``) and CPU (``process_time``); at the end,
+the slowest block's median as a ratio to the first block's, and the last block's median
+CPU step time as a ratio to the covariance-update floor measured in the same run
+(``scipy.linalg.blas.dsyrk`` in place on the lower triangle of a state-sized matrix with
+one update's rank). BLAS is pinned to one thread.
 
 Flat means: RSS of the last block within 5 % (or 2 MB) of the second block's, step time
 medians of every block within 25 % of the first block's. The script exits 1 when not.

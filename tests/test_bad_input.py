@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import errno
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -17,20 +16,12 @@ import yaml
 from cmlkernel import cli
 from cmlkernel.cli import main
 from cmlkernel.outputs import MANIFEST, safe_name, staged_outputs
+from tests.test_cli import SMALL
 
 FIXTURES = Path(__file__).parent / "fixtures" / "logs"
 CARMEN = FIXTURES / "carmen" / "small.log"
 URG = FIXTURES / "urg" / "small.dat"
 
-SMALL = {
-    "name": "small",
-    "seed": 3,
-    "world": {"landmarks": [[5, 3], [10, -3], [15, 4], [20, -2], [12, 8], [3, -5]]},
-    "trajectory": {"waypoints": [[0, 0], [20, 0], [20, 6], [0, 6]], "speed": 2.0, "loops": 1,
-                   "dt": 0.1, "switch_distance": 1.5},
-    "sensors": [{"type": "range_bearing", "max_range": 12.0, "fov_deg": 180, "rate_hz": 5,
-                 "sigma_range": 0.1, "sigma_bearing_deg": 1.0}],
-}
 
 LAB = Path(__file__).parents[1] / "benchmarks" / "scenarios" / "lab_quasi_static_fast.yaml"
 
