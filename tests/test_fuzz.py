@@ -111,3 +111,13 @@ def test_scenario_loader_found_cases(work, patch):
 
     data = {**ft.SMALL_SCENARIO, **patch}
     assert ft.scenario_target(work, yaml.safe_dump(data).encode()) == "refused"
+
+
+@pytest.mark.parametrize("value", ["inf", "nan", "-inf", "1e999"])
+def test_carmen_param_must_be_finite(work, value):
+    """A laser offset of ``inf`` in a PARAM line made scans with a non-finite sensor pose
+    (found by the deep profile): now a bad line."""
+    text = ft._seed(ft.LOG_SEEDS["carmen"]).replace(
+        b"robot_frontlaser_offset 0.1", b"robot_frontlaser_offset " + value.encode())
+    assert ft.log_target(work, "carmen", text, False) == "refused"
+    assert ft.log_target(work, "carmen", text, True) == "ok"

@@ -129,6 +129,10 @@ def flaser_angles(n: int, fov: float | None = None) -> Array:
     return np.asarray(-0.5 * span + res * np.arange(n), dtype=float)
 
 
+#: the PARAM values the reader uses: numbers, checked when their line is read
+NUMERIC_PARAMS = frozenset({"robot_frontlaser_offset", "robot_rearlaser_offset",
+                            "robot_front_laser_max", "robot_rear_laser_max"})
+
 #: what a CARMEN message type looks like (``ODOM``, ``ROBOTLASER1``, ``NEFF``)
 MESSAGE_TYPE = re.compile(r"[A-Z][A-Z0-9_]{0,39}")
 
@@ -265,6 +269,10 @@ class CarmenReader:
     def _param_line(self, tk: list[str]) -> None:
         if len(tk) < 3:
             raise BadLine("PARAM: expected a name and a value")
+        if tk[1] in NUMERIC_PARAMS:
+            value = floats(tk, 2, 1, f"PARAM {tk[1]}")  # finite, or a bad line
+            if tk[1].endswith("_max") and not value[0] > 0:
+                raise BadLine(f"PARAM {tk[1]}: must be > 0, got {tk[2]}")
         self.params[tk[1]] = tk[2]
 
     # ------------------------------------------------------------------ stream
