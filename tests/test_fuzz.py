@@ -121,3 +121,15 @@ def test_carmen_param_must_be_finite(work, value):
         b"robot_frontlaser_offset 0.1", b"robot_frontlaser_offset " + value.encode())
     assert ft.log_target(work, "carmen", text, False) == "refused"
     assert ft.log_target(work, "carmen", text, True) == "ok"
+
+
+def test_urg_ticks_too_far_apart_are_a_bad_line(work):
+    """Encoder ticks whose difference overflows the increment gave an odometry error that
+    named no file (found by the deep profile): now a bad line."""
+    lines = ft._seed(ft.LOG_SEEDS["urg"]).split(b"\n")
+    tok = lines[1].split(b" ")
+    tok[2] = tok[3] = b"1" + b"0" * 300
+    lines[1] = b" ".join(tok)
+    text = b"\n".join(lines)
+    assert ft.log_target(work, "urg", text, False) == "refused"
+    assert ft.log_target(work, "urg", text, True) == "ok"

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from cmlkernel import geometry as geo
-from cmlkernel.errors import ConfigError
+from cmlkernel.errors import CmlError, ConfigError
 from cmlkernel.types import Odometry
 from sensors.laser import RangeNoise, Scan
 from sensors.logs.common import (
@@ -169,7 +169,12 @@ class UrgReader:
                 continue
             if prev is not None:
                 delta, cov = wheel_increment((left - prev[0]) * mpt, (right - prev[1]) * mpt, cfg)
-                yield Odometry(delta=delta, cov=cov, time=t)
+                try:
+                    odometry = Odometry(delta=delta, cov=cov, time=t)
+                except CmlError as e:  # ticks so far apart the increment is not a number
+                    src.fail(f"encoder ticks give no valid increment ({e})", lineno)
+                    continue
+                yield odometry
             prev = (left, right)
             yield Scan(
                 time=t,
