@@ -133,3 +133,19 @@ def test_urg_ticks_too_far_apart_are_a_bad_line(work):
     text = b"\n".join(lines)
     assert ft.log_target(work, "urg", text, False) == "refused"
     assert ft.log_target(work, "urg", text, True) == "ok"
+
+
+@pytest.mark.parametrize("reader,line,value", [
+    ("utias", 2, b"1e308"), ("utias", 2, b"-1e200"), ("utias_measurements", 2, b"1e308"),
+])
+def test_utias_values_out_of_range_are_bad_lines(work, reader, line, value):
+    """A speed or range of 1e308 overflowed the noise model (an infinite covariance; an
+    OverflowError) (found by the deep profile): now a bad line naming file and line."""
+    lines = ft._seed(ft.LOG_SEEDS[reader]).split(b"\n")
+    k = next(i for i, ln in enumerate(lines) if ln.strip() and not ln.startswith(b"#"))
+    tok = lines[k].split()
+    tok[line] = value
+    lines[k] = b" ".join(tok)
+    text = b"\n".join(lines)
+    assert ft.log_target(work, reader, text, False) == "refused"
+    assert ft.log_target(work, reader, text, True) == "ok"

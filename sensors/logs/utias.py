@@ -27,6 +27,7 @@ Events, in time order:
 from __future__ import annotations
 
 import itertools
+import math
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -298,6 +299,9 @@ class UtiasReader:
         clock = Clock(src)
         cfg = self.config
         for lineno, v in src.records(lambda tk: floats(tk, 0, 3, "t v omega")):
+            if not math.isfinite(v[1] * v[1] + v[2] * v[2]):  # the noise model squares them
+                src.fail(f"speed {v[1]:g} or turn rate {v[2]:g} out of range", lineno)
+                continue
             if clock.check(float(v[0]), lineno) is not None:
                 yield (
                     float(v[0]) + cfg.odometry_lag,
@@ -342,6 +346,10 @@ class UtiasReader:
             if r > cfg.max_range:
                 self.stats.add("out_of_range")
                 continue
+            sigma_r = cfg.sigma_range + cfg.range_fraction * r
+            if not math.isfinite(sigma_r * sigma_r):
+                src.fail(f"range {r:g} out of range", lineno)
+                continue
             subject = self.barcodes.get(barcode)
             if subject is None:
                 self.stats.add(Reason.UNKNOWN_BARCODE)
@@ -356,7 +364,7 @@ class UtiasReader:
                     Measurement,
                     kind=MeasurementKind.RANGE_BEARING,
                     z=np.array([r, float(geo.wrap_angle(b))]),
-                    R=np.diag([(cfg.sigma_range + cfg.range_fraction * r) ** 2, var_b]),
+                    R=np.diag([sigma_r * sigma_r, var_b]),
                     time=t,
                     sensor=sensor,
                     attrs={"barcode": barcode},
