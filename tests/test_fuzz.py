@@ -149,3 +149,14 @@ def test_utias_values_out_of_range_are_bad_lines(work, reader, line, value):
     text = b"\n".join(lines)
     assert ft.log_target(work, reader, text, False) == "refused"
     assert ft.log_target(work, reader, text, True) == "ok"
+
+
+@pytest.mark.parametrize("text", [
+    b"     1.000      2.000     0.0000\n     1.000      2.000     0.0000\n",
+    b"     1.000   1e308     0.0000\n     1.025      2.000     0.0000\n     1.050  2.0  0.1\n",
+])
+def test_victoria_park_inputs_found_cases(work, text):
+    """Two inputs at one time stamp (an IndexError of an empty block) and a speed that
+    overflows the increments (found by the deep profile)."""
+    assert ft.log_target(work, "victoria_park", text, False) in ("ok", "refused")
+    assert ft.log_target(work, "victoria_park", text, True) == "ok"

@@ -321,6 +321,9 @@ class VictoriaParkReader:
         src = self._source("inputs.dat")
         clock = Clock(src)
         for lineno, v in src.records(lambda tk: floats(tk, 0, 3, "t speed steering")):
+            if not math.isfinite(v[1] * v[1] + v[2] * v[2]):  # the noise model squares them
+                src.fail(f"speed {v[1]:g} or steering {v[2]:g} out of range", lineno)
+                continue
             if len(v) and clock.check(float(v[0]), lineno) is not None:
                 yield float(v[0]), float(v[1]), float(v[2])
 
@@ -403,6 +406,8 @@ class VictoriaParkReader:
                 nxt = next(cuts, None)
             bounds = np.union1d(times, inside)
             h = np.diff(bounds)
+            if h.size == 0:  # every input of the block at one time stamp: no motion
+                continue
             i = np.searchsorted(times, bounds[:-1], side="right") - 1
             T = times[1:] - times[:-1]
             u = h[:, None] * rate[i]
