@@ -159,7 +159,7 @@ class RunRecord:
                                                      f["cov"], f.get("label"))
                                      for f in head.get("final_map", [])])
                 _check_header(rec)
-            except (KeyError, ValueError, TypeError, AttributeError) as e:
+            except _MALFORMED as e:
                 raise DataFormatError(f"bad record header: {_reason(e)}", str(path), 1) from None
             for no, line in lines:
                 if not line.strip():
@@ -167,7 +167,7 @@ class RunRecord:
                 try:
                     step = _step_from_json(_json_line(line))
                     _check_step(step)
-                except (KeyError, ValueError, TypeError, AttributeError) as e:
+                except _MALFORMED as e:
                     raise DataFormatError(f"bad step record: {_reason(e)}", str(path),
                                           no) from None
                 rec.steps.append(step)
@@ -175,6 +175,10 @@ class RunRecord:
 
     def __iter__(self) -> Iterator[StepRecord]:
         return iter(self.steps)
+
+
+#: what malformed record data raises while it is converted
+_MALFORMED = (KeyError, ValueError, TypeError, AttributeError, OverflowError)
 
 
 def _json_line(raw: bytes) -> Any:

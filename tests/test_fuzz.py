@@ -160,3 +160,11 @@ def test_victoria_park_inputs_found_cases(work, text):
     overflows the increments (found by the deep profile)."""
     assert ft.log_target(work, "victoria_park", text, False) in ("ok", "refused")
     assert ft.log_target(work, "victoria_park", text, True) == "ok"
+
+
+def test_record_with_infinite_ids_is_refused(work, tmp_path_factory):
+    """``feature_id: Infinity`` raised an OverflowError (found by the deep profile)."""
+    seed = ft.make_record(tmp_path_factory.mktemp("record"))
+    text = seed.replace(b'"feature_id": 1', b'"feature_id": Infinity', 1)
+    assert text != seed
+    assert ft.record_target(work, text) == "refused"
