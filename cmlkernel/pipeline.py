@@ -25,6 +25,7 @@ from cmlkernel.delayed import DelayedConfig
 from cmlkernel.deletion import DeletionConfig, FeatureDeletion
 from cmlkernel.ekf import Ekf, Linearization, UpdateResult, motion_increment
 from cmlkernel.feature import FeatureType, Initialization, feature_type_for, get_feature_type
+from cmlkernel.health import check_health
 from cmlkernel.record import (
     RecordedFeature,
     RecordedInit,
@@ -70,6 +71,9 @@ class FilterConfig:
         deletion: deletion of features predicted in view and not paired
             (:class:`~cmlkernel.deletion.DeletionConfig`; off by default for known
             association).
+        check_health: after every step, check that the covariance is symmetric positive
+            definite and the mean finite (:func:`cmlkernel.health.check_health`; raises
+            naming the step).
     """
 
     linearization: Linearization = Linearization.STANDARD
@@ -84,6 +88,7 @@ class FilterConfig:
     submaps: SubmapConfig | None = None
     transient: TransientConfig | None = None
     deletion: DeletionConfig = field(default_factory=DeletionConfig)
+    check_health: bool = False
 
     def __post_init__(self) -> None:
         # options built in code may be given as strings: coerce, naming the key when bad
@@ -232,6 +237,8 @@ class Cml:
         paired = {p.feature_id for p in (*hyp.pairings, *batch)}
         self.state.remove(*self.deletion.decide(self.state, measurements, paired, new))
         t.lap("prune")
+        if self.config.check_health:
+            check_health(self.state, self.step_index)
         self._end_record()
         return StepReport(self.step_index, self.time, len(measurements), tuple(hyp.pairings),
                           tuple(new), result, hyp, t.laps, batch)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import errno
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -17,20 +16,12 @@ import yaml
 from cmlkernel import cli
 from cmlkernel.cli import main
 from cmlkernel.outputs import MANIFEST, safe_name, staged_outputs
+from tests.test_cli import SMALL
 
 FIXTURES = Path(__file__).parent / "fixtures" / "logs"
 CARMEN = FIXTURES / "carmen" / "small.log"
 URG = FIXTURES / "urg" / "small.dat"
 
-SMALL = {
-    "name": "small",
-    "seed": 3,
-    "world": {"landmarks": [[5, 3], [10, -3], [15, 4], [20, -2], [12, 8], [3, -5]]},
-    "trajectory": {"waypoints": [[0, 0], [20, 0], [20, 6], [0, 6]], "speed": 2.0, "loops": 1,
-                   "dt": 0.1, "switch_distance": 1.5},
-    "sensors": [{"type": "range_bearing", "max_range": 12.0, "fov_deg": 180, "rate_hz": 5,
-                 "sigma_range": 0.1, "sigma_bearing_deg": 1.0}],
-}
 
 LAB = Path(__file__).parents[1] / "benchmarks" / "scenarios" / "lab_quasi_static_fast.yaml"
 
@@ -273,3 +264,273 @@ def test_failed_run_leaves_nothing(tmp_path, capsys):
     one_error_line(capsys, "run")
     assert not out.exists() or list(out.iterdir()) == []
     assert [p for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _patched(path: str, value) -> dict:
+    import copy
+
+    data = copy.deepcopy(SMALL)
+    d = data
+    keys = path.split(".")
+    for k in keys[:-1]:
+        d = d[int(k)] if k.isdigit() else d[k]
+    d[keys[-1]] = value
+    return data
+
+
+INF = float("inf")
+
+
+@pytest.mark.parametrize("path,value,key,message", [
+    ("trajectory.speed", INF, "trajectory.speed", "must be finite"),
+    ("trajectory.speed", 1.0e9, "trajectory", "a run of 0 steps"),
+    ("trajectory.circle", {"radius": 1e-9}, "trajectory", "a run of 0 steps"),
+    ("trajectory.dt", 1.0e-9, "trajectory", "above the limit of 1,000,000"),
+    ("trajectory.loops", 1.0e12, "trajectory", "above the limit of 1,000,000"),
+    ("world.landmarks", {"random": {"count": 10_000_000, "region": [0, 0, 9, 9]}},
+     "world.landmarks", "10,000,000 landmarks, above the limit of 5,000"),
+    ("world.landmarks", {"random": {"count": 100_000, "region": [0, 0, 9, 9]}},
+     "world.landmarks", "above the limit"),
+    ("sensors.0.clutter", 1.0e7, "sensors[0]", "detections per scan"),
+    ("seed", -1, "seed", "must be >= 0"),
+    ("world.landmarks", [[INF, 5.0]], "world.landmarks[0][0]", "must be finite"),
+    ("world.landmarks", [[float("nan"), 5.0]], "world.landmarks[0][0]", "NaN"),
+    ("sensors.0.sigma_range", INF, "sensors[0].sigma_range", "must be finite"),
+    ("robot", {"sigma_v": -INF}, "robot.sigma_v", "must be finite"),
+    ("world.landmarks", {"grid": 3}, "world.landmarks.grid", "a list or a mapping {random}"),
+    ("world.landmarks", 5, "world.landmarks", "expected a list or a mapping {random}"),
+    ("world.changes", [{"step": 3, "action": "remove", "id": "nope"}], "world.changes[0].id",
+     "no polygon 'nope' at step 3"),
+    ("world.changes", [{"step": 3, "action": "move", "id": "P", "by": [1, 0]}],
+     "world.changes[0].id", "no polygon 'P'"),
+])
+def test_impossible_scenarios_refused_before_running(path, value, key, message, tmp_path,
+                                                     capsys):
+    data = _patched(path, value)
+    if path == "trajectory.circle":
+        data["trajectory"].pop("waypoints")
+        data["trajectory"]["speed"] = 1.0
+    sc = tmp_path / "bad.yaml"
+    sc.write_text(yaml.safe_dump(data))
+    out = tmp_path / "out"
+    assert main(["simulate", str(sc), "--out", str(out), "--no-plot"]) == 2
+    line = one_error_line(capsys, "simulate")
+    assert f"{sc}: {key}" in line and message in line, line
+    assert not out.exists()
+
+
+def test_limits_give_way_to_force(tmp_path, capsys):
+    data = _patched("sensors.0.clutter", 2500.0)
+    data["trajectory"]["max_steps"] = 3
+    sc = tmp_path / "clutter.yaml"
+    sc.write_text(yaml.safe_dump(data))
+    assert main(["simulate", str(sc), "--out", str(tmp_path / "a"), "--no-plot"]) == 2
+    assert "--force" in one_error_line(capsys, "simulate")
+    assert main(["simulate", str(sc), "--out", str(tmp_path / "b"), "--no-plot",
+                 "--force"]) == 0
+    assert json.loads((tmp_path / "b" / "summary.json").read_text())["steps"] >= 1
+
+
+def test_yaml_numbers_and_duplicated_keys(tmp_path, capsys):
+    text = yaml.safe_dump(SMALL).replace("speed: 2.0", "speed: 2.0e0")
+    sc = tmp_path / "exp.yaml"
+    sc.write_text(text.replace("dt: 0.1", "dt: 1.0e-1"))
+    from sensors.sim.scenario import load_scenario
+
+    s = load_scenario(sc)
+    assert s.trajectory.speed == 2.0 and s.trajectory.dt == 0.1
+    sc.write_text(text + "seed: 4\n")
+    assert main(["simulate", str(sc), "--no-plot", "--out", str(tmp_path / "o")]) == 2
+    line = one_error_line(capsys, "simulate")
+    assert "duplicated key 'seed'" in line and str(sc) in line
+
+
+@pytest.mark.parametrize("argv,flag", [
+    (["simulate", "{sc}", "--seed", "-1"], "--seed"),
+    (["nees", "{sc}", "--seed", "-3", "--runs", "2"], "--seed"),
+    (["nees", "{sc}", "--runs", "1000000000"], "--runs"),
+    (["run", "--dataset", "carmen", str(CARMEN), "--max-time", "nan"], "--max-time"),
+    (["run", "--dataset", "carmen", str(CARMEN), "--max-time", "-1"], "--max-time"),
+    (["run", "--dataset", "carmen", str(CARMEN), "--smoothing-check", "--robust", "huber",
+      "--robust-threshold", "inf"], "--robust-threshold"),
+    (["simulate", "{sc}", "--smoothing-check", "--robust", "huber", "--robust-threshold",
+      "-1"], "--robust-threshold"),
+    (["cross-check", "{rec}", "--robust", "huber", "--robust-threshold", "nan"],
+     "--robust-threshold"),
+    (["bench", "--scenarios", "{suite}", "--runs", "100000"], "--runs"),
+])
+def test_impossible_options_refused_up_front(argv, flag, inputs, tmp_path, capsys,
+                                             monkeypatch):
+    import sensors.sim.run as sim_run
+
+    def no_run(*a, **kw):
+        raise AssertionError("ran")
+
+    monkeypatch.setattr(sim_run, "simulate", no_run)
+    subs = {"{sc}": str(inputs["scenario"]), "{rec}": str(inputs["record"]),
+            "{suite}": str(inputs["suite"])}
+    out = tmp_path / "out"
+    argv = [subs.get(a, a) for a in argv] + ["--out", str(out)]
+    assert main(argv) == 2
+    line = one_error_line(capsys, argv[0])
+    assert flag in line, line
+    assert not out.exists()
+
+
+def test_wrong_format_and_empty_logs_name_file_and_format(tmp_path, capsys):
+    empty = tmp_path / "empty.log"
+    empty.write_text("")
+    assert main(["run", "--dataset", "carmen", str(empty), "--out", str(tmp_path / "o"),
+                 "--no-progress"]) == 2
+    line = one_error_line(capsys, "run")
+    assert str(empty) in line and "CARMEN log" in line
+    assert main(["run", "--dataset", "carmen", str(URG), "--out", str(tmp_path / "o"),
+                 "--no-progress"]) == 2
+    line = one_error_line(capsys, "run")
+    assert str(URG) in line and "not a CARMEN message type" in line
+
+
+# ----------------------------------------------------------------------------- readers
+
+
+def test_truncated_gzip_names_the_last_line(tmp_path, capsys, caplog):
+    import gzip
+
+    text = CARMEN.read_text() * 40
+    data = gzip.compress(text.encode())
+    cut = tmp_path / "cut.log.gz"
+    cut.write_bytes(data[: len(data) // 2])
+    assert main(["run", "--dataset", "carmen", str(cut), "--out", str(tmp_path / "o"),
+                 "--no-progress", "--no-plot"]) == 2
+    line = one_error_line(capsys, "run")
+    assert f"{cut}:" in line and "truncated" in line
+    last = int(line.split(f"{cut}:")[1].split(":")[0])
+    assert 0 < last < text.count("\n")
+    out = tmp_path / "skip"
+    assert main(["run", "--dataset", "carmen", str(cut), "--out", str(out), "--no-progress",
+                 "--no-plot", "--skip-bad-lines"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["reader"]["counts"]["truncated"] == 1
+    assert any("the log ends there" in r.getMessage() for r in caplog.records)
+
+
+def test_line_of_random_bytes_is_a_bad_line(tmp_path, capsys):
+    lines = CARMEN.read_bytes().splitlines(keepends=True)
+    junk = bytes([0xC3, 0x28, 0x9F, 0x80, 0x41, 0x01, 0xFE]) + b" 1 2\n"
+    bad = tmp_path / "junk.log"
+    bad.write_bytes(b"".join(lines[:3]) + junk + b"".join(lines[3:]))
+    assert main(["run", "--dataset", "carmen", str(bad), "--out", str(tmp_path / "o"),
+                 "--no-progress", "--no-plot"]) == 2
+    line = one_error_line(capsys, "run")
+    assert f"{bad}:4:" in line and "not a line of text" in line
+    out = tmp_path / "skip"
+    assert main(["run", "--dataset", "carmen", str(bad), "--out", str(out), "--no-progress",
+                 "--no-plot", "--skip-bad-lines"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    counts = summary["reader"]["counts"]
+    assert counts["bad_line"] == 1
+    assert all(k.isascii() and k.isprintable() for k in counts), counts
+
+
+# ----------------------------------------------------------------------------- long runs
+
+
+def test_check_health_passes_a_good_run_and_names_the_step_of_a_bad_one(tmp_path, capsys,
+                                                                        monkeypatch):
+    import numpy as np
+
+    from cmlkernel.errors import HealthError
+    from cmlkernel.health import check_health
+    from cmlkernel.pipeline import Cml
+
+    data = {**SMALL, "filter": {"check_health": True}}
+    sc = tmp_path / "healthy.yaml"
+    sc.write_text(yaml.safe_dump(data))
+    assert main(["simulate", str(sc), "--out", str(tmp_path / "ok"), "--no-plot"]) == 0
+    capsys.readouterr()
+
+    real_step = Cml.step
+
+    def corrupting_step(self, *a, **kw):  # a covariance update gone wrong at step 7
+        if self.step_index == 6:
+            self.state.cov[0, 0] = -1.0
+        return real_step(self, *a, **kw)
+
+    monkeypatch.setattr(Cml, "step", corrupting_step)
+    out = tmp_path / "bad"
+    assert main(["simulate", str(sc), "--out", str(out), "--no-plot"]) == 2
+    line = one_error_line(capsys, "simulate")
+    assert "step 7: state covariance is not positive definite" in line, line
+    assert not out.exists()
+
+    from cmlkernel.state import State
+
+    s = State(np.zeros(3), np.eye(3) * 0.01)
+    check_health(s, 1)
+    s.cov[0, 1] = 1e-3  # asymmetric
+    with pytest.raises(HealthError, match="step 2: .* not symmetric"):
+        check_health(s, 2)
+    s.cov[0, 1] = 0.0
+    s.mean[1] = np.nan
+    with pytest.raises(HealthError, match="step 3: .* non-finite"):
+        check_health(s, 3)
+
+
+#: summary keys that differ between any two runs (timings) or say how the run went
+NOT_RESULTS = {"processing_s", "processing_cpu_s", "realtime_factor", "realtime_factor_cpu",
+               "checkpoints_written", "resumed_from_step"}
+
+
+def _comparable(summary: dict) -> dict:
+    assert {"n_features_mapped", "n_pairings", "reader", "odometry_counts"} <= set(summary)
+    return {k: v for k, v in summary.items() if k not in NOT_RESULTS}
+
+
+def test_interrupted_run_resumes_to_identical_results(real_data, tmp_path, capsys,
+                                                      monkeypatch):
+    """cml run checkpoints every N steps; a run interrupted after its 4th checkpoint and
+    resumed with --resume gives the same trajectory, map figures and reader counts as an
+    uninterrupted run."""
+    from cmlkernel.pipeline import Cml
+
+    log = real_data / "urg04lx" / "exp1.dat"
+    base = ["run", "--dataset", "urg", str(log), "--max-time", "12", "--no-plot",
+            "--no-progress", "--checkpoint-every", "15"]
+    full = tmp_path / "full"
+    assert main([*base, "--out", str(full)]) == 0
+    assert not (full / "checkpoint.pkl").exists()
+
+    real_step = Cml.step
+
+    def interrupted(self, *a, **kw):
+        if self.step_index == 67:
+            raise KeyboardInterrupt
+        return real_step(self, *a, **kw)
+
+    out = tmp_path / "resumed"
+    monkeypatch.setattr(Cml, "step", interrupted)
+    assert main([*base, "--out", str(out)]) == 130
+    assert (out / "checkpoint.pkl").is_file() and not (out / "summary.json").exists()
+    monkeypatch.setattr(Cml, "step", real_step)
+    assert main([*base, "--out", str(out), "--resume"]) == 0
+    assert not (out / "checkpoint.pkl").exists()
+    assert (out / "trajectory.tum").read_bytes() == (full / "trajectory.tum").read_bytes()
+    a = json.loads((full / "summary.json").read_text())
+    b = json.loads((out / "summary.json").read_text())
+    assert a["steps"] > 60 and a["resumed_from_step"] == 0
+    assert b["resumed_from_step"] == 60  # checkpoints after steps 15, 30, 45, 60
+    assert _comparable(a) == _comparable(b)
+    capsys.readouterr()
+    # a checkpoint of another run is refused
+    other = tmp_path / "other"
+    monkeypatch.setattr(Cml, "step", interrupted)
+    assert main([*base, "--out", str(other)]) == 130
+    monkeypatch.setattr(Cml, "step", real_step)
+    capsys.readouterr()
+    assert main([*base[:5], "11", *base[6:], "--out", str(other), "--resume"]) == 2
+    assert "other inputs or configuration" in one_error_line(capsys, "run")
+    assert main([*base, "--out", str(tmp_path / "none"), "--resume"]) == 2
+    assert "no checkpoint" in one_error_line(capsys, "run")

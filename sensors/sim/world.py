@@ -19,6 +19,7 @@ from sensors.sim.generator import (  # noqa: F401  (RandomLandmarks: part of the
     RoomsConfig,
 )
 from sensors.sim.people import PeopleConfig
+from sensors.sim.limits import check_changes
 
 Array = NDArray[np.float64]
 
@@ -79,6 +80,7 @@ class WorldConfig:
             require(p[2] > 0, f"pillars[{i}]", f"radius must be > 0, got {p[2]}")
         ids = [p.id for p in self.polygons]
         require(len(ids) == len(set(ids)), "polygons", "polygon ids must be unique")
+        check_changes(ids, self.changes)
 
 
 @dataclass
