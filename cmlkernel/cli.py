@@ -29,6 +29,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                   "scan-matching baseline (distance transform + simplex, ICP) on a log"),
     "regions": ("sensors.regions_command",
                 "stochastic obstacle-region map of a quasi-static scenario (paper 000)"),
+    "explore": ("sensors.sim.explore_command",
+                "explore a scenario's path, then return to the start on the CML estimate"),
 }
 
 

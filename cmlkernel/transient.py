@@ -26,6 +26,7 @@ The counts (``transient_candidates``, ``transient_confirmed``, ``transient_refus
 
 from __future__ import annotations
 
+import dataclasses
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -127,6 +128,7 @@ class ConfirmingInitializer:
         if self.config.confirm_views <= 1:
             return list(self.inner.initialize(cml, measurements, indices))
         confirmed: list[int] = []
+        relabel: dict[int, int] = {}
         used: set[int] = set()
         for i in indices:
             m = measurements[i]
@@ -150,10 +152,15 @@ class ConfirmingInitializer:
             if (not cand.moving and cand.views >= self.config.confirm_views
                     and cand.t_last - cand.t_first >= self.config.confirm_time_s):
                 confirmed.append(i)
+                if cand.label is not None and cand.label != m.label:
+                    relabel[i] = cand.label
                 self.candidates.remove(cand)
                 self.n_confirmed += 1
         if not confirmed:
             return []
+        if relabel:  # a feature carries the label most of its views carried
+            measurements = [dataclasses.replace(m, label=relabel[j]) if j in relabel else m
+                            for j, m in enumerate(measurements)]
         return list(self.inner.initialize(cml, measurements, confirmed))
 
     def _match(self, ft: Any, x: Array, C: Array, pos: Array, now: float,

@@ -9,7 +9,8 @@ Scenario key ``world.people``::
 With ``count``, each person walks at its own constant speed (drawn uniformly from ``speed``,
 m/s) from one random point of ``region`` (``[xmin, ymin, xmax, ymax]``, m; default: the
 walls' bounding box shrunk by ``margin``) to the next, forever; its radius is drawn from
-``radius`` (m). With ``paths``, each person walks its own closed polyline at its speed.
+``radius`` (m); walkers go round the pillars (no leg passes within 0.1 m of one). With
+``paths``, each person walks its own closed polyline at its speed.
 People are not obstacles of the robot and do not avoid each other; they are discs the
 laser's rays hit (:meth:`People.circles`), so they show up in scans and hide what is
 behind them. Person ``i`` carries the label ``PERSON_LABEL_BASE + i`` (see
@@ -128,8 +129,11 @@ class People:
         bounds: ``[xmin, ymin, xmax, ymax]`` (m) of the world, for the default region.
     """
 
-    def __init__(self, config: PeopleConfig, bounds: tuple[float, float, float, float]):
+    def __init__(self, config: PeopleConfig, bounds: tuple[float, float, float, float],
+                 obstacles: Array | None = None):
         self.config = config
+        obs = np.zeros((0, 3)) if obstacles is None else np.asarray(obstacles,
+                                                                      float).reshape(-1, 3)
         rng = np.random.default_rng(config.seed)
         if config.region is not None:
             x0, y0, x1, y1 = config.region
@@ -144,11 +148,23 @@ class People:
         for _ in range(config.count):
             walker_rng = np.random.default_rng(rng.integers(2**63))
 
-            def draw(n: int, g: np.random.Generator = walker_rng) -> Array:
-                return np.column_stack([g.uniform(x0, x1, n), g.uniform(y0, y1, n)])
+            radius = float(rng.uniform(lo_r, hi_r))
+            speed = float(rng.uniform(lo_v, hi_v))
+            state = {"last": None}
 
-            self.walkers.append(_Walker(draw(64), float(rng.uniform(lo_v, hi_v)),
-                                        float(rng.uniform(lo_r, hi_r)), draw))
+            def draw(n: int, g: np.random.Generator = walker_rng, r: float = radius,
+                     st: dict = state) -> Array:  # type: ignore[type-arg]
+                out: list[Array] = []
+                for _ in range(1000 * n):
+                    p = np.array([g.uniform(x0, x1), g.uniform(y0, y1)])
+                    if st["last"] is None or _clear(st["last"], p, obs, r + 0.1):
+                        out.append(p)
+                        st["last"] = p
+                        if len(out) == n:
+                            break
+                return np.array(out).reshape(-1, 2)
+
+            self.walkers.append(_Walker(draw(64), speed, radius, draw))
         for p in config.paths:
             pts = np.asarray(p.waypoints, dtype=float).reshape(-1, 2)
             self.walkers.append(_Walker(np.vstack([pts, pts[:1]]), p.speed, p.radius))
@@ -162,6 +178,17 @@ class People:
         if not self.walkers:
             return np.zeros((0, 3))
         return np.array([[*w.position(time), w.radius] for w in self.walkers])
+
+
+def _clear(p: Array, q: Array, circles: Array, margin: float) -> bool:
+    """Whether the segment ``p``-``q`` keeps ``margin`` (m) off every circle ``(c, 3)``."""
+    if circles.shape[0] == 0:
+        return True
+    d = q - p
+    dd = float(d @ d)
+    s = np.clip(((circles[:, :2] - p) @ d) / dd if dd > 0 else 0.0, 0.0, 1.0)
+    near = p + s[:, None] * d
+    return bool(np.all(np.hypot(*(circles[:, :2] - near).T) > circles[:, 2] + margin))
 
 
 def people_of(world: object) -> People | None:
@@ -179,4 +206,4 @@ def people_of(world: object) -> People | None:
     else:
         bounds = (float(allp[:, 0].min()), float(allp[:, 1].min()),
                   float(allp[:, 0].max()), float(allp[:, 1].max()))
-    return People(pc, bounds)
+    return People(pc, bounds, pillars)

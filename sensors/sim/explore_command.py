@@ -1,0 +1,99 @@
+"""``cml explore SCENARIO``: explore a scenario's path, then return home on the estimate.
+
+Outputs in ``--out DIR`` (default ``out/<name>``): ``scenario.yaml`` (the resolved
+scenario), ``trajectory.tum`` and ``trajectory_true.tum``, ``homing.png`` (map, markers,
+roadmap, outbound and return paths, final pose against the start) and, last,
+``homing.json`` (``true_final_error_m``, ``estimated_final_error_m``,
+``final_heading_error_deg``, ``path_length_m``, ``duration_s``, ``markers``,
+``people_refused``, ...) and ``summary.json`` (the filter's figures, the transient-feature
+counts and the homing figures). ``--rerun FILE.rrd`` / ``--rerun-connect`` log the run for
+the Rerun viewer (:mod:`cmlkernel.liveview`).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from cmlkernel import liveview
+from cmlkernel.config import save_yaml
+from cmlkernel.consistency import pose_nees
+from cmlkernel.errors import CovarianceError
+from cmlkernel.outputs import write_json, write_tum
+from sensors.sim.scenario import load_scenario
+
+OUTPUTS = ("homing.json", "summary.json", "homing.png")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", type=Path, help="scenario file (YAML or TOML)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default out/<name>)")
+    p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    p.add_argument("--progress", action="store_true", help="show a progress bar")
+    p.add_argument("--no-plot", action="store_true", help="skip homing.png")
+    liveview.add_options(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    from sensors.sim.explore import explore
+    from sensors.sim.explore_plot import plot_homing
+
+    sc = load_scenario(args.scenario)
+    if args.seed is not None:
+        sc.seed = args.seed
+    view = liveview.from_args(args, "cml explore")
+    out = args.out or Path("out") / (sc.name or args.scenario.stem)
+    out.mkdir(parents=True, exist_ok=True)
+    for name in OUTPUTS:
+        (out / name).unlink(missing_ok=True)
+    save_yaml(sc, out / "scenario.yaml")
+    hook = None
+    if view is not None:
+        hook = live_hook(view)
+    try:
+        res = explore(sc, progress=args.progress, on_step=hook)
+    finally:
+        if view is not None:
+            view.close()
+    write_tum(out / "trajectory.tum", res.times, res.estimate)
+    write_tum(out / "trajectory_true.tum", res.times, res.truth)
+    if not args.no_plot:
+        plot_homing(out / "homing.png", res)
+    write_json(out / "homing.json", res.homing)
+    write_json(out / "summary.json", res.summary)
+    h = res.homing
+    for k in ("true_final_error_m", "estimated_final_error_m", "final_heading_error_deg",
+              "path_length_m", "duration_s", "markers", "people_refused", "people_mapped",
+              "real_time_factor"):
+        v = h[k]
+        print(f"  {k:<28} {v:.4g}" if isinstance(v, float) else f"  {k:<28} {v}")
+    print(f"outputs in {out}/")
+    return 0
+
+
+def live_hook(view: liveview.LiveView) -> Any:
+    """An ``on_step`` callback of :func:`sensors.sim.explore.explore` that logs the step."""
+    first = [True]
+
+    def hook(k: int, cml: Any, rep: Any, info: dict[str, Any]) -> None:
+        sensors = info["sensors"]
+        if first[0]:
+            first[0] = False
+            for s in sensors:
+                w = getattr(s, "world", None)
+                if w is not None and hasattr(w, "segments"):
+                    view.log_walls(w.segments, w.circles)
+        scan = next((s.last_scan for s in sensors
+                     if getattr(s, "last_scan", None) is not None and rep.n_measurements), None)
+        roadmap = info["roadmap"]
+        robot, P = cml.state.robot, cml.state.cov[:3, :3]
+        try:
+            nees: float | None = pose_nees(robot, P, info["truth"])
+        except CovarianceError:
+            nees = None
+        view.log_step(k, cml.time, robot, P, cml.map(),
+                      None if scan is None else scan.scan.points("robot"), info["truth"],
+                      nees, roadmap.positions(cml), sorted(roadmap.edges))
+
+    return hook
