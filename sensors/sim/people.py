@@ -113,6 +113,11 @@ class _Walker:
             time = float(np.mod(time, self.t[-1])) if self.t[-1] > 0 else 0.0
         while time > self.t[-1]:
             more = self._extend(64)  # type: ignore[operator]
+            if len(more) == 0:  # nowhere left to go: stand at the last point
+                self._extend = None
+                self.points = np.vstack([self.points, self.points[-1:]])
+                self.t = np.append(self.t[:-1], [self.t[-1], np.inf])[: len(self.points)]
+                return self.points[-1].copy()
             self.points = np.vstack([self.points, more])
             self._times()
         i = int(np.clip(np.searchsorted(self.t, time, side="right") - 1, 0, len(self.t) - 2))
@@ -157,7 +162,8 @@ class People:
                 out: list[Array] = []
                 for _ in range(1000 * n):
                     p = np.array([g.uniform(x0, x1), g.uniform(y0, y1)])
-                    if st["last"] is None or _clear(st["last"], p, obs, r + 0.1):
+                    start = p if st["last"] is None else st["last"]
+                    if _clear(start, p, obs, r + 0.1):
                         out.append(p)
                         st["last"] = p
                         if len(out) == n:
@@ -186,7 +192,8 @@ def _clear(p: Array, q: Array, circles: Array, margin: float) -> bool:
         return True
     d = q - p
     dd = float(d @ d)
-    s = np.clip(((circles[:, :2] - p) @ d) / dd if dd > 0 else 0.0, 0.0, 1.0)
+    s = (np.clip(((circles[:, :2] - p) @ d) / dd, 0.0, 1.0) if dd > 0
+         else np.zeros(circles.shape[0]))
     near = p + s[:, None] * d
     return bool(np.all(np.hypot(*(circles[:, :2] - near).T) > circles[:, 2] + margin))
 

@@ -43,6 +43,7 @@ sensors:
      rate_hz: 5, trees: true}
 filter:
   association: jcbb
+  linearization: fej
   initial_sigma_xy: 0.35
   transient: {confirm_views: 4, confirm_time_s: 1.0}
 explore:
