@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test,dask,ros,serial]'
+	$(PY) -m pip install --quiet -e '.[test,dask,ros,serial,viewer]'
 	touch $(STAMP)
 
 demo: $(STAMP)

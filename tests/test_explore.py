@@ -43,7 +43,7 @@ def room(seed: int = 1, people: dict[str, Any] | None = None,
         "robot": {"sigma_v": 0.01, "sigma_omega_deg": 0.5},
         "sensors": [{"type": "laser", "model": "sick_lms", "resolution_deg": 0.5,
                      "range_mode": "80m", "sigma_range": 0.01, "rate_hz": 5, "trees": True}],
-        "filter": {"association": "jcbb", "initial_sigma_xy": 0.35,
+        "filter": {"association": "jcbb", "initial_sigma_xy": 0.35, "linearization": "fej",
                    "transient": {"confirm_views": 4, "confirm_time_s": 1.0}},
         "explore": {"markers": {"spacing": 1.5},
                     "floor": {"mat_slip": 0.06, "tile_slip": 0.02, "seed": seed}},
@@ -147,42 +147,35 @@ def test_markers_are_pose_states_that_move_with_the_map() -> None:
 # ---- homing ------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("seed", [1, 2])
-def test_homing_without_people_returns_within_5cm(seed: int) -> None:
-    res = explore(room(seed))
+def test_homing_without_people_returns_within_5cm_on_the_estimate(seed: int) -> None:
+    from sensors.sim import explore as ex
+
+    fed: list[np.ndarray] = []
+    orig = ex.steer
+
+    def spy(estimate: np.ndarray, *a: Any, **k: Any) -> Any:
+        fed.append(np.array(estimate))
+        return orig(estimate, *a, **k)
+
+    ex.steer = spy
+    try:
+        res = explore(room(seed))
+    finally:
+        ex.steer = orig
     h = res.homing
     assert h["parked"]
     assert h["exploration_length_m"] > 15.0
     assert h["return_markers"] >= 3  # it went home over the roadmap, not from next door
     assert h["true_final_error_m"] < 0.05
     assert h["estimated_final_error_m"] < 0.011
-    # the filter's start is off by the initial uncertainty: returning to the start's
-    # coordinates in the map frame would miss by that much; the start marker does not
-    start_offset = np.hypot(*(res.markers[0, :2] - res.truth[0, :2]))
-    assert start_offset > 0.05
-
-
-def test_homing_steers_on_the_estimate_not_the_truth() -> None:
-    from sensors.sim import explore as ex
-
-    calls: list[np.ndarray] = []
-    orig = ex.steer
-
-    def spy(estimate: np.ndarray, *a: Any, **k: Any) -> Any:
-        calls.append(np.array(estimate))
-        return orig(estimate, *a, **k)
-
-    ex.steer = spy
-    try:
-        res = explore(room(3))
-    finally:
-        ex.steer = orig
-    assert calls
-    home = [i for i, p in enumerate(res.phase) if p != "explore"]
-    est = res.estimate[np.array(home[:len(calls)]) - 1]
-    assert np.allclose(np.array(calls)[:len(est)], est)
-    # the estimate is not the truth (off by the initial uncertainty at least)
-    assert np.min(np.hypot(*(est[:, :2] - res.truth[np.array(home[:len(calls)]) - 1, :2]).T)) \
-        > 0.01
+    # the controller was fed the filter's estimate of each step, which is not the truth:
+    # the filter's start is off by the initial uncertainty, and so would be a return to
+    # the start's coordinates; the start marker moves with the map instead
+    home = np.array([i for i, p in enumerate(res.phase) if p != "explore"][: len(fed)])
+    assert len(fed) > 20
+    assert np.allclose(np.array(fed), res.estimate[home - 1])
+    assert np.min(np.hypot(*(res.estimate[home - 1, :2] - res.truth[home - 1, :2]).T)) > 0.01
+    assert np.hypot(*(res.markers[0, :2] - res.truth[0, :2])) > 0.05
 
 
 # ---- people are never mapped -------------------------------------------------------------
@@ -210,7 +203,8 @@ def test_cml_explore_writes_homing_outputs(tmp_path: Any) -> None:
     from cmlkernel.config import to_mapping
 
     path = tmp_path / "room.yaml"
-    path.write_text(yaml.safe_dump(to_mapping(room(1))))
+    short = room(1, waypoints=[[1.5, 1.5], [8.5, 1.5], [8.5, 4.25], [5.0, 4.25]], loops=0.7)
+    path.write_text(yaml.safe_dump(to_mapping(short)))
     out = tmp_path / "out"
     assert main(["explore", str(path), "--out", str(out)]) == 0
     h = json.loads((out / "homing.json").read_text())
@@ -261,12 +255,12 @@ def test_rerun_option_without_rerun_says_what_to_install(monkeypatch: Any, tmp_p
 def test_rerun_recording_reads_back(tmp_path: Any) -> None:
     pytest.importorskip("rerun")
     from cmlkernel.liveview import open_live_view
-    from sensors.sim.explore_command import live_hook
+    from sensors.sim.live import explore_hook
 
     rrd = tmp_path / "room.rrd"
     view = open_live_view("cml test", path=rrd)
     sc = room(1, waypoints=[[1.5, 1.5], [5.0, 1.5], [5.0, 3.0]], loops=0.6)
-    explore(sc, on_step=live_hook(view))
+    explore(sc, on_step=explore_hook(view))
     view.close()
     assert rrd.exists() and not (tmp_path / ".room.rrd.part").exists()
     exe = shutil.which("rerun") or str(__import__("pathlib").Path(
@@ -280,3 +274,19 @@ def test_rerun_recording_reads_back(tmp_path: Any) -> None:
     for entity in ("/map/scan", "/map/features/lines", "/map/features/ellipses",
                    "/map/trajectory", "/map/markers", "/plots/robot_nees"):
         assert entity in printed
+
+
+def test_cml_simulate_rerun_recording(tmp_path: Any) -> None:
+    pytest.importorskip("rerun")
+    import yaml
+
+    from cmlkernel.config import to_mapping
+
+    sc = to_mapping(room(1, waypoints=[[1.5, 1.5], [5.0, 1.5], [5.0, 3.0]], loops=0.6))
+    sc.pop("explore")
+    path = tmp_path / "room.yaml"
+    path.write_text(yaml.safe_dump(sc))
+    rrd = tmp_path / "sim.rrd"
+    assert main(["simulate", str(path), "--out", str(tmp_path / "o"), "--no-plot",
+                 "--rerun", str(rrd)]) == 0
+    assert rrd.stat().st_size > 10_000

@@ -12,6 +12,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from cmlkernel import liveview
 from cmlkernel.config import save_yaml
 from cmlkernel.outputs import plot_map, write_json, write_tum
 from cmlkernel.smoothing_command import add_options as add_smoothing_options
@@ -47,6 +48,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--smoothing-check", action="store_true",
                    help="cross-check the run with GTSAM smoothing (smoothing.json)")
     add_smoothing_options(p)
+    liveview.add_options(p)
 
 
 def run_demo(args: argparse.Namespace) -> int:
@@ -65,12 +67,22 @@ def _run(sc: Scenario, out: Path, args: argparse.Namespace) -> int:
     from sensors.sim.run import simulate
 
     require_check(args)
+    view = liveview.from_args(args, f"cml {getattr(args, 'command', None) or 'simulate'}")
     out.mkdir(parents=True, exist_ok=True)
     stale = out / "summary.json"
     if stale.exists():
         stale.unlink()
     save_yaml(sc, out / "scenario.yaml")
-    res = simulate(sc, progress=args.progress)
+    if view is None:
+        res = simulate(sc, progress=args.progress)
+    else:
+        from sensors.sim.live import simulate_hooks
+
+        on_sensors, on_step = simulate_hooks(view)
+        try:
+            res = simulate(sc, progress=args.progress, on_step=on_step, on_sensors=on_sensors)
+        finally:
+            view.close()
     summary = res.summary()
     write_outputs(res, out, plot=not args.no_plot)
     for hook in POST_RUN_HOOKS:

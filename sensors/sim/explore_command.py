@@ -14,12 +14,8 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
-
 from cmlkernel import liveview
 from cmlkernel.config import save_yaml
-from cmlkernel.consistency import pose_nees
-from cmlkernel.errors import CovarianceError
 from cmlkernel.outputs import write_json, write_tum
 from sensors.sim.scenario import load_scenario
 
@@ -38,6 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from sensors.sim.explore import explore
     from sensors.sim.explore_plot import plot_homing
+    from sensors.sim.live import explore_hook
 
     sc = load_scenario(args.scenario)
     if args.seed is not None:
@@ -48,9 +45,7 @@ def run(args: argparse.Namespace) -> int:
     for name in OUTPUTS:
         (out / name).unlink(missing_ok=True)
     save_yaml(sc, out / "scenario.yaml")
-    hook = None
-    if view is not None:
-        hook = live_hook(view)
+    hook = None if view is None else explore_hook(view)
     try:
         res = explore(sc, progress=args.progress, on_step=hook)
     finally:
@@ -70,30 +65,3 @@ def run(args: argparse.Namespace) -> int:
         print(f"  {k:<28} {v:.4g}" if isinstance(v, float) else f"  {k:<28} {v}")
     print(f"outputs in {out}/")
     return 0
-
-
-def live_hook(view: liveview.LiveView) -> Any:
-    """An ``on_step`` callback of :func:`sensors.sim.explore.explore` that logs the step."""
-    first = [True]
-
-    def hook(k: int, cml: Any, rep: Any, info: dict[str, Any]) -> None:
-        sensors = info["sensors"]
-        if first[0]:
-            first[0] = False
-            for s in sensors:
-                w = getattr(s, "world", None)
-                if w is not None and hasattr(w, "segments"):
-                    view.log_walls(w.segments, w.circles)
-        scan = next((s.last_scan for s in sensors
-                     if getattr(s, "last_scan", None) is not None and rep.n_measurements), None)
-        roadmap = info["roadmap"]
-        robot, P = cml.state.robot, cml.state.cov[:3, :3]
-        try:
-            nees: float | None = pose_nees(robot, P, info["truth"])
-        except CovarianceError:
-            nees = None
-        view.log_step(k, cml.time, robot, P, cml.map(),
-                      None if scan is None else scan.scan.points("robot"), info["truth"],
-                      nees, roadmap.positions(cml), sorted(roadmap.edges))
-
-    return hook

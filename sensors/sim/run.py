@@ -227,12 +227,14 @@ def simulate(
     record: bool = True,
     max_steps: int | None = None,
     on_step: Callable[[int, Cml, StepReport, StepTruth], None] | None = None,
+    on_sensors: Callable[[list[Any]], None] | None = None,
 ) -> SimulationResult:
     """Run ``scenario`` end to end and return its :class:`SimulationResult`.
 
     ``on_step(k, cml, report, truth)``, if given, is called after each filter step ``k``
     (1-based) with the pipeline, its report and the step's truth (per-step statistics of
-    the whole map, e.g. the Monte Carlo landmark NEES).
+    the whole map, e.g. the Monte Carlo landmark NEES); ``on_sensors(sensors)`` once with
+    the simulated sensors (a live view reads their last scans).
     """
     seq = np.random.SeedSequence(scenario.seed)
     world_ss, motion_ss, *sensor_ss = seq.spawn(2 + len(scenario.sensors))
@@ -240,6 +242,8 @@ def simulate(
     traj = generate(scenario.trajectory)
     dt = traj.dt
     sensors = [c.make(world) for c in scenario.sensors]
+    if on_sensors is not None:
+        on_sensors(sensors)
     sensor_rngs = [np.random.default_rng(s) for s in sensor_ss]
     periods = [max(1, int(round(1.0 / (c.rate_hz * dt)))) for c in scenario.sensors]
     motion_rng = np.random.default_rng(motion_ss)
