@@ -182,3 +182,16 @@ class LiveView:
         self.rec.disconnect()
         if self._part is not None and self.path is not None and self._part.exists():
             self._part.replace(self.path)
+
+
+def run_hook(view: LiveView) -> Any:
+    """An ``on_step(cml, report, event)`` for runs on logs: the event's scan points when
+    it is a scan (anything with ``points(frame)``), the map and the robot; no truth."""
+
+    def hook(cml: Any, rep: Any, event: Any) -> None:
+        points = getattr(event, "points", None)
+        scan = points("robot") if callable(points) else None
+        view.log_step(cml.step_index, cml.time, cml.state.robot, cml.state.cov[:3, :3],
+                      cml.map(), scan)
+
+    return hook

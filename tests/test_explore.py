@@ -290,3 +290,20 @@ def test_cml_simulate_rerun_recording(tmp_path: Any) -> None:
     assert main(["simulate", str(path), "--out", str(tmp_path / "o"), "--no-plot",
                  "--rerun", str(rrd)]) == 0
     assert rrd.stat().st_size > 10_000
+
+
+def test_cml_run_rerun_recording_of_a_log(tmp_path: Any) -> None:
+    pytest.importorskip("rerun")
+    from pathlib import Path
+
+    fix = Path(__file__).parent / "fixtures" / "logs" / "carmen" / "small.log"
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("frontend:\n  kind: clusters\n  max_cluster_size: 10.0\n  min_points: 1\n")
+    rrd = tmp_path / "log.rrd"
+    assert main(["run", "--dataset", "carmen", str(fix), "--config", str(cfg), "--out",
+                 str(tmp_path / "o"), "--no-progress", "--no-plot", "--rerun", str(rrd)]) == 0
+    assert rrd.stat().st_size > 1_000
+    exe = str(Path(__import__("sys").executable).with_name("rerun"))
+    printed = subprocess.run([exe, "rrd", "print", str(rrd)], capture_output=True, text=True,
+                             timeout=120, env={"RERUN_ANALYTICS": "0", "PATH": "/usr/bin:/bin"})
+    assert "/map/scan" in printed.stdout and "/map/trajectory" in printed.stdout

@@ -41,6 +41,7 @@ from numpy.typing import NDArray
 from scipy.linalg import cho_factor, cho_solve
 
 from cmlkernel import geometry as geo
+from cmlkernel import liveview
 from cmlkernel.config import from_mapping, read_mapping, save_yaml
 from cmlkernel.ekf import motion_increment
 from cmlkernel.errors import CmlError, ConfigError
@@ -499,6 +500,7 @@ def run_events(
     start_from_truth: bool = False,
     progress: bool = False,
     parameters: Sequence[ParameterSpec] = (),
+    on_step: Callable[[Cml, Any, Event], None] | None = None,
 ) -> RunResult:
     """Run CML over an event stream.
 
@@ -514,6 +516,7 @@ def run_events(
         progress: show a progress bar (log seconds).
         parameters: model parameters added to the state when the filter starts; motion
             events' extra Jacobians keyed by their names are re-keyed to them.
+        on_step: ``on_step(cml, report, event)`` after each filter step (a live view).
 
     Returns:
         The :class:`RunResult`.
@@ -609,6 +612,8 @@ def run_events(
             for eid, W in walks.items():
                 cml.ekf.diffuse(eid, W * (t - t_state))
         rep = cml.step(acc.take(ids), ms, time_s=t)
+        if on_step is not None:
+            on_step(cml, rep, ev)
         last_step = t_state = t
         s = cml.state
         for pr in rep.pairings:
@@ -868,6 +873,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "smoother's trajectory against the log's reference",
     )
     add_smoothing_options(p)
+    liveview.add_options(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -892,8 +898,14 @@ def run(args: argparse.Namespace) -> int:
     save_yaml(cfg, out / "config.yaml")
     from threadpoolctl import threadpool_limits
 
+    view = liveview.from_args(args, "cml run")
     with threadpool_limits(1):  # small matrices: BLAS threads only contend
-        summary, res, extras = execute(dataset, cfg, args)
+        try:
+            summary, res, extras = execute(dataset, cfg, args,
+                                           None if view is None else liveview.run_hook(view))
+        finally:
+            if view is not None:
+                view.close()
     write_tum(out / "trajectory.tum", res.times, res.poses)
     if res.truth_times.size:
         write_tum(out / "trajectory_reference.tum", res.truth_times, res.truth_poses)
@@ -961,9 +973,11 @@ def _replace_run(cfg: Any, **kw: Any) -> Any:
 
 
 def execute(
-    dataset: Dataset, cfg: Any, args: argparse.Namespace
+    dataset: Dataset, cfg: Any, args: argparse.Namespace,
+    on_step: Callable[[Cml, Any, Event], None] | None = None,
 ) -> tuple[dict[str, Any], RunResult, dict[str, Any]]:
-    """Run ``dataset`` with ``cfg``; returns the summary, the result and plot extras."""
+    """Run ``dataset`` with ``cfg``; returns the summary, the result and plot extras
+    (``on_step``: see :func:`run_events`)."""
     progress = not getattr(args, "no_progress", False)
     skip = bool(getattr(args, "skip_bad_lines", False))
     extras: dict[str, Any] = {}
@@ -971,7 +985,7 @@ def execute(
         vp = VictoriaParkReader(resolve_data_dir(args.data_dir), cfg.reader, skip)
         params = steer_bias_parameters(cfg.reader.steer_bias)
         res = run_events(vp.events(), cfg.filter, cfg.run, _detections, progress=progress,
-                         parameters=params)
+                         parameters=params, on_step=on_step)
         res.reader_stats = vp.stats.as_dict()
         summary = base_summary(dataset, res) | gps_figures(res) | parameter_figures(res)
         extras["fixes"] = res.fix_xy
@@ -980,7 +994,8 @@ def execute(
             raise ConfigError("--robot N is required for the utias dataset", "robot")
         ut = UtiasReader(args.robot, resolve_data_dir(args.data_dir), cfg.reader, skip)
         res = run_events(
-            ut.events(), cfg.filter, cfg.run, _detections, start_from_truth=True, progress=progress
+            ut.events(), cfg.filter, cfg.run, _detections, start_from_truth=True, progress=progress,
+            on_step=on_step,
         )
         res.reader_stats = ut.stats.as_dict()
         lm = {s: l.xy for s, l in ut.landmarks.items()}
@@ -1015,6 +1030,7 @@ def execute(
             of,
             progress=progress,
             start_from_truth=dataset is Dataset.CARMEN and cfg.reader.laser_pose_is_truth,
+            on_step=on_step,
         )
         res.reader_stats = reader.stats.as_dict()
         summary = (
