@@ -9,10 +9,15 @@ wall seconds of the whole run (simulation included) against the simulated durati
 (``real_time_factor`` = simulated s / CPU s; above 1 is faster than real time), and the
 median filter step. BLAS is pinned to one thread.
 
+``--vary-world`` also generates a different hall per seed: every pillar moved by up to
+0.8 m in x and y, radii 0.25-0.45 m, 6-10 people at 0.5-1.5 m/s (the exploration path
+stays; the pillars keep at least 0.7 m off it).
+
 Goals (issue "explore and return"): median true final error under 2 cm and every seed
 under 5 cm; no person mapped; faster than real time.
 
-Run: ``.venv/bin/python benchmarks/bench_explore.py [--seeds 1-10] [--out out/bench_explore]``
+Run: ``.venv/bin/python benchmarks/bench_explore.py [--seeds 1-10] [--vary-world]
+[--out out/bench_explore]``
 """
 
 from __future__ import annotations
@@ -40,11 +45,22 @@ def seeds(spec: str) -> list[int]:
     return [int(s) for s in spec.split(",")]
 
 
+def vary_world(sc: object, rng: np.random.Generator) -> None:
+    """Move each pillar by up to 0.8 m, draw radii in 0.25-0.45 m and 6-10 people."""
+    world = sc.world  # type: ignore[attr-defined]
+    world.pillars = [(x + rng.uniform(-0.8, 0.8), y + rng.uniform(-0.8, 0.8),
+                      rng.uniform(0.25, 0.45)) for x, y, _ in world.pillars]
+    if world.people is not None:
+        world.people.count = int(rng.integers(6, 11))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", default="1-10")
     ap.add_argument("--scenario", type=Path, default=HALL)
     ap.add_argument("--out", type=Path, default=Path("out/bench_explore"))
+    ap.add_argument("--vary-world", action="store_true",
+                    help="a generated hall per seed (pillars moved, 6-10 people)")
     args = ap.parse_args()
     rows = []
     print(f"{'seed':>4} {'true cm':>8} {'est cm':>7} {'head deg':>8} {'path m':>7} "
@@ -57,6 +73,8 @@ def main() -> None:
             sc.world.people.seed = 1000 + seed
         if sc.explore is not None and sc.explore.floor is not None:
             sc.explore.floor.seed = 2000 + seed
+        if args.vary_world:
+            vary_world(sc, np.random.default_rng(3000 + seed))
         with threadpool_limits(limits=1):
             c0, w0 = time.process_time(), time.perf_counter()
             res = explore(sc)

@@ -176,12 +176,16 @@ class LiveView:
             rec.log("plots/robot_nees", rr.Scalars(float(nees)))
             rec.log("plots/robot_nees_bound95", rr.Scalars(self.bound))
 
-    def close(self) -> None:
-        """Flush and move the written recording into place."""
+    def close(self, complete: bool = True) -> None:
+        """Flush and move the written recording into place; ``complete`` False (the run
+        failed) deletes it instead, so no partial recording looks like a whole one."""
         self.rec.flush()
         self.rec.disconnect()
         if self._part is not None and self.path is not None and self._part.exists():
-            self._part.replace(self.path)
+            if complete:
+                self._part.replace(self.path)
+            else:
+                self._part.unlink()
 
 
 def run_hook(view: LiveView) -> Any:

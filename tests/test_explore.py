@@ -274,6 +274,12 @@ def test_rerun_recording_reads_back(tmp_path: Any) -> None:
     for entity in ("/map/scan", "/map/features/lines", "/map/features/ellipses",
                    "/map/trajectory", "/map/markers", "/plots/robot_nees"):
         assert entity in printed
+    # a failed run leaves no recording that looks complete
+    failed = tmp_path / "failed.rrd"
+    view = open_live_view("cml test", path=failed)
+    view.log_step(1, 0.1, np.zeros(3), np.eye(3) * 0.01)
+    view.close(complete=False)
+    assert not failed.exists() and not list(tmp_path.glob(".failed.rrd*"))
 
 
 def test_cml_simulate_rerun_recording(tmp_path: Any) -> None:

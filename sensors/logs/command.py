@@ -903,9 +903,12 @@ def run(args: argparse.Namespace) -> int:
         try:
             summary, res, extras = execute(dataset, cfg, args,
                                            None if view is None else liveview.run_hook(view))
-        finally:
+        except BaseException:
             if view is not None:
-                view.close()
+                view.close(complete=False)
+            raise
+        if view is not None:
+            view.close()
     write_tum(out / "trajectory.tum", res.times, res.poses)
     if res.truth_times.size:
         write_tum(out / "trajectory_reference.tum", res.truth_times, res.truth_poses)

@@ -81,8 +81,10 @@ def _run(sc: Scenario, out: Path, args: argparse.Namespace) -> int:
         on_sensors, on_step = simulate_hooks(view)
         try:
             res = simulate(sc, progress=args.progress, on_step=on_step, on_sensors=on_sensors)
-        finally:
-            view.close()
+        except BaseException:
+            view.close(complete=False)
+            raise
+        view.close()
     summary = res.summary()
     write_outputs(res, out, plot=not args.no_plot)
     for hook in POST_RUN_HOOKS:

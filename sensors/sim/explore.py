@@ -247,9 +247,6 @@ class ExploreResult:
     step_ms: Array
     people_refused_labels: list[int] = field(default_factory=list)
 
-    def homing_json(self) -> dict[str, Any]:
-        return dict(self.homing)
-
 
 def explore(scenario: Scenario, *, progress: bool = False,
             on_step: Callable[[int, Cml, StepReport, dict[str, Any]], None] | None = None

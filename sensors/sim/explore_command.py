@@ -48,9 +48,12 @@ def run(args: argparse.Namespace) -> int:
     hook = None if view is None else explore_hook(view)
     try:
         res = explore(sc, progress=args.progress, on_step=hook)
-    finally:
+    except BaseException:
         if view is not None:
-            view.close()
+            view.close(complete=False)
+        raise
+    if view is not None:
+        view.close()
     write_tum(out / "trajectory.tum", res.times, res.estimate)
     write_tum(out / "trajectory_true.tum", res.times, res.truth)
     if not args.no_plot:
