@@ -42,6 +42,7 @@ from numpy.typing import NDArray
 from scipy.linalg import cho_factor, cho_solve
 
 from cmlkernel import geometry as geo
+from cmlkernel import liveview
 from cmlkernel.checkpoint import CHECKPOINT_NAME, Checkpointer
 from cmlkernel.config import from_mapping, read_mapping, save_yaml
 from cmlkernel.ekf import motion_increment
@@ -511,6 +512,7 @@ def run_events(
     progress: bool = False,
     parameters: Sequence[ParameterSpec] = (),
     checkpoint: Checkpointer | None = None,
+    on_step: Callable[[Cml, Any, Event], None] | None = None,
 ) -> RunResult:
     """Run CML over an event stream.
 
@@ -529,6 +531,7 @@ def run_events(
         checkpoint: saves the loop's state every N steps and, when resuming, restores it
             and skips the events it had consumed (:mod:`cmlkernel.checkpoint`); the
             resumed run's results are identical to an uninterrupted run's.
+        on_step: ``on_step(cml, report, event)`` after each filter step (a live view).
 
     Returns:
         The :class:`RunResult`.
@@ -632,6 +635,8 @@ def run_events(
             for eid, W in walks.items():
                 cml.ekf.diffuse(eid, W * (t - t_state))
         rep = cml.step(acc.take(ids), ms, time_s=t)
+        if on_step is not None:
+            on_step(cml, rep, ev)
         last_step = t_state = t
         s = cml.state
         for pr in rep.pairings:
@@ -901,6 +906,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "smoother's trajectory against the log's reference",
     )
     add_smoothing_options(p)
+    liveview.add_options(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -925,11 +931,20 @@ def run(args: argparse.Namespace) -> int:
 
     ckpt = Checkpointer(out / CHECKPOINT_NAME, args.checkpoint_every,
                         run_identity(dataset, cfg, args), resume=args.resume)
+    view = liveview.from_args(args, "cml run")
     with staged_outputs(out, "run") as folder, threadpool_limits(1):  # small matrices
         stage = folder.path
         save_yaml(cfg, stage / "config.yaml")
         folder.final.mkdir(parents=True, exist_ok=True)  # the checkpoint is kept in DIR
-        summary, res, extras = execute(dataset, cfg, args, ckpt)
+        try:
+            summary, res, extras = execute(dataset, cfg, args, ckpt,
+                                           None if view is None else liveview.run_hook(view))
+        except BaseException:
+            if view is not None:
+                view.close(complete=False)
+            raise
+        if view is not None:
+            view.close()
         summary["checkpoints_written"] = ckpt.saved
         summary["resumed_from_step"] = ckpt.resumed_steps
         write_tum(stage / "trajectory.tum", res.times, res.poses)
@@ -1029,16 +1044,18 @@ def _replace_run(cfg: Any, **kw: Any) -> Any:
 
 
 def execute(
-    dataset: Dataset, cfg: Any, args: argparse.Namespace, checkpoint: Checkpointer | None = None
+    dataset: Dataset, cfg: Any, args: argparse.Namespace, checkpoint: Checkpointer | None = None,
+    on_step: Callable[[Cml, Any, Event], None] | None = None,
 ) -> tuple[dict[str, Any], RunResult, dict[str, Any]]:
-    """Run ``dataset`` with ``cfg``; returns the summary, the result and plot extras.
+    """Run ``dataset`` with ``cfg``; returns the summary, the result and plot extras
+    (``checkpoint`` and ``on_step``: see :func:`run_events`).
 
     Raises:
         DataFormatError: the log holds no events of the dataset's format (an empty file,
             a file of another format), naming the file and the format expected.
     """
     try:
-        return _execute(dataset, cfg, args, checkpoint)
+        return _execute(dataset, cfg, args, checkpoint, on_step)
     except NoEventsError:
         where = args.file if dataset in (Dataset.CARMEN, Dataset.URG) else args.data_dir
         raise DataFormatError(f"no {dataset.value} events in this input (expected "
@@ -1056,7 +1073,8 @@ EXPECTED_FORMAT: dict[Dataset, str] = {
 
 
 def _execute(
-    dataset: Dataset, cfg: Any, args: argparse.Namespace, checkpoint: Checkpointer | None
+    dataset: Dataset, cfg: Any, args: argparse.Namespace, checkpoint: Checkpointer | None,
+    on_step: Callable[[Cml, Any, Event], None] | None,
 ) -> tuple[dict[str, Any], RunResult, dict[str, Any]]:
     progress = not getattr(args, "no_progress", False)
     skip = bool(getattr(args, "skip_bad_lines", False))
@@ -1066,7 +1084,8 @@ def _execute(
         params = steer_bias_parameters(cfg.reader.steer_bias)
         monitor = ClockMonitor(_stream_of)
         res = run_events(monitor.watch(vp.events()), cfg.filter, cfg.run, _detections,
-                         progress=progress, parameters=params, checkpoint=checkpoint)
+                         progress=progress, parameters=params, checkpoint=checkpoint,
+                         on_step=on_step)
         health = monitor.health("victoria-park")
         res.reader_stats = vp.stats.as_dict()
         summary = base_summary(dataset, res) | gps_figures(res) | parameter_figures(res)
@@ -1078,7 +1097,7 @@ def _execute(
         monitor = ClockMonitor(_stream_of)
         res = run_events(
             monitor.watch(ut.events()), cfg.filter, cfg.run, _detections,
-            start_from_truth=True, progress=progress, checkpoint=checkpoint,
+            start_from_truth=True, progress=progress, checkpoint=checkpoint, on_step=on_step,
         )
         health = monitor.health(f"utias robot {args.robot}")
         res.reader_stats = ut.stats.as_dict()
@@ -1116,6 +1135,7 @@ def _execute(
             progress=progress,
             start_from_truth=dataset is Dataset.CARMEN and cfg.reader.laser_pose_is_truth,
             checkpoint=checkpoint,
+            on_step=on_step,
         )
         res.reader_stats = reader.stats.as_dict()
         health = getattr(reader, "health", None) or monitor.health(str(args.file))
