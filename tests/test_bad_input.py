@@ -39,8 +39,13 @@ def inputs(tmp_path_factory) -> dict[str, Path]:
     assert main(["simulate", str(sc), "--out", str(run), "--no-plot"]) == 0
     garbage = d / "garbage.bin"
     garbage.write_bytes(bytes(range(256)) * 3 + b"\x00\xff\xfe" * 50)
+    from cmlkernel.config import to_mapping
+    from tests.test_explore import room
+
+    explore = d / "room.yaml"
+    explore.write_text(yaml.safe_dump(to_mapping(room(1, loops=0.3))))
     return {"scenario": sc, "suite": suite, "record": run / "record.jsonl",
-            "garbage": garbage, "lab": LAB}
+            "garbage": garbage, "lab": LAB, "explore": explore}
 
 
 def command(name: str, inputs: dict[str, Path], out: Path, source: str = "ok") -> list[str]:
@@ -73,6 +78,8 @@ def command(name: str, inputs: dict[str, Path], out: Path, source: str = "ok") -
         return ["scanmatch", g if bad else str(URG), "--out", str(out), "--no-plot"]
     if name == "regions":
         return ["regions", g if bad else str(inputs["lab"]), "--out", str(out), "--no-plot"]
+    if name == "explore":
+        return ["explore", g if bad else str(inputs["explore"]), "--out", str(out), "--no-plot"]
     raise AssertionError(name)
 
 
@@ -87,7 +94,7 @@ def one_error_line(capsys, name: str) -> str:
 
 def test_every_subcommand_is_driven():
     assert set(cli.COMMANDS) == {"demo", "simulate", "cross-check", "nees", "bench", "run",
-                                 "scanmatch", "regions"}
+                                 "scanmatch", "regions", "explore"}
 
 
 @pytest.mark.parametrize("name", sorted(cli.COMMANDS))
@@ -300,8 +307,8 @@ INF = float("inf")
     ("world.landmarks", [[float("nan"), 5.0]], "world.landmarks[0][0]", "NaN"),
     ("sensors.0.sigma_range", INF, "sensors[0].sigma_range", "must be finite"),
     ("robot", {"sigma_v": -INF}, "robot.sigma_v", "must be finite"),
-    ("world.landmarks", {"grid": 3}, "world.landmarks.grid", "a list or a mapping {random}"),
-    ("world.landmarks", 5, "world.landmarks", "expected a list or a mapping {random}"),
+    ("world.landmarks", {"grid": 3}, "world.landmarks.grid", "a list or a mapping {random, clusters}"),
+    ("world.landmarks", 5, "world.landmarks", "expected a list or a mapping {random, clusters}"),
     ("world.changes", [{"step": 3, "action": "remove", "id": "nope"}], "world.changes[0].id",
      "no polygon 'nope' at step 3"),
     ("world.changes", [{"step": 3, "action": "move", "id": "P", "by": [1, 0]}],

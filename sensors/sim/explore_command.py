@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+
 from cmlkernel import liveview
 from cmlkernel.config import save_yaml
-from cmlkernel.outputs import write_json, write_tum
+from cmlkernel.outputs import safe_name, staged_outputs, write_json, write_tum
+from sensors.sim.limits import add_force_option, check_resources, check_seed
 from sensors.sim.scenario import load_scenario
-
-OUTPUTS = ("homing.json", "summary.json", "homing.png")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -28,6 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     p.add_argument("--progress", action="store_true", help="show a progress bar")
     p.add_argument("--no-plot", action="store_true", help="skip homing.png")
+    add_force_option(p)
     liveview.add_options(p)
 
 
@@ -36,30 +37,31 @@ def run(args: argparse.Namespace) -> int:
     from sensors.sim.explore_plot import plot_homing
     from sensors.sim.live import explore_hook
 
+    check_seed(args.seed)
     sc = load_scenario(args.scenario)
     if args.seed is not None:
         sc.seed = args.seed
+    check_resources(sc, force=args.force, source=str(args.scenario))
+    out = args.out or Path("out") / safe_name(sc.name or args.scenario.stem)
     view = liveview.from_args(args, "cml explore")
-    out = args.out or Path("out") / (sc.name or args.scenario.stem)
-    out.mkdir(parents=True, exist_ok=True)
-    for name in OUTPUTS:
-        (out / name).unlink(missing_ok=True)
-    save_yaml(sc, out / "scenario.yaml")
-    hook = None if view is None else explore_hook(view)
-    try:
-        res = explore(sc, progress=args.progress, on_step=hook)
-    except BaseException:
+    with staged_outputs(out, "explore", markers=("homing.json", "summary.json")) as folder:
+        stage = folder.path
+        save_yaml(sc, stage / "scenario.yaml")
+        hook = None if view is None else explore_hook(view)
+        try:
+            res = explore(sc, progress=args.progress, on_step=hook)
+        except BaseException:
+            if view is not None:
+                view.close(complete=False)
+            raise
         if view is not None:
-            view.close(complete=False)
-        raise
-    if view is not None:
-        view.close()
-    write_tum(out / "trajectory.tum", res.times, res.estimate)
-    write_tum(out / "trajectory_true.tum", res.times, res.truth)
-    if not args.no_plot:
-        plot_homing(out / "homing.png", res)
-    write_json(out / "homing.json", res.homing)
-    write_json(out / "summary.json", res.summary)
+            view.close()
+        write_tum(stage / "trajectory.tum", res.times, res.estimate)
+        write_tum(stage / "trajectory_true.tum", res.times, res.truth)
+        if not args.no_plot:
+            plot_homing(stage / "homing.png", res)
+        write_json(stage / "homing.json", res.homing)
+        write_json(stage / "summary.json", res.summary)
     h = res.homing
     for k in ("true_final_error_m", "estimated_final_error_m", "final_heading_error_deg",
               "path_length_m", "duration_s", "markers", "people_refused", "people_mapped",
