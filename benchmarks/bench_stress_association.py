@@ -6,7 +6,8 @@ Families (``benchmarks/stress_worlds.py``, ordinary scenario mappings):
   (0.5-0.8 m apart, 56 landmarks), range-bearing 12 m, 180 deg, 1 deg / 8 cm, JCBB;
   variants ``pairs_tight`` (0.3-0.5 m), ``pairs_long`` (15 m range, 0.5 deg / 5 cm),
   ``pairs_noisy`` (1.5 deg / 12 cm, 3 deg/s turn-rate noise), ``pairs_clutter2``
-  (2 clutter points per scan);
+  (2 clutter points per scan, delayed initialization so that clutter does not become
+  features);
 * ``uniform``: uniform landmarks at 1 per 40 m^2, a lawnmower path, 15 m range, JCBB;
 * ``range_only`` / ``bearing_only``: 25 landmarks around a 30 x 20 m rectangle, the robot
   starting along the 30 m side, 2 Hz, known association, delayed initialization.
@@ -47,7 +48,8 @@ FAMILIES: dict[str, Any] = {
                                                  sigma_range=0.05, sigma_bearing_deg=0.5),
     "pairs_noisy": lambda s, a: sw.clustered_loop(s, association=a, sigma_range=0.12,
                                                   sigma_bearing_deg=1.5, sigma_omega_deg=3.0),
-    "pairs_clutter2": lambda s, a: sw.clustered_loop(s, association=a, clutter=2.0),
+    "pairs_clutter2": lambda s, a: sw.clustered_loop(s, association=a, clutter=2.0,
+                                                     initialization="delayed"),
     "uniform": lambda s, a: sw.uniform_lawnmower(s, association=a),
     "uniform_1000": lambda s, a: sw.uniform_lawnmower(s, association=a, n_landmarks=1000),
     "range_only": lambda s, a: sw.rectangle_point_sensor(s, sensor="range_only"),

@@ -63,6 +63,7 @@ def clustered_loop(
     sigma_v: float = 0.05,
     sigma_omega_deg: float = 2.0,
     association_options: dict[str, Any] | None = None,
+    initialization: str = "immediate",
 ) -> dict[str, Any]:
     """A square loop of ``side`` m, ``laps`` laps, landmarks in pairs and triples (cycle
     2, 2, 3) ``spacing`` m apart, cluster centres evenly along the loop, alternately
@@ -88,7 +89,8 @@ def clustered_loop(
                      "rate_hz": rate_hz, "sigma_range": sigma_range,
                      "sigma_bearing_deg": sigma_bearing_deg, "clutter": clutter}],
         "filter": {"linearization": linearization, "association": association,
-                   "association_options": dict(association_options or {})},
+                   "association_options": dict(association_options or {}),
+                   "initialization": initialization},
     }
 
 
