@@ -23,6 +23,16 @@ the Gaussian likelihood of the stacked innovation, ``-2 ln p = D2_H + ln det S_H
 when the rival is jointly compatible and the best is not ``ambiguity_odds`` times as
 likely, the measurement is left unpaired (and held back from initializing a feature). An
 EKF cannot undo a wrong pairing; leaving a return out only forgoes its information.
+The rivals also exchange the features of two pairings (cluster mates whose returns swap)
+and give a paired feature to a return the hypothesis leaves unpaired (a landmark next to a
+mapped one, seen for the first time: the pairing is refused and neither return becomes a
+feature until the data tell them apart).
+
+Relocation: a pairing whose predicted measurement is ``relocation_ratio`` times less
+certain than the sensor (a feature re-observed after a long absence) moves the robot by
+up to the width of its gate; such pairings are kept only when the hypothesis holds at
+least ``min_relocation_pairings`` of them, which must then agree on the pose (the joint
+test). One return alone in a wide gate is as easily clutter or a neighbour.
 
 Budgets: the search dives first along each measurement's nearest jointly compatible
 candidate, which reaches the SCNN hypothesis after at most one node per measurement and
