@@ -31,7 +31,7 @@ import itertools
 import math
 from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,7 +46,7 @@ from cmlkernel.state import ROBOT_ID, Entity, EntityKind
 from cmlkernel.types import Measurement, Pairing
 
 if TYPE_CHECKING:
-    from cmlkernel.ekf import Ekf
+    from cmlkernel.ekf import Ekf, Linearized
 
 Array = NDArray[np.float64]
 
@@ -129,8 +129,8 @@ def jacobian_points(ekf: Ekf, ents: Sequence[Entity]) -> tuple[Array, Array] | N
     *updates*, but a gate must describe the innovation it tests, which is computed at
     the current estimate: once a loop closure has moved a feature (or the robot) away
     from its first estimate, the relative vector in the first-estimate Jacobian points
-    elsewhere, the gate's ``S`` is oriented wrongly, the feature's returns fall outside it
-    and become duplicate features next to it.
+    elsewhere and the gate's ``S`` no longer describes that innovation (a feature's own
+    returns can fall outside it and become duplicate features next to it).
     """
     from cmlkernel.ekf import Linearization
 
@@ -627,7 +627,7 @@ def _forward(L: Array, r: Array) -> Array:
     return out
 
 
-def _association_linearization(ekf: Ekf, pairings: Sequence[Pairing]) -> Any:
+def _association_linearization(ekf: Ekf, pairings: Sequence[Pairing]) -> Linearized:
     """:func:`~cmlkernel.ekf.linearize_pairings` at the points of
     :func:`jacobian_points` (the truth for ``ideal``, else the current estimate)."""
     from cmlkernel.ekf import Linearization, linearize_pairings
