@@ -46,12 +46,11 @@ class Corner(FeatureType):
         s = np.asarray(sensor_pose, float)
         x = np.asarray(x, float)
         d = x[..., :2] - s[..., :2]
-        d, s = np.broadcast_arrays(d, s[..., :2] if s.ndim == 1 else s[..., :2])
-        s_full = np.broadcast_to(np.asarray(sensor_pose, float), d.shape[:-1] + (3,))
+        heading = np.broadcast_to(s[..., 2], d.shape[:-1])
         q = d[..., 0] ** 2 + d[..., 1] ** 2
         r = np.sqrt(q)
-        b = geo.wrap_angle(np.arctan2(d[..., 1], d[..., 0]) - s_full[..., 2])
-        o = geo.wrap_angle(np.broadcast_to(x[..., 2], r.shape) - s_full[..., 2])
+        b = geo.wrap_angle(np.arctan2(d[..., 1], d[..., 0]) - heading)
+        o = geo.wrap_angle(np.broadcast_to(x[..., 2], r.shape) - heading)
         z = np.stack([r, b, o], axis=-1)
         shape = r.shape
         Hs = np.zeros(shape + (3, 3))
