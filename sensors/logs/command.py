@@ -581,7 +581,7 @@ def run_events(
                 continue
             if cml is None:
                 cml = make(None)
-            p, P = acc.predicted(cml.state.robot, cml.state.cov[:3, :3], cml.state, ids)
+            p, P = acc.predicted(*cml.robot_pose(), cml.state, ids)
             t_truth.append(t)
             est_truth.append(p)
             truth.append(ev.pose)
@@ -590,7 +590,7 @@ def run_events(
         if isinstance(ev, PositionFix):
             if cml is None:
                 cml = make(None)
-            p, _ = acc.predicted(cml.state.robot, cml.state.cov[:3, :3], cml.state, ids)
+            p, _ = acc.predicted(*cml.robot_pose(), cml.state, ids)
             t_fix.append(t)
             est_fix.append(p)
             fix_xy.append(ev.xy)
@@ -616,7 +616,7 @@ def run_events(
             label = s.entity(fid).label if fid in s else init.removed_labels.get(fid)
             pairs.append((pr.measurement.label, label))
         times.append(t)
-        poses.append(s.robot.copy())
+        poses.append(cml.robot_pose()[0])
     wall = time.perf_counter() - wall0
     cpu = time.process_time() - cpu0
     if bar is not None:
@@ -628,7 +628,7 @@ def run_events(
     if tail is not None:
         cml.ekf.predict(tail)
         times.append(tail.time)
-        poses.append(cml.state.robot.copy())
+        poses.append(cml.robot_pose()[0])
     cml.finish_record()  # the final map, for a smoothing cross-check
 
     def arr(x: list[Any], shape: tuple[int, ...]) -> Array:
