@@ -300,3 +300,21 @@ def test_cml_simulate_with_local_maps_writes_the_joining_figures(tmp_path, capsy
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "filter.submaps.max_features" in err[0]
     assert not (tmp_path / "bad" / "summary.json").exists()
+
+
+def test_per_step_landmark_nees_takes_local_maps_to_the_map_frame():
+    from sensors.sim.nees_command import LandmarkNees
+    from sensors.sim.run import simulate
+    from tests.test_cli import SMALL
+
+    data = {**SMALL, "filter": {**SMALL["filter"], "submaps": {"max_distance": 12.0}}}
+    sc = scenario_from_mapping(data)
+    hook = LandmarkNees(400)
+    res = simulate(sc, record=False, on_step=hook)
+    assert res.summary()["submaps"] >= 3
+    # local maps whose bases are metres away from the map origin: their points scored in
+    # the local frame would be off by the base
+    later = hook.mean[100 : res.step_ms.size + 1]
+    later = later[np.isfinite(later)]
+    assert later.size > 40
+    assert np.median(later) < 6.0

@@ -122,8 +122,16 @@ class LandmarkNees:
         if not idx or k >= self.mean.size:
             return
         i = np.asarray(idx)
-        err = s.mean[np.stack([i, i + 1], 1)] - np.asarray(tru)  # (L, 2)
+        X = s.mean[np.stack([i, i + 1], 1)]  # (L, 2)
         a, b, d = s.cov[i, i], s.cov[i, i + 1], s.cov[i + 1, i + 1]
+        if cml.local_maps is not None:
+            # the local map's points in the map frame: through its base, independent of it
+            base, Pb = cml.local_maps.base()
+            X, Jp, Jx = geo.transform_point(base, X, jacobians=True)
+            Pl = np.stack([np.stack([a, b], -1), np.stack([b, d], -1)], -2)  # (L, 2, 2)
+            Pg = Jp @ Pb @ np.swapaxes(Jp, 1, 2) + Jx @ Pl @ np.swapaxes(Jx, 1, 2)
+            a, b, d = Pg[:, 0, 0], Pg[:, 0, 1], Pg[:, 1, 1]
+        err = X - np.asarray(tru)
         det = a * d - b * b
         ok = det > 0
         if not ok.any():
