@@ -192,8 +192,13 @@ def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
     Candidates of each ``B`` feature are the ``A`` features of its type within the
     Euclidean radius that bounds the individual gate (``sqrt(chi2) (sqrt(tr P_a) +
     sqrt(tr P_b))`` around its position, a k-d tree query), then the individual Mahalanobis
-    test at ``probability``; the search maximizes the pairings, then minimizes the joint
-    NIS, every node's hypothesis passing the joint test at ``probability``.
+    test at ``probability``. Pairings that are certain where the maps meet (one candidate
+    each way, relative uncertainty under half the features' median spacing) are returned
+    alone, to be fused first; otherwise the search (:func:`_order_levels` gives its order)
+    maximizes the pairings, then the likelihood (joint NIS + ln det S), every node's
+    hypothesis passing the joint test at ``probability``. A loop closure (pairings of
+    uncertain features) of fewer than ``MIN_LOOP_PAIRINGS`` is dropped; the uncertain
+    features left unpaired are reported as ``unresolved``.
     """
     ents_a = [s.entity(i) for i in ids_a]
     ents_b = [s.entity(i) for i in ids_b]
