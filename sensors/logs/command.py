@@ -607,7 +607,7 @@ def run_events(
                 continue
             if cml is None:
                 cml = make(None)
-            p, P = acc.predicted(cml.state.robot, cml.state.cov[:3, :3], cml.state, ids)
+            p, P = acc.predicted(*cml.robot_pose(), cml.state, ids)
             t_truth.append(t)
             est_truth.append(p)
             truth.append(ev.pose)
@@ -616,7 +616,7 @@ def run_events(
         if isinstance(ev, PositionFix):
             if cml is None:
                 cml = make(None)
-            p, _ = acc.predicted(cml.state.robot, cml.state.cov[:3, :3], cml.state, ids)
+            p, _ = acc.predicted(*cml.robot_pose(), cml.state, ids)
             t_fix.append(t)
             est_fix.append(p)
             fix_xy.append(ev.xy)
@@ -644,7 +644,7 @@ def run_events(
             label = s.entity(fid).label if fid in s else init.removed_labels.get(fid)
             pairs.append((pr.measurement.label, label))
         times.append(t)
-        poses.append(s.robot.copy())
+        poses.append(cml.robot_pose()[0])
         if checkpoint is not None and checkpoint.due(len(times)):
             checkpoint.save(consumed, len(times), (
                 init, cml, acc, times, poses, t_truth, est_truth, truth, nees, t_fix, est_fix,
@@ -660,7 +660,7 @@ def run_events(
     if tail is not None:
         cml.ekf.predict(tail)
         times.append(tail.time)
-        poses.append(cml.state.robot.copy())
+        poses.append(cml.robot_pose()[0])
     cml.finish_record()  # the final map, for a smoothing cross-check
 
     def arr(x: list[Any], shape: tuple[int, ...]) -> Array:
