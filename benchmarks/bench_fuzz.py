@@ -88,7 +88,7 @@ def fuzz(name: str, strategy: Any, fn: Any, n: int, deadline_s: float) -> dict[s
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--inputs", type=int, default=10_000, help="inputs per target (10^4)")
-    ap.add_argument("--only", nargs="*", default=None, help="targets (names or prefixes)")
+    ap.add_argument("--only", nargs="*", default=None, help="targets: names, or 'log' for every reader")
     ap.add_argument("--deadline", type=float, default=10.0, help="seconds per input (10)")
     ap.add_argument("--out", type=Path, default=Path("out/bench_fuzz.json"))
     args = ap.parse_args()
@@ -100,7 +100,8 @@ def main() -> int:
     try:
         with threadpool_limits(1):
             for name, (strategy, fn) in targets(work).items():
-                if args.only and not any(name.startswith(o) or name == o for o in args.only):
+                if args.only and not any(name == o or name.startswith(o + ":")
+                                         for o in args.only):
                     continue
                 row = fuzz(name, strategy, fn, args.inputs, args.deadline)
                 rows.append(row)

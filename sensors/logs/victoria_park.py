@@ -353,7 +353,8 @@ class VictoriaParkReader:
             C = 0.5 * (C + np.swapaxes(C, -1, -2))
             check_covariances(C, f"{self.folder / 'inputs.dat'} near t={arr[0, 0]}")
             if not np.all(np.isfinite(rate)):
-                raise NonFiniteError(f"car model: non-finite rate near t={arr[0, 0]}")
+                raise NonFiniteError(f"{self.folder / 'inputs.dat'} near t={arr[0, 0]}: car "
+                                     "model: non-finite rate")
             dsteer = J[:, :, 1:2]
             dpar = [dsteer]
             if cfg.steer_bias.scale:
@@ -415,6 +416,10 @@ class VictoriaParkReader:
             ends = np.isin(bounds[1:], inside)
             du = h[:, None, None] * dsteer[i] if bias else None
             deltas, covs, last_row, gs = _compound(u, Q, ends, du)
+            if not (np.all(np.isfinite(deltas)) and np.all(np.isfinite(covs))):
+                raise NonFiniteError(f"{self.folder / 'inputs.dat'} near t={times[0]:.3f}: "
+                                     "the inputs give a non-finite motion increment (speed "
+                                     "or steering out of range)")
             if gs is None:
                 gs = np.zeros((len(deltas), 3, 0))
             if carry is not None:  # the block's first segment continues the last one
