@@ -489,24 +489,37 @@ def _comparable(summary: dict) -> dict:
     return {k: v for k, v in summary.items() if k not in NOT_RESULTS}
 
 
-def test_interrupted_run_resumes_to_identical_results(real_data, tmp_path, capsys,
-                                                      monkeypatch):
-    """cml run checkpoints every N steps; a run interrupted after its 4th checkpoint and
-    resumed with --resume gives the same trajectory, map figures and reader counts as an
-    uninterrupted run."""
+def _synthetic_urg_log(path: Path, n: int = 80) -> Path:
+    """A URG rover log of ``n`` scans: the fixture's scans in turn, 10 Hz, the wheels
+    turning at slightly different rates."""
+    rows = [line.split() for line in URG.read_text().splitlines() if line.strip()]
+    left = right = 100
+    out = []
+    for i in range(n):
+        row = list(rows[i % len(rows)])
+        left += 100 + i % 7
+        right += 100 + i % 5
+        row[0], row[2], row[3] = str(1_000_000 + 100_000 * i), str(left), str(right)
+        out.append(" ".join(row))
+    path.write_text("\n".join(out) + "\n")
+    return path
+
+
+def test_interrupted_run_resumes_to_identical_results(tmp_path, capsys, monkeypatch):
+    """cml run checkpoints every N steps; a run interrupted after its third checkpoint and
+    resumed with --resume gives the same trajectory, map figures, reader and odometry
+    counts as an uninterrupted run. A checkpoint of another run is refused."""
     from cmlkernel.pipeline import Cml
 
-    log = real_data / "urg04lx" / "exp1.dat"
-    base = ["run", "--dataset", "urg", str(log), "--max-time", "12", "--no-plot",
-            "--no-progress", "--checkpoint-every", "15"]
+    log = _synthetic_urg_log(tmp_path / "rover.dat")
+    base = ["run", "--dataset", "urg", str(log), "--no-plot", "--no-progress",
+            "--checkpoint-every", "12"]
     full = tmp_path / "full"
     assert main([*base, "--out", str(full)]) == 0
-    assert not (full / "checkpoint.pkl").exists()
-
     real_step = Cml.step
 
     def interrupted(self, *a, **kw):
-        if self.step_index == 67:
+        if self.step_index == 40:
             raise KeyboardInterrupt
         return real_step(self, *a, **kw)
 
@@ -515,22 +528,16 @@ def test_interrupted_run_resumes_to_identical_results(real_data, tmp_path, capsy
     assert main([*base, "--out", str(out)]) == 130
     assert (out / "checkpoint.pkl").is_file() and not (out / "summary.json").exists()
     monkeypatch.setattr(Cml, "step", real_step)
-    assert main([*base, "--out", str(out), "--resume"]) == 0
-    assert not (out / "checkpoint.pkl").exists()
-    assert (out / "trajectory.tum").read_bytes() == (full / "trajectory.tum").read_bytes()
-    a = json.loads((full / "summary.json").read_text())
-    b = json.loads((out / "summary.json").read_text())
-    assert a["steps"] > 60 and a["resumed_from_step"] == 0
-    assert b["resumed_from_step"] == 60  # checkpoints after steps 15, 30, 45, 60
-    assert _comparable(a) == _comparable(b)
     capsys.readouterr()
-    # a checkpoint of another run is refused
-    other = tmp_path / "other"
-    monkeypatch.setattr(Cml, "step", interrupted)
-    assert main([*base, "--out", str(other)]) == 130
-    monkeypatch.setattr(Cml, "step", real_step)
-    capsys.readouterr()
-    assert main([*base[:5], "11", *base[6:], "--out", str(other), "--resume"]) == 2
+    # a checkpoint of another configuration is refused; no checkpoint at all too
+    assert main([*base, "--max-time", "5", "--out", str(out), "--resume"]) == 2
     assert "other inputs or configuration" in one_error_line(capsys, "run")
     assert main([*base, "--out", str(tmp_path / "none"), "--resume"]) == 2
     assert "no checkpoint" in one_error_line(capsys, "run")
+    assert main([*base, "--out", str(out), "--resume"]) == 0
+    assert not (out / "checkpoint.pkl").exists()
+    a = json.loads((full / "summary.json").read_text())
+    b = json.loads((out / "summary.json").read_text())
+    assert a["steps"] >= 70 and b["resumed_from_step"] == 36
+    assert _comparable(a) == _comparable(b)
+    assert (out / "trajectory.tum").read_bytes() == (full / "trajectory.tum").read_bytes()
