@@ -102,7 +102,7 @@ def main() -> int:
     dt = traj.dt
     rows = []
     wall, cpu = np.zeros(args.block), np.zeros(args.block)
-    ranks = []
+    ranks = np.zeros(args.block, dtype=np.int64)  # per block: the script holds no per-step list
     if args.trace_heap:
         tracemalloc.start(1)
     with threadpool_limits(1):
@@ -115,7 +115,7 @@ def main() -> int:
             rep = cml.step(motion, meas, time_s=t)
             wall[k % args.block] = time.perf_counter() - w0
             cpu[k % args.block] = time.process_time() - c0
-            ranks.append(sum(p.measurement.z.size for p in rep.pairings))
+            ranks[k % args.block] = sum(p.measurement.z.size for p in rep.pairings)
             if (k + 1) % args.block == 0:
                 heap_mb = (tracemalloc.get_traced_memory()[0] / 2**20 if args.trace_heap
                            else math.nan)
