@@ -56,6 +56,15 @@ class Phase(str, Enum):
     DONE = "done"
 
 
+@unique
+class ParkStage(str, Enum):
+    """Stages of parking on the start marker."""
+
+    APPROACH = "approach"  #: drive to within ``park_tolerance``
+    ALIGN = "align"  #: turn on the spot to the start heading
+    SETTLE = "settle"  #: stand still while the laser updates, then check again
+
+
 class Roadmap:
     """Markers (trajectory states of the filter) and the links between them.
 
@@ -168,7 +177,7 @@ class Homing:
         self.plan = roadmap.plan(cml, start, 0)
         self.index = 0
         self.phase = Phase.HOME if len(self.plan) > 1 else Phase.PARK
-        self.park_stage = "approach"
+        self.park_stage = ParkStage.APPROACH
         self.settled = 0.0
         self.retries = 0
 
@@ -188,14 +197,14 @@ class Homing:
             return 0.0, 0.0
         goal = cml.state.x(self.roadmap.markers[0])
         dist = float(np.hypot(*(goal[:2] - est[:2])))
-        if self.park_stage == "approach":
+        if self.park_stage is ParkStage.APPROACH:
             if dist <= c.park_tolerance:
-                self.park_stage = "align"
+                self.park_stage = ParkStage.ALIGN
             else:
                 return steer(est, goal, c, approach=True)
-        if self.park_stage == "align":
+        if self.park_stage is ParkStage.ALIGN:
             if abs(geo.wrap_angle(goal[2] - est[2])) <= np.deg2rad(c.heading_tolerance_deg):
-                self.park_stage, self.settled = "settle", 0.0
+                self.park_stage, self.settled = ParkStage.SETTLE, 0.0
             else:
                 return 0.0, turn_to(est, goal[2], c)
         # settle: stand still while the laser keeps updating, then check again
@@ -207,7 +216,8 @@ class Homing:
                 self.phase = Phase.DONE
             else:
                 self.retries += 1
-                self.park_stage = "approach" if dist > c.park_tolerance else "align"
+                self.park_stage = (ParkStage.APPROACH if dist > c.park_tolerance
+                                   else ParkStage.ALIGN)
         return 0.0, 0.0
 
 
