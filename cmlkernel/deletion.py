@@ -7,7 +7,9 @@ range shrunk by ``margin`` metres and the field of view narrowed on each side by
 robot's heading uncertainty (``heading_sigmas`` sigma), the range and field of view read
 from the measurements' ``attrs`` (``max_range`` m, ``fov`` rad). A chance without a pairing
 is a miss; ``misses`` misses in a row delete the feature (a pairing resets the count).
-Features created in the step have no chance yet. A sensor that reports nothing in a step
+Features created in the step have no chance yet, nor ever features of a type that keeps
+the base class's ``in_view`` (which accepts everything: such a type cannot say what is in
+view). A sensor that reports nothing in a step
 gives no chance (its view is not known), so a silent sensor never deletes.
 
 :class:`FeatureDeletion` only decides; :meth:`cmlkernel.pipeline.Cml.step` removes the
@@ -25,53 +27,44 @@ import numpy as np
 
 from cmlkernel import geometry as geo
 from cmlkernel.config import require
-from cmlkernel.feature import get_feature_type
+from cmlkernel.feature import FeatureType, get_feature_type
 from cmlkernel.types import Measurement
 
 if TYPE_CHECKING:
     from cmlkernel.state import State
-
-#: misses in a row that delete a feature when the configuration leaves it to the
-#: association method: off for known association, this many otherwise
-DEFAULT_MISSES = 8
-
 
 @dataclass
 class DeletionConfig:
     """The filter's ``deletion`` key.
 
     Attributes:
-        misses: misses in a row that delete a feature; 0 turns deletion off; None (the
-            default) leaves it to the association: off with ``known``, else
-            :data:`DEFAULT_MISSES`.
+        misses: misses in a row that delete a feature; 0 (the default) turns deletion
+            off. It is off by default with every association method, known included:
+            ``in_view`` ignores occlusion, so in a world of walls a feature hidden
+            behind another is a miss (a simulated URG corridor loop with JCBB lost 2 of
+            its 8 walls with 8 misses).
         margin: the range test keeps features at least this far (m) inside the range.
         heading_sigmas: the field of view is narrowed on each side by this many sigma of
             the robot's heading.
     """
 
-    misses: int | None = None
+    misses: int = 0
     margin: float = 1.0
     heading_sigmas: float = 3.0
 
     def __post_init__(self) -> None:
-        require(self.misses is None or self.misses >= 0, "misses",
+        require(self.misses >= 0, "misses",
                 f"must be >= 0 (0: off), got {self.misses}")
         require(self.margin >= 0, "margin", f"must be >= 0, got {self.margin}")
         require(self.heading_sigmas >= 0, "heading_sigmas", "must be >= 0")
-
-    def resolved_misses(self, association: str) -> int:
-        """The miss count in force (0: off) for the ``association`` method."""
-        if self.misses is not None:
-            return self.misses
-        return 0 if association == "known" else DEFAULT_MISSES
 
 
 class FeatureDeletion:
     """Counts consecutive misses per feature and names the features to delete."""
 
-    def __init__(self, config: DeletionConfig, misses: int):
+    def __init__(self, config: DeletionConfig):
         self.config = config
-        self.misses = misses
+        self.misses = config.misses
         self._count: dict[int, int] = {}
         #: features deleted so far
         self.deleted = 0
@@ -104,6 +97,8 @@ class FeatureDeletion:
         robot = state.robot.copy()
         for name, ids in by_type.items():
             ft = get_feature_type(name)
+            if type(ft).in_view is FeatureType.in_view:
+                continue  # the type cannot say what is in view: never a chance
             ents = [state.entity(i) for i in ids]
             X = state.mean[np.array([e.offset for e in ents])[:, None] + np.arange(ents[0].dim)]
             mask = np.zeros(len(ids), dtype=bool)

@@ -62,8 +62,7 @@ class FilterConfig:
         initial_sigma_theta_deg: std of the initial heading (deg).
         delayed: delayed-mapping options (:class:`~cmlkernel.delayed.DelayedConfig`).
         deletion: deletion of features predicted in view and not paired
-            (:class:`~cmlkernel.deletion.DeletionConfig`; off by default for known
-            association).
+            (:class:`~cmlkernel.deletion.DeletionConfig`; off by default).
     """
 
     linearization: Linearization = Linearization.STANDARD
@@ -162,8 +161,7 @@ class Cml:
         self.associator = associator if associator is not None else make_associator(self.config)
         self.initializer = (initializer if initializer is not None
                             else make_initializer(self.config))
-        self.deletion = FeatureDeletion(
-            self.config.deletion, self.config.deletion.resolved_misses(self.config.association))
+        self.deletion = FeatureDeletion(self.config.deletion)
         self.step_index = 0
         self.time = 0.0
         self.record = RunRecord(pose.tolist(), cov.tolist()) if record else None

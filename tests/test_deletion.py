@@ -6,7 +6,7 @@ import pytest
 
 import features  # noqa: F401  - registers the feature types
 from cmlkernel.config import from_mapping
-from cmlkernel.deletion import DEFAULT_MISSES, DeletionConfig
+from cmlkernel.deletion import DeletionConfig
 from cmlkernel.errors import ConfigError
 from cmlkernel.pipeline import Cml, FilterConfig
 from cmlkernel.types import Measurement, MeasurementKind, Velocity
@@ -23,7 +23,7 @@ def _rb(x, y, label, fov=np.pi):
                        label=label, attrs={"max_range": 10.0, "fov": fov})
 
 
-def _cml(misses, association="known"):
+def _cml(misses, association="known"):  # noqa: D103
     return Cml(FilterConfig(association=association, deletion=DeletionConfig(misses=misses)),
                record=False)
 
@@ -71,16 +71,15 @@ def test_a_feature_near_the_range_limit_has_no_chance():
     assert sorted(e.label for e in cml.state.features()) == [1, 2]  # 9.5 > 10 - 1 m margin
 
 
-def test_defaults_follow_the_association():
-    assert DeletionConfig().resolved_misses("known") == 0
-    assert DeletionConfig().resolved_misses("jcbb") == DEFAULT_MISSES
-    assert DeletionConfig(misses=0).resolved_misses("jcbb") == 0
-    assert DeletionConfig(misses=4).resolved_misses("known") == 4
-    cml = _cml(None)  # known association: off
-    cml.step(STILL, [_rb(5.0, 1.0, 1), _rb(4.0, -2.0, 2)])
-    for _ in range(3 * DEFAULT_MISSES):
-        cml.step(STILL, [_rb(4.0, -2.0, 2)])
-    assert len(cml.state.features()) == 2
+def test_deletion_is_off_by_default():
+    assert DeletionConfig().misses == 0
+    for association in ("known", "jcbb"):
+        cml = Cml(FilterConfig(association=association), record=False)
+        cml.step(STILL, [_rb(5.0, 1.0, 1), _rb(4.0, -2.0, 2)])
+        for _ in range(20):
+            cml.step(STILL, [_rb(4.0, -2.0, 2)])
+        assert len(cml.state.features()) == 2
+        assert cml.deletion.deleted == 0
 
 
 @pytest.mark.parametrize(("data", "key"), [({"misses": -1}, "deletion.misses"),
