@@ -69,8 +69,7 @@ class FilterConfig:
         transient: when given, new features are mapped only once seen static over several
             views (:class:`~cmlkernel.transient.TransientConfig`; people are kept out).
         deletion: deletion of features predicted in view and not paired
-            (:class:`~cmlkernel.deletion.DeletionConfig`; off by default for known
-            association).
+            (:class:`~cmlkernel.deletion.DeletionConfig`; off by default).
         check_health: after every step, check that the covariance is symmetric positive
             definite and the mean finite (:func:`cmlkernel.health.check_health`; raises
             naming the step).
@@ -181,8 +180,7 @@ class Cml:
         self.associator = associator if associator is not None else make_associator(self.config)
         self.initializer = (initializer if initializer is not None
                             else make_initializer(self.config))
-        self.deletion = FeatureDeletion(
-            self.config.deletion, self.config.deletion.resolved_misses(self.config.association))
+        self.deletion = FeatureDeletion(self.config.deletion)
         self.step_index = 0
         self.time = 0.0
         self.record = RunRecord(pose.tolist(), cov.tolist()) if record else None
