@@ -66,15 +66,24 @@ def path_length(trajectory: Any) -> float:
 
 
 def landmark_count(landmarks: Any) -> int:
-    """Landmarks of the world's ``landmarks`` key: the list's length, or the ``count`` of
-    every generator form given."""
+    """Landmarks of the world's ``landmarks`` key: the list's length, or the most every
+    generator form given can draw (a uniform form's ``count`` or ``density`` times its
+    area; clusters: ``count`` times the largest ``size``)."""
     if isinstance(landmarks, (list, tuple)):
         return len(landmarks)
-    total = 0
+    total = 0.0
     for f in dataclasses.fields(landmarks) if dataclasses.is_dataclass(landmarks) else ():
         part = getattr(landmarks, f.name)
-        total += int(getattr(part, "count", 0) or 0)
-    return total
+        if part is None:
+            continue
+        n = getattr(part, "n", None)  # a uniform form: count, or density x area
+        if isinstance(n, (int, float)):
+            total += float(n)
+        else:
+            size = getattr(part, "size", None)
+            most = max(size) if isinstance(size, (list, tuple)) and size else 1
+            total += float(getattr(part, "count", 0) or 0) * float(most)
+    return int(min(total, 2**62))
 
 
 def sensor_detections(sensor: Any) -> float:
