@@ -168,3 +168,41 @@ def test_run_on_a_zeroed_clock_says_so_and_scores_the_rest(tmp_path, capsys):
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("warning:")]
     assert err and len(err) == len(set(err)) == len(h["warnings"])
     assert any("laser clock: 3 of 3 stamps are 0" in ln for ln in err)
+
+
+def test_a_turn_without_odometry_is_matched_from_the_scans(tmp_path, aces):
+    """The ACES log without odometry over the scan intervals of its largest turn of at
+    least 3 s (over 120 degrees): the scan odometry's global search recovers the motion
+    over the gap to within 3 degrees and 0.3 m of the corrected poses; without the search
+    (ICP seeded at no motion, nothing to fall back to) it does not."""
+    import dataclasses
+
+    from cmlkernel import geometry as geo
+    from sensors.logs.command import Dataset, load_run_config
+    from sensors.logs.scan_odometry import ScanOdometry
+
+    _, lines, _, _ = aces
+    i, j, turn = D.largest_turn(lines, 3.0)
+    assert turn > np.deg2rad(120)
+    gap, _ = D.drop_odometry(lines, 3.0)
+    r, ev = _stream(D.write_defect(gap, tmp_path / "gap.log"))
+    assert r.health.counts["scan_intervals_without_odometry"] == j - i
+    assert "odometry:missing" in r.health.kinds()
+    scans = [k for k, e in enumerate(ev) if isinstance(e, Scan)]
+    window = ev[scans[i - 1]:scans[j + 1] + 1]  # laser lines i - 1 .. j + 1
+    cfg = load_run_config(Dataset.CARMEN).odometry
+    for search in (True, False):
+        so = ScanOdometry(dataclasses.replace(cfg, global_search=search))
+        pose, gts, seen = np.zeros(3), [], 0
+        for e in so.events(iter(window)):
+            if isinstance(e, Odometry) and 2 <= seen <= j - i + 1:
+                pose = geo.compose(pose, e.delta)  # the increment into window scan `seen`
+            elif isinstance(e, GroundTruth):
+                gts.append(e.pose)
+            elif isinstance(e, Scan):
+                seen += 1
+        err = geo.pose_difference(pose, geo.relative(gts[1], gts[j - i + 1]))
+        good = bool(abs(err[2]) < np.deg2rad(3.0) and np.hypot(err[0], err[1]) < 0.3)
+        assert good is search, (search, err, so.counts)
+        if search:
+            assert so.counts["global_search"] >= j - i

@@ -117,8 +117,8 @@ def _wrap(a: float) -> float:
 
 def largest_turn(lines: Sequence[str], seconds: float = 3.0) -> tuple[int, int, float]:
     """Laser line indices ``(i, j)`` (j > i) of the span of at least ``seconds`` (by the
-    laser stamps; at least one interval) with the largest reference turn, and the turn
-    (rad)."""
+    laser stamps; one interval where they do not advance) with the largest reference
+    turn, and the turn (rad)."""
     poses, times = [], []
     for ln in lines:
         tk = ln.split()
@@ -130,7 +130,8 @@ def largest_turn(lines: Sequence[str], seconds: float = 3.0) -> tuple[int, int, 
     best = (0, 1, 0.0)
     for i in range(len(poses) - 1):
         j = i + 1
-        while j < len(poses) - 1 and times[j] - times[i] < seconds:
+        # a clock that does not advance (coarse or stuck stamps) counts one interval
+        while j < len(poses) - 1 and times[i] < times[j] and times[j] - times[i] < seconds:
             j += 1
         turn = abs(_wrap(poses[j][2] - poses[i][2]))
         if turn > best[2]:
