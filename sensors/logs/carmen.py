@@ -86,7 +86,20 @@ from sensors.logs.common import (
 )
 
 
-_LASERS = ("FLASER", "RLASER", "ROBOTLASER1")
+#: the laser message types (each carries the corrected pose of the corrected logs)
+LASER_MESSAGES = ("FLASER", "RLASER", "ROBOTLASER1")
+
+
+def laser_pose_tokens(tk: list[str]) -> tuple[float, ...] | None:
+    """The ``x y theta`` of a laser line's tokens (the robot pose for ``ROBOTLASER1``),
+    or None when they cannot be read."""
+    try:
+        if tk[0] == "ROBOTLASER1":  # robot x y theta, then tv rv and three more fields
+            return tuple(float(v) for v in tk[len(tk) - 11:len(tk) - 8])
+        n = int(float(tk[1]))
+        return tuple(float(v) for v in tk[2 + n:5 + n])
+    except (ValueError, IndexError):
+        return None
 
 
 @unique
@@ -313,17 +326,17 @@ class CarmenReader:
         try:
             for lineno, tk in src.lines():
                 kind = tk[0]
-                if kind not in _LASERS and kind not in ("ODOM", "SONAR") or len(tk) < 4:
+                if kind not in LASER_MESSAGES and kind not in ("ODOM", "SONAR") or len(tk) < 4:
                     continue
                 try:
                     t = float(tk[idx])
                 except ValueError:
                     continue
-                if kind in _LASERS:
+                if kind in LASER_MESSAGES:
                     laser_ln.append(lineno)
                     laser_t.append(t)
                     laser_res.append(stamp_resolution(tk[idx]))
-                    after_laser = self._laser_pose_tokens(tk)
+                    after_laser = laser_pose_tokens(tk)
                     continue
                 if kind == "ODOM" and self._is_reset(tk, t, after_laser):
                     resets += 1
@@ -382,16 +395,6 @@ class CarmenReader:
         rep.rule = ("placed between the laser stamps around them, evenly by message order "
                     "where their own does not fit")
         return rep
-
-    def _laser_pose_tokens(self, tk: list[str]) -> tuple[float, ...] | None:
-        """The ``x y theta`` of a laser line (robot pose for ROBOTLASER1), or None."""
-        try:
-            if tk[0] == "ROBOTLASER1":  # robot x y theta, then tv rv and three more fields
-                return tuple(float(v) for v in tk[len(tk) - 11:len(tk) - 8])
-            n = int(float(tk[1]))
-            return tuple(float(v) for v in tk[2 + n:5 + n])
-        except (ValueError, IndexError):
-            return None
 
     def _is_reset(self, tk: list[str], t: float, laser_pose: tuple[float, ...] | None) -> bool:
         """An ``ODOM`` that re-bases the odometry (module text)."""
@@ -458,7 +461,7 @@ class CarmenReader:
                         pending.append((t, geo.relative(ref, pose)))
                     ref = pose
                     continue
-                if kind in _LASERS:
+                if kind in LASER_MESSAGES:
                     t, scan, pose = (
                         self._flaser(tk) if kind != "ROBOTLASER1" else self._robotlaser(tk)
                     )

@@ -18,17 +18,17 @@ and the last (logger) of every data line.
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from cmlkernel import geometry as geo
+from sensors.logs.carmen import LASER_MESSAGES, laser_pose_tokens
 from sensors.logs.common import open_text
 
 Lines = list[str]
 
-_DATA = ("ODOM", "FLASER", "RLASER", "ROBOTLASER1", "SONAR", "NEFF", "TRUEPOS")
-_LASERS = ("FLASER", "RLASER", "ROBOTLASER1")
+_DATA = ("ODOM", *LASER_MESSAGES, "SONAR", "NEFF", "TRUEPOS")
 #: the value a stuck 32-bit clock reads
 STUCK = 4294967295.0
 
@@ -99,22 +99,6 @@ def coarse_times(lines: Sequence[str], epoch: float = 1134863807.0) -> Lines:
     return _map_times(lines, lambda k, t: "0" if t == 0 else f"{epoch + t:.6g}")
 
 
-def _laser_pose(tk: list[str]) -> tuple[float, float, float] | None:
-    if tk[0] == "ROBOTLASER1":
-        v = tk[len(tk) - 11:len(tk) - 8]
-    else:
-        n = int(float(tk[1]))
-        v = tk[2 + n:5 + n]
-    try:
-        return float(v[0]), float(v[1]), float(v[2])
-    except (ValueError, IndexError):
-        return None
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
-
-
 def largest_turn(lines: Sequence[str], seconds: float = 3.0) -> tuple[int, int, float]:
     """Laser line indices ``(i, j)`` (j > i) of the span of at least ``seconds`` (by the
     laser stamps; one interval where they do not advance) with the largest reference
@@ -122,9 +106,9 @@ def largest_turn(lines: Sequence[str], seconds: float = 3.0) -> tuple[int, int, 
     poses, times = [], []
     for ln in lines:
         tk = ln.split()
-        if tk and tk[0] in _LASERS:
-            p = _laser_pose(tk)
-            if p is not None:
+        if tk and tk[0] in LASER_MESSAGES:
+            p = laser_pose_tokens(tk)
+            if p is not None and len(p) == 3:
                 poses.append(p)
                 times.append(float(tk[-3]))
     best = (0, 1, 0.0)
@@ -133,7 +117,7 @@ def largest_turn(lines: Sequence[str], seconds: float = 3.0) -> tuple[int, int, 
         # a clock that does not advance (coarse or stuck stamps) counts one interval
         while j < len(poses) - 1 and times[i] < times[j] and times[j] - times[i] < seconds:
             j += 1
-        turn = abs(_wrap(poses[j][2] - poses[i][2]))
+        turn = abs(float(geo.wrap_angle(poses[j][2] - poses[i][2])))
         if turn > best[2]:
             best = (i, j, turn)
     return best
@@ -147,7 +131,7 @@ def drop_odometry(lines: Sequence[str], seconds: float = 3.0) -> tuple[Lines, fl
     for ln in lines:
         tk = ln.split()
         kind = tk[0] if tk else ""
-        if kind in _LASERS:
+        if kind in LASER_MESSAGES:
             k += 1
             prev_laser = True
             out.append(ln)
