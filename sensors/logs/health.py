@@ -63,7 +63,9 @@ class HealthConfig:
         max_resolution_fraction: stamps coarser than this fraction of the period carry no
             usable interval; the clock is rebuilt from message order.
         nominal_period: time between two sensor lines (s) when the log itself does not
-            tell (too few usable intervals).
+            tell (too few usable intervals, or stamps too coarse): 3 s, the spacing of
+            the corrected CARMEN logs' scans (Intel 3.4 s, ACES 2.2 s median). The
+            pruning of provisional features counts this clock's seconds.
         min_kept_intervals: fewest kept intervals whose median sets the period.
         max_repaired_fraction: a clock with more of its intervals replaced is not trusted.
     """
