@@ -80,6 +80,9 @@ class LineFeatureConfig:
             both sides of one line are two surfaces.
         side_sigmas: the side test applies only to segments whose sensor-frame ``rho``
             exceeds this many of its stds (nearer, the reported normal is ambiguous).
+        max_unseen_gap: an observed segment further than this (plus ``overlap_tolerance``)
+            from the mapped extent along the line updates the line but does not extend
+            the extent (m; :meth:`LineFeature.update_extent`).
     """
 
     overlap_tolerance: float = 0.5
@@ -88,8 +91,11 @@ class LineFeatureConfig:
     beam_margin_deg: float = 5.0
     one_sided: bool = True
     side_sigmas: float = 3.0
+    max_unseen_gap: float = 3.0
 
     def __post_init__(self) -> None:
+        if not self.max_unseen_gap >= 0:
+            raise ConfigError(f"must be >= 0, got {self.max_unseen_gap}", key="max_unseen_gap")
         if not self.overlap_tolerance >= 0:
             raise ConfigError(f"must be >= 0, got {self.overlap_tolerance}",
                               key="overlap_tolerance")
@@ -353,9 +359,9 @@ class LineFeature(FeatureType):
         seen again a few centimetres further out does not reopen it.
 
         The extent grows only with paired support: an observed segment that lies apart
-        from the mapped extent along the line, by more than
-        ``overlap_tolerance`` (a pairing across a gap the scan did not see, see
-        :meth:`pregate`), updates the line but leaves the extent as it was; nothing is
+        from the mapped extent along the line by more than ``overlap_tolerance`` plus
+        ``max_unseen_gap`` (a pairing across a long gap the scan did not see, see
+        :meth:`pregate`) updates the line but leaves the extent as it was; nothing is
         known of the wall between the two, and a union would bridge open space and
         rooms with one line. (Sonar foot points are sparse by nature, a specular echo
         per firing, and extend it as before.)"""
@@ -371,8 +377,9 @@ class LineFeature(FeatureType):
         if old is None:
             return self._span(x, project(x, e), new_closed, facing)
         a, b = along(x, project(x, e)), along(x, project(x, old))
-        tol = self.config.overlap_tolerance
-        if measurement.kind == _LINE and (a.min() > b.max() + tol or a.max() < b.min() - tol):
+        gap = max(float(a.min() - b.max()), float(b.min() - a.max()))
+        if measurement.kind == _LINE and gap > self.config.overlap_tolerance + \
+                self.config.max_unseen_gap:
             return self._span(x, project(x, old), old_closed, facing)
         return self._span(x, project(x, np.vstack([old, e])),
                           np.concatenate([old_closed, new_closed]), facing)
