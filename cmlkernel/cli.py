@@ -22,6 +22,7 @@ import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from types import ModuleType
 
 from cmlkernel.errors import CmlError
 
@@ -43,7 +44,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-def _load(name: str):  # noqa: ANN202 - a module
+def _load(name: str) -> ModuleType:
     module = importlib.import_module(COMMANDS[name][0])
     import features  # noqa: F401  - registers the built-in feature types
 

@@ -22,9 +22,9 @@ import math
 import sys
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, TypeVar, Union, get_args, get_origin
+from typing import Any, TypeVar, Union, cast, get_args, get_origin
 
 from cmlkernel.errors import ConfigError
 
@@ -57,7 +57,7 @@ class Registry:
         self.what = what
         self._types: dict[str, type] = {}
 
-    def register(self, name: str):
+    def register(self, name: str) -> Callable[[type[T]], type[T]]:
         def deco(cls: type[T]) -> type[T]:
             self._types[name] = cls
             cls.type_name = name  # type: ignore[attr-defined]
@@ -125,10 +125,10 @@ def _convert(value: Any, tp: Any, path: str, allow_inf: bool = False) -> Any:
         same_kind = [e for a, e in errors if _same_kind(value, a)]
         forms = " or ".join(_describe(a) for a in args if a is not type(None))
         if len(same_kind) == 1:
-            e = same_kind[0]
-            if e.key is not None and e.key.rsplit(".", 1)[0] == path:  # a key of this level
-                raise ConfigError(f"{e.message}; {path} is {forms}", e.key) from None
-            raise e
+            err = same_kind[0]
+            if err.key is not None and err.key.rsplit(".", 1)[0] == path:  # a key of this level
+                raise ConfigError(f"{err.message}; {path} is {forms}", err.key) from None
+            raise err
         raise ConfigError(f"expected {forms}; got {_short(value)}", path)
     if origin is typing.Literal:
         allowed = get_args(tp)
@@ -327,7 +327,7 @@ def _strict_loader() -> type:
 
     import yaml
 
-    class Loader(yaml.SafeLoader):
+    class Loader(yaml.SafeLoader):  # type: ignore[misc]  # PyYAML ships no type stubs
         pass
 
     def mapping(loader: yaml.SafeLoader, node: yaml.MappingNode) -> dict[Any, Any]:
@@ -343,7 +343,7 @@ def _strict_loader() -> type:
                 raise yaml.constructor.ConstructorError(
                     None, None, f"duplicated key {key!r} (first given on line {first})",
                     key_node.start_mark)
-        return loader.construct_mapping(node, deep=True)
+        return cast(dict[Any, Any], loader.construct_mapping(node, deep=True))
 
     Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, mapping)
     Loader.add_implicit_resolver(

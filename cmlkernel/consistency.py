@@ -7,7 +7,7 @@ degrees of freedom, giving the two-sided bounds of Bar-Shalom et al. (2001, sect
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -16,6 +16,7 @@ from scipy.stats import chi2
 
 from cmlkernel import geometry as geo
 from cmlkernel.errors import CovarianceError
+from cmlkernel.linalg import symmetrized
 
 Array = NDArray[np.float64]
 
@@ -39,7 +40,7 @@ def pose_nees(estimate: ArrayLike, cov: ArrayLike, truth: ArrayLike, rcond: floa
     statistic is then undefined.
     """
     C = np.asarray(cov, dtype=float)
-    w = np.linalg.eigvalsh(0.5 * (C + C.T))
+    w = np.linalg.eigvalsh(symmetrized(C))
     if w[-1] <= 0 or w[0] <= rcond * w[-1]:
         return float("nan")
     return mahalanobis2(geo.pose_difference(estimate, truth), C)
@@ -87,7 +88,7 @@ def anees_bounds(runs: int, dof: int, probability: float = 0.95) -> tuple[float,
 
 def anees(nees_values: ArrayLike, axis: int = 0) -> Array:
     """Average NEES over runs (``axis``), ignoring NaN entries (steps a run did not reach)."""
-    return np.nanmean(np.asarray(nees_values, dtype=float), axis=axis)
+    return cast(Array, np.nanmean(np.asarray(nees_values, dtype=float), axis=axis))
 
 
 def fraction_inside(values: ArrayLike, lo: float, hi: float) -> float:

@@ -63,7 +63,7 @@ from collections import Counter
 from collections.abc import Callable, Hashable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import Enum, unique
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -75,6 +75,7 @@ from cmlkernel.config import require
 from cmlkernel.ekf import Ekf, Linearization, Linearized, UpdateResult, linearize_pairings
 from cmlkernel.errors import UnknownFeatureTypeError
 from cmlkernel.feature import FeatureType, Initialization, get_feature_type
+from cmlkernel.linalg import symmetrized
 from cmlkernel.multiview import (
     Refusal,
     Solutions,
@@ -364,7 +365,7 @@ class _Hypothesis:
         for sl, G in zip(slices, init.G_poses, strict=True):
             Sff = Sff + cross[:, sl] @ G.T
         self.cross = cross
-        self.Sff = 0.5 * (Sff + Sff.T)
+        self.Sff = symmetrized(Sff)
 
 
 def _groups(bs: Sequence[BufferedMeasurement]) -> list[list[int]]:
@@ -496,7 +497,7 @@ class _Support:
             nu[sl] = self.nu[k]
             R[sl, sl] = self.members[k].measurement.R
         S = H @ C @ H.T + R
-        return nu, 0.5 * (S + S.T), starts
+        return nu, symmetrized(S), starts
 
     def condition(self, without: BufferedMeasurement | None = None) -> float:
         """Condition number of the whitened measurement Jacobian of the initializing
@@ -576,7 +577,7 @@ def _local_eigvals(A: Array, ft: FeatureType, x: Array, state: State,
     if T is not None:
         Ti = np.linalg.solve(np.asarray(T, dtype=float), np.eye(A.shape[0]))
         A = Ti.T @ A @ Ti
-    return np.linalg.eigvalsh(0.5 * (A + A.T))
+    return cast(Array, np.linalg.eigvalsh(symmetrized(A)))
 
 
 def pose_marginal_cost(state: State, ft: FeatureType, bs: Sequence[BufferedMeasurement],
@@ -617,7 +618,7 @@ def pose_marginal_cost(state: State, ft: FeatureType, bs: Sequence[BufferedMeasu
     idx = np.concatenate([np.arange(state.entity(pid).offset, state.entity(pid).offset + 3)
                           for pid in cols])
     C = H @ state.cov[np.ix_(idx, idx)] @ H.T + R
-    return _nis(0.5 * (C + C.T), r)
+    return _nis(symmetrized(C), r)
 
 
 def robust_fit(state: State, ft: FeatureType, bs: Sequence[BufferedMeasurement], x0: Array,
@@ -740,6 +741,7 @@ class DelayedInitializer:
         self._by_label: dict[tuple[str, Hashable], list[int]] = {}
         self._retry: dict[tuple[str, Hashable], Array] = {}  # label group -> robot xy
         self._fits: dict[frozenset[int], tuple[dict[int, float], bool]] = {}
+        self._separations: dict[frozenset[int], tuple[dict[int, float], bool, bool]] = {}
         self._next = 0
         self._chi2 = ChiSquareTable(cfg.batch_gate_probability)
 
@@ -1109,7 +1111,7 @@ class DelayedInitializer:
         poses = state.mean[off[:, None] + np.arange(3)]
         sensors = np.stack([b.measurement.sensor for b in members])
         if not np.any(sensors):
-            return poses[:, :2].copy()
+            return cast(Array, poses[:, :2].copy())
         return geo.compose(poses, sensors)[:, :2]
 
     # ---- choice: support by the other members, disambiguation, conditioning -------------
@@ -1137,6 +1139,7 @@ class DelayedInitializer:
         """
         cfg = self.config
         self._fits = {}  # the likelihood-ratio fits of sibling options, for this call
+        self._separations = {}  # the same, with the solutions' separation (label grouping)
         usable = sorted((o for o in options if np.isfinite(o.condition)),
                         key=lambda o: o.condition)
         if not usable:
@@ -1239,7 +1242,7 @@ class DelayedInitializer:
         the pose errors' sideways wander, and one 8.6 in favour of the mirror was seen
         with a separation of 7.3: the candidate waits for the turn."""
         key = frozenset((id(o), id(alt)))
-        cached = self._fits.get(key)
+        cached = self._separations.get(key)
         if cached is None:
             steps = max(self.config.refine_iterations, 3)
             x_o, c_o, A = robust_fit(cml.state, ft, members, o.init.x, steps)
@@ -1255,7 +1258,7 @@ class DelayedInitializer:
             # cost gap the data can be expected to show when one of them is true
             sep = pose_marginal_cost(cml.state, ft, members, x_a, x_ref=x_o)
             distinct = sep is not None and sep >= self.config.min_separation * self._chi2(1)
-            cached = self._fits[key] = ({id(o): c_o, id(alt): c_a}, meet, distinct)
+            cached = self._separations[key] = ({id(o): c_o, id(alt): c_a}, meet, distinct)
         costs, meet, distinct = cached
         if meet:
             return True

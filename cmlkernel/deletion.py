@@ -19,7 +19,7 @@ features through :meth:`cmlkernel.state.State.remove` (marginalization).
 from __future__ import annotations
 
 import math
-from collections.abc import Collection, Sequence
+from collections.abc import Collection, Hashable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -79,7 +79,7 @@ class FeatureDeletion:
         ids ``paired`` in it and the ids ``new`` created in it."""
         if not self.enabled or not measurements:
             return []
-        views = {}
+        views: dict[tuple[bytes, Hashable], tuple[Measurement, float, float]] = {}
         for m in measurements:
             attrs = m.attrs or {}
             if "max_range" in attrs and "fov" in attrs:

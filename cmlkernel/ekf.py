@@ -23,7 +23,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from enum import Enum, unique
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,6 +32,7 @@ from scipy.linalg import blas, cholesky, solve_triangular
 from cmlkernel import geometry as geo
 from cmlkernel.errors import CmlError, CovarianceError, ShapeError
 from cmlkernel.feature import FeatureType, get_feature_type
+from cmlkernel.linalg import symmetrized
 from cmlkernel.state import ROBOT_ID, Entity, EntityKind, State
 from cmlkernel.types import Motion, Odometry, Pairing, Velocity
 
@@ -164,7 +165,7 @@ class Ekf:
             Prr = rows[:, :3] @ F.T + rows[:, bidx] @ Gw.T + Q
             P[:3, 3:n] = rows[:, 3:n]
             P[3:n, :3] = rows[:, 3:n].T
-        P[:3, :3] = 0.5 * (Prr + Prr.T)
+        P[:3, :3] = symmetrized(Prr)
         s.robot[:] = new
         self._prev_prior_xy = new[:2].copy()
         self.robot_prior = new.copy()
@@ -176,7 +177,7 @@ class Ekf:
         Q = np.asarray(Q, dtype=float)
         if Q.shape != (ent.dim, ent.dim):
             raise ShapeError(f"diffuse: Q must be {ent.dim}x{ent.dim}, got {Q.shape}")
-        self.state.cov[ent.slice, ent.slice] += 0.5 * (Q + Q.T)
+        self.state.cov[ent.slice, ent.slice] += symmetrized(Q)
 
     def reset_priors(self) -> None:
         """Take the current robot estimate as the FEJ priors (a new local map's base)."""
@@ -203,7 +204,7 @@ class Ekf:
         if lin is Linearization.IDEAL:
             return self._true(ent)
         if ent.kind is EntityKind.ROBOT:
-            return self.robot_prior
+            return cast(Array, self.robot_prior)
         assert ent.first_estimate is not None
         return ent.first_estimate
 
@@ -225,7 +226,7 @@ class Ekf:
         # transpose is the Fortran-ordered array the triangular solve works on in place
         PHt = (lin.H @ P[lin.cols]).T
         S = lin.H @ PHt[lin.cols] + lin.R
-        return PHt, 0.5 * (S + S.T)
+        return PHt, symmetrized(S)
 
     # ---- update ----------------------------------------------------------------------
     def update(self, pairings: Sequence[Pairing]) -> UpdateResult:
@@ -264,7 +265,7 @@ class Ekf:
             P -= A
             P -= A.T
             P += K @ S @ K.T
-            P[:] = 0.5 * (P + P.T)
+            P[:] = symmetrized(P)
         return UpdateResult(lin.nu, S, nis, lin.nu.size, tuple(pairings))
 
 

@@ -58,7 +58,9 @@ def compose(a: ArrayLike, b: ArrayLike, jacobians: Literal[False] = ...) -> Arra
 def compose(
     a: ArrayLike, b: ArrayLike, jacobians: Literal[True]
 ) -> tuple[Array, Array, Array]: ...
-def compose(a, b, jacobians=False):
+def compose(
+    a: ArrayLike, b: ArrayLike, jacobians: bool = False
+) -> Array | tuple[Array, Array, Array]:
     """Compound ``a (+) b``: pose ``b`` given in frame ``a``, expressed in ``a``'s parent.
 
     Returns the pose ``(..., 3)``, and with ``jacobians`` also ``J_a = d/da`` and
@@ -90,7 +92,7 @@ def compose(a, b, jacobians=False):
 def inverse(a: ArrayLike, jacobians: Literal[False] = ...) -> Array: ...
 @overload
 def inverse(a: ArrayLike, jacobians: Literal[True]) -> tuple[Array, Array]: ...
-def inverse(a, jacobians=False):
+def inverse(a: ArrayLike, jacobians: bool = False) -> Array | tuple[Array, Array]:
     """Invert ``(-) a``; with ``jacobians`` also ``d/da`` ``(..., 3, 3)``."""
     a = _as_pose(a, "a")
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
@@ -117,7 +119,9 @@ def relative(a: ArrayLike, b: ArrayLike, jacobians: Literal[False] = ...) -> Arr
 def relative(
     a: ArrayLike, b: ArrayLike, jacobians: Literal[True]
 ) -> tuple[Array, Array, Array]: ...
-def relative(a, b, jacobians=False):
+def relative(
+    a: ArrayLike, b: ArrayLike, jacobians: bool = False
+) -> Array | tuple[Array, Array, Array]:
     """Relative pose ``x_ab = (-) a (+) b``: ``b`` seen from frame ``a``.
 
     With ``jacobians`` also ``d/da`` and ``d/db``, each ``(..., 3, 3)``.
@@ -156,7 +160,9 @@ def transform_point(pose: ArrayLike, p: ArrayLike, jacobians: Literal[False] = .
 def transform_point(
     pose: ArrayLike, p: ArrayLike, jacobians: Literal[True]
 ) -> tuple[Array, Array, Array]: ...
-def transform_point(pose, p, jacobians=False):
+def transform_point(
+    pose: ArrayLike, p: ArrayLike, jacobians: bool = False
+) -> Array | tuple[Array, Array, Array]:
     """Map a point ``p`` given in frame ``pose`` to the parent frame: ``pose (+) p``.
 
     With ``jacobians`` also ``d/dpose (..., 2, 3)`` and ``d/dp (..., 2, 2)``.
@@ -186,7 +192,9 @@ def inverse_transform_point(
 def inverse_transform_point(
     pose: ArrayLike, p: ArrayLike, jacobians: Literal[True]
 ) -> tuple[Array, Array, Array]: ...
-def inverse_transform_point(pose, p, jacobians=False):
+def inverse_transform_point(
+    pose: ArrayLike, p: ArrayLike, jacobians: bool = False
+) -> Array | tuple[Array, Array, Array]:
     """Express a parent-frame point ``p`` in frame ``pose``: ``(-) pose (+) p``.
 
     With ``jacobians`` also ``d/dpose (..., 2, 3)`` and ``d/dp (..., 2, 2)``.

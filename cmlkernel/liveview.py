@@ -92,7 +92,7 @@ class LiveView:
         self.rec = rr.RecordingStream(app_id)
         self.path = None if path is None else Path(path)
         self._part: Path | None = None
-        sinks = []
+        sinks: list[rr.FileSink | rr.GrpcSink] = []
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._part = self.path.with_name(f".{self.path.name}.part")

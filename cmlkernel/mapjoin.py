@@ -28,7 +28,7 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -41,6 +41,7 @@ from cmlkernel.consistency import chi2_bound
 from cmlkernel.ekf import Ekf, Linearized
 from cmlkernel.errors import CmlError
 from cmlkernel.feature import get_feature_type
+from cmlkernel.linalg import symmetrized
 from cmlkernel.state import ROBOT_ID, Entity, EntityKind, State
 
 Array = NDArray[np.float64]
@@ -72,7 +73,7 @@ class JoinStats:
 
 @lru_cache(maxsize=4096)
 def _gate(dof: int, probability: float) -> float:
-    return chi2_bound(dof, probability)
+    return cast(float, chi2_bound(dof, probability))
 
 
 def _check_map(s: State, name: str) -> None:
@@ -137,9 +138,9 @@ def stack(a: State, b: State) -> tuple[State, list[int], list[int]]:
     P[FA, :3] = P[:3, FA].T
     P[FA, FB] = P[FB, FA].T
     P[:3, FB] = P[FB, :3].T
-    P[FB, FB] = 0.5 * (P[FB, FB] + P[FB, FB].T)
+    P[FB, FB] = symmetrized(P[FB, FB])
     robot = Entity(ROBOT_ID, EntityKind.ROBOT, 3, 0, first_estimate=r.copy())
-    ents: list[Entity] = [robot]
+    ents = [robot]
     for e in a.features():
         ents.append(_moved(e, e.id, e.offset, e.extent))
     # maps of one run never share ids; maps built apart may: B's then get fresh ones
@@ -205,7 +206,7 @@ def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
     if not ents_a or not ents_b:
         return SharedFeatures([], 0.0, 0, False)
     P = s.cov
-    levels: list[tuple[Entity, list[tuple[float, Entity]]]] = []
+    levels: list[tuple[Entity, list[Any], Array]] = []
     by_type: dict[str, list[Entity]] = {}
     for e in ents_a:
         by_type.setdefault(e.ftype or "", []).append(e)
@@ -316,7 +317,8 @@ def _order_levels(levels: list[tuple[Entity, list[Any], Array]], radius: float,
     if best_votes < MIN_LOOP_PAIRINGS:
         return levels
     R, t = best
-    agree, rest = [], []
+    agree: list[tuple[Entity, list[Any], Array]] = []
+    rest: list[tuple[Entity, list[Any], Array]] = []
     for lv in loose:
         eb, cs, p = lv
         moved = R @ p + t
@@ -364,7 +366,7 @@ def _search(s: State, levels: list[tuple[Entity, list[tuple[float, Entity]]]],
             L21 = np.zeros((ea.dim, 0))
             C, r = Sqq, d
         try:
-            L22 = cholesky(0.5 * (C + C.T), lower=True, check_finite=False)
+            L22 = cholesky(symmetrized(C), lower=True, check_finite=False)
         except LinAlgError:
             return None
         v2 = solve_triangular(L22, r, lower=True, check_finite=False)

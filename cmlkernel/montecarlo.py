@@ -47,6 +47,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from cmlkernel.consistency import anees_bounds, chi2_bound, mean_chi2_bounds
 from cmlkernel.errors import CmlError, ConfigError, DataFormatError
+from cmlkernel.outputs import atomic_write
 
 Array = NDArray[np.float64]
 log = logging.getLogger(__name__)
@@ -162,7 +163,7 @@ class ResultStore:
                     "options differ); use another output folder or start afresh", "out",
                     str(manifest))
         else:
-            _atomic_write_text(manifest, json.dumps(
+            atomic_write(manifest, json.dumps(
                 {"format": _STORE_FORMAT, "fingerprint": self.fingerprint}, indent=2) + "\n")
 
     def path(self, task: Task) -> Path:
@@ -216,14 +217,7 @@ class ResultStore:
             self.error_path(t).unlink(missing_ok=True)
         else:
             meta.update(error=outcome.error, traceback=outcome.traceback)
-            _atomic_write_text(self.error_path(t), json.dumps(meta, indent=2) + "\n")
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.part")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+            atomic_write(self.error_path(t), json.dumps(meta, indent=2) + "\n")
 
 
 # ---- executing runs --------------------------------------------------------------------------
@@ -460,7 +454,8 @@ def _run_dask(fn: RunFunction, tasks: list[Task], cfg: SweepConfig,
     own = client is None
     if own:
         try:
-            client = Client(cfg.scheduler, timeout="20s")
+            # dask.distributed ships no annotations for Client and as_completed
+            client = Client(cfg.scheduler, timeout="20s")  # type: ignore[no-untyped-call]
         except OSError as e:
             raise ConfigError(f"cannot reach the Dask scheduler: {e}", "scheduler") from None
     futures = {}
@@ -470,7 +465,8 @@ def _run_dask(fn: RunFunction, tasks: list[Task], cfg: SweepConfig,
             f = client.submit(execute_task, fn, t, cfg.blas_threads, pure=False,
                               key=f"cml-run-{token}-{t.variant}-{t.index}")
             futures[f.key] = (f, t)
-        for f in as_completed([f for f, _ in futures.values()]):
+        done = as_completed([f for f, _ in futures.values()])  # type: ignore[no-untyped-call]
+        for f in done:
             _, t = futures[f.key]
             try:
                 yield f.result()

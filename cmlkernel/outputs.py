@@ -19,10 +19,13 @@ import unicodedata
 import uuid
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from cmlkernel.geometry import wrap_angle
+from cmlkernel.linalg import symmetrized
 
 Array = NDArray[np.float64]
 
@@ -249,18 +252,17 @@ def read_tum(path: str | Path) -> tuple[Array, Array]:
     """Read a TUM trajectory back into times ``(K,)`` and planar poses ``(K, 3)``."""
     data = np.loadtxt(path, ndmin=2)
     yaw = 2 * np.arctan2(data[:, 6], data[:, 7])
-    heading = (yaw + np.pi) % (2 * np.pi) - np.pi
-    return data[:, 0], np.column_stack([data[:, 1], data[:, 2], heading])
+    return data[:, 0], np.column_stack([data[:, 1], data[:, 2], wrap_angle(yaw)])
 
 
 def ellipse_points(mean: ArrayLike, cov: ArrayLike, nsigma: float = 2.0, n: int = 48) -> Array:
     """Points ``(n, 2)`` of the ``nsigma`` ellipse of a 2-D Gaussian."""
     c = np.asarray(cov, dtype=float)[:2, :2]
-    w, V = np.linalg.eigh(0.5 * (c + c.T))
+    w, V = np.linalg.eigh(symmetrized(c))
     w = np.sqrt(np.maximum(w, 0.0)) * nsigma
     a = np.linspace(0, 2 * np.pi, n)
     circle = np.stack([np.cos(a), np.sin(a)], -1) * w
-    return np.asarray(mean, dtype=float)[:2] + circle @ V.T
+    return cast(Array, np.asarray(mean, dtype=float)[:2] + circle @ V.T)
 
 
 def plot_map(

@@ -83,6 +83,7 @@ from cmlkernel.errors import (
 )
 from cmlkernel.feature import FeatureType, get_feature_type
 from cmlkernel.g2o import EdgeSE2, EdgeSE2XY, G2oGraph, PriorSE2, write_g2o
+from cmlkernel.linalg import symmetrized
 from cmlkernel.metrics import ate_rmse
 from cmlkernel.outputs import save_figure
 from cmlkernel.record import RecordedMeasurement, RunRecord
@@ -319,7 +320,7 @@ def regularize_covariance(
     scale = max(float(np.max(np.abs(C))), min_variance)
     if not np.allclose(C, C.T, rtol=0.0, atol=max(psd_tolerance, 1e-15) * scale):
         raise CovarianceError(f"{what} is not symmetric: {C.tolist()}")
-    C = 0.5 * (C + C.T)
+    C = symmetrized(C)
     w, V = np.linalg.eigh(C)
     if w[0] < -psd_tolerance * scale:
         raise CovarianceError(f"{what} is not positive semi-definite (smallest eigenvalue "
@@ -329,7 +330,7 @@ def regularize_covariance(
         return C, False
     w = np.maximum(w, floor)
     C = (V * w) @ V.T
-    return 0.5 * (C + C.T), True
+    return symmetrized(C), True
 
 
 def tangent_to_world(theta: float) -> Array:
@@ -1242,7 +1243,7 @@ def _information(cov: Array) -> Array:
 
     f = cho_factor(cov, lower=True)
     I = cho_solve(f, np.eye(cov.shape[0]))
-    return 0.5 * (I + I.T)
+    return symmetrized(I)
 
 
 def write_cross_check(check: CrossCheck, out: str | Path, plot: bool = True) -> dict[str, Path]:

@@ -25,6 +25,7 @@ from scipy.linalg import blas
 
 from cmlkernel import geometry as geo
 from cmlkernel.errors import CovarianceError, NonFiniteError, ShapeError, UnknownEntityError
+from cmlkernel.linalg import symmetrized
 
 Array = NDArray[np.float64]
 
@@ -112,7 +113,7 @@ class State:
         self._n = 3
         self._x[:3] = pose
         self._x[2] = geo.wrap_angle(pose[2])
-        self._P[:3, :3] = 0.5 * (cov + cov.T)
+        self._P[:3, :3] = symmetrized(cov)
         self._entities: dict[int, Entity] = {
             ROBOT_ID: Entity(ROBOT_ID, EntityKind.ROBOT, 3, 0, first_estimate=self._x[:3].copy())
         }
@@ -297,7 +298,7 @@ class State:
         block = N.copy()
         for e, G in blocks:
             block += cross[:, e.slice] @ G.T
-        block = 0.5 * (block + block.T)
+        block = symmetrized(block)
         P[n : n + d, :n] = cross
         P[:n, n : n + d] = cross.T
         P[n : n + d, n : n + d] = block
@@ -366,7 +367,7 @@ class State:
         self._n = 3
         self._x[:3] = pose
         self._x[2] = geo.wrap_angle(pose[2])
-        self._P[:3, :3] = 0.5 * (cov + cov.T)
+        self._P[:3, :3] = symmetrized(cov)
         robot.first_estimate = self._x[:3].copy()
         self._angles = None
 

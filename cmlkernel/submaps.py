@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 from cmlkernel import geometry as geo
 from cmlkernel.config import require
 from cmlkernel.errors import CmlError
+from cmlkernel.linalg import symmetrized
 from cmlkernel.mapjoin import NODE_BUDGET, join
 from cmlkernel.state import EntityKind, State
 
@@ -216,4 +217,4 @@ def compound(a: Array, Pa: Array, b: Array, Pb: Array) -> tuple[Array, Array]:
     """``a (+) b`` of independent poses ``(3,)`` with covariances ``(3, 3)``."""
     pose, ja, jb = geo.compose(a, b, jacobians=True)
     cov = ja @ Pa @ ja.T + jb @ Pb @ jb.T
-    return pose, 0.5 * (cov + cov.T)
+    return pose, symmetrized(cov)

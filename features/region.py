@@ -40,7 +40,7 @@ import weakref
 from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
 from enum import Enum, IntEnum, unique
-from typing import Any, ClassVar
+from typing import Any, ClassVar, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -282,7 +282,7 @@ def merge_shapes(
 
 def floored(lam: ArrayLike, floor: float) -> Array:
     """``lambda`` ``(..., 2)`` with both components at least ``floor`` (m)."""
-    return np.maximum(np.asarray(lam, dtype=float), floor)
+    return cast(Array, np.maximum(np.asarray(lam, dtype=float), floor))
 
 
 def sigma_theta(lam: ArrayLike, gate: RegionGateConfig) -> Array:
@@ -343,7 +343,7 @@ class Association:
 
     @property
     def associated(self) -> NDArray[np.bool_]:
-        return self.case != RegionCase.NONE
+        return cast(NDArray[np.bool_], self.case != RegionCase.NONE)
 
 
 def association(
@@ -523,8 +523,9 @@ class RegionFeature(FeatureType):
         self.draw = draw or RegionDrawConfig()
         # world-frame shape of each live measurement (the pre-gate meets every measurement
         # once per candidate feature)
-        self._shapes: weakref.WeakKeyDictionary[Measurement, tuple[bytes, tuple]] = \
-            weakref.WeakKeyDictionary()
+        self._shapes: weakref.WeakKeyDictionary[
+            Measurement, tuple[bytes, tuple[Array, Array, float, int]]
+        ] = weakref.WeakKeyDictionary()
 
     # ---- measurement model -------------------------------------------------------------
     def measure(self, sensor_pose: Array, x: Array, kind: Hashable) -> Prediction:
@@ -658,7 +659,7 @@ class RegionFeature(FeatureType):
         if fov < 2 * np.pi:
             b = geo.wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - sp[2])
             ok &= np.abs(b) <= fov / 2 + np.arctan2(margin, np.maximum(r, 1e-9))
-        return ok
+        return cast(NDArray[np.bool_], ok)
 
     def geometry(self, x: Array, extent: Any = None) -> Any:
         """Draw the region as "a line or a circle according to its size" (paper 000,

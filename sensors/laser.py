@@ -28,7 +28,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
 from enum import Enum, unique
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -109,7 +109,7 @@ class RangeNoise:
         r = np.asarray(ranges, dtype=float)
         if self.relative == 0.0:
             return np.full(r.shape, self.sigma)
-        return np.maximum(self.sigma, self.relative * np.abs(r))
+        return cast(Array, np.maximum(self.sigma, self.relative * np.abs(r)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -376,7 +376,7 @@ def urg_step_angles(start: int, end: int, cluster: int, afrt: int, ares: int) ->
     pad = n * cluster - steps.size
     groups = np.concatenate([steps, np.full(pad, np.nan)]).reshape(n, cluster)
     centre = np.nanmean(groups, axis=1)
-    return (centre - afrt) * (2.0 * np.pi / ares)
+    return cast(Array, (centre - afrt) * (2.0 * np.pi / ares))
 
 
 def urg04lx(config: Urg04lxConfig | None = None, sensor: ArrayLike = (0.0, 0.0, 0.0),

@@ -47,13 +47,14 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 from enum import Enum, unique
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cmlkernel import geometry as geo
 from cmlkernel.errors import ConfigError, ShapeError
+from cmlkernel.linalg import symmetrized
 from features.region import (
     MergeWeighting,
     RegionCase,
@@ -346,20 +347,20 @@ class RegionMap:
 
     @property
     def ids(self) -> NDArray[np.intp]:
-        return self._id[: self._size].copy()
+        return cast(NDArray[np.intp], self._id[: self._size].copy())
 
     @property
     def means(self) -> Array:
         """``(L, 2)`` region means (m, world)."""
-        return self._mean[: self._size].copy()
+        return cast(Array, self._mean[: self._size].copy())
 
     @property
     def lams(self) -> Array:
-        return self._lam[: self._size].copy()
+        return cast(Array, self._lam[: self._size].copy())
 
     @property
     def thetas(self) -> Array:
-        return self._theta[: self._size].copy()
+        return cast(Array, self._theta[: self._size].copy())
 
     def regions(self) -> list[Region]:
         """Snapshots of every region, in storage order."""
@@ -466,7 +467,7 @@ class RegionMap:
         if P.shape != (3, 3):
             raise ShapeError(f"pose covariance must be 3x3, got {P.shape}")
         k = self.config.pose_sigma_scale
-        sp = float(np.sqrt(max(np.linalg.eigvalsh(0.5 * (P[:2, :2] + P[:2, :2].T))[-1], 0.0)))
+        sp = float(np.sqrt(max(np.linalg.eigvalsh(symmetrized(P[:2, :2]))[-1], 0.0)))
         st = float(np.sqrt(max(P[2, 2], 0.0)))
         return max(gate.delta_l_max, k * st), max(gate.delta_p_max, k * sp)
 
@@ -477,7 +478,7 @@ class RegionMap:
             return (0.0, 0.0)
         P = np.asarray(pose_cov, dtype=float)
         k = self.config.pose_sigma_scale
-        sp = float(np.sqrt(max(np.linalg.eigvalsh(0.5 * (P[:2, :2] + P[:2, :2].T))[-1], 0.0)))
+        sp = float(np.sqrt(max(np.linalg.eigvalsh(symmetrized(P[:2, :2]))[-1], 0.0)))
         return (k * sp, k * float(np.sqrt(max(P[2, 2], 0.0))))
 
     def visibility(self, scan: Scan, sr: ScanRegions, sensor_pose: ArrayLike,
@@ -683,12 +684,12 @@ class RegionMap:
             if used.size:
                 ks, inv, gm, glam, gth, gn, gcase = self._groups(best, used, cl, local, a,
                                                                  d_l, d_p)
-                kk = local[ks]
-                chosen[used] = self._id[kk][inv]
-                self._seen[kk] += 1
+                rows = local[ks]
+                chosen[used] = self._id[rows][inv]
+                self._seen[rows] += 1
                 held = ~vis.in_fov[ks] | (cfg.hold_when_occluded & (vis.hidden[ks] > 0))
                 act = ~held
-                records.extend(self._apply(kk[act], gcase[act], gm[act], glam[act], gth[act],
+                records.extend(self._apply(rows[act], gcase[act], gm[act], glam[act], gth[act],
                                            gn[act], step))
                 if cfg.absorb_duplicates:
                     removed.extend(self._absorb(ks, act, used, inv, assoc, vis, local, step,
@@ -754,10 +755,12 @@ class RegionMap:
         total = np.where(a.associated, total, np.inf)
         best = np.argmin(total, axis=0).astype(np.intp)
         best[~np.isfinite(np.min(total, axis=0))] = -1
-        return best
+        return cast(NDArray[np.intp], best)
 
     def _groups(self, best: NDArray[np.intp], used: NDArray[np.intp], cl: ClusteredRegions,
-                local: NDArray[np.intp], a: Any, d_l: float, d_p: float) -> tuple:
+                local: NDArray[np.intp], a: Any, d_l: float, d_p: float
+                ) -> tuple[NDArray[np.intp], NDArray[np.intp], Array, Array, Array,
+                           NDArray[np.intp], NDArray[np.int_]]:
         """Group the clustered regions ``used`` by the local region ``best`` they chose.
 
         A group of one takes its case from the association matrix; a group of several

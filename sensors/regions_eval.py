@@ -15,7 +15,7 @@ Geometry tests sample each region's major axis ``m +- extent_sigmas * lambda_1 p
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -42,7 +42,7 @@ def point_segment_distance(points: Array, segments: Array) -> Array:
     dd = np.einsum("psk,psk->ps", d, d)
     t = np.clip(np.einsum("psk,psk->ps", w, d) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
     near = a + t[..., None] * d
-    return np.min(np.hypot(*(pts[:, None] - near).transpose(2, 0, 1)), axis=1)
+    return cast(Array, np.min(np.hypot(*(pts[:, None] - near).transpose(2, 0, 1)), axis=1))
 
 
 def axis_samples(mean: Array, lam: Array, theta: float, scale: float = float(np.sqrt(3.0)),
@@ -50,7 +50,7 @@ def axis_samples(mean: Array, lam: Array, theta: float, scale: float = float(np.
     """``n`` points ``(n, 2)`` along a region's major axis, ``+- scale * lambda_1``."""
     phi = np.array([np.cos(theta), np.sin(theta)])
     t = np.linspace(-1.0, 1.0, n)[:, None] * scale * float(lam[0])
-    return np.asarray(mean, dtype=float) + t * phi
+    return cast(Array, np.asarray(mean, dtype=float) + t * phi)
 
 
 def region_distance(region: Region, segments: Array, scale: float = float(np.sqrt(3.0))
@@ -183,5 +183,5 @@ def change_detection(rmap: RegionMap, world_changes: list[tuple[int, WorldChange
 
 def _old_segments(ch: WorldChange, world: GeometryWorld, initial: Array) -> Array:
     if ch.action is ChangeAction.MOVE and ch.id in world and ch.by is not None:
-        return world[ch.id].segments - np.asarray(ch.by, dtype=float)
+        return cast(Array, world[ch.id].segments - np.asarray(ch.by, dtype=float))
     return initial  # a removed object: any initial edge (a stale region is off the final ones)

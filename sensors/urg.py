@@ -27,7 +27,7 @@ import logging
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from enum import Enum, IntEnum, unique
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -152,7 +152,7 @@ def decode_array(data: str | bytes, width: int) -> NDArray[np.int64]:
         raise ScipEncodingError(f"character {chr(raw[bad])!r} at {bad} is not a SCIP character")
     g = g.reshape(-1, width)
     shifts = 6 * np.arange(width - 1, -1, -1, dtype=np.int64)
-    return (g << shifts).sum(axis=1)
+    return cast(NDArray[np.int64], (g << shifts).sum(axis=1))
 
 
 def checksum(data: str | bytes) -> str:

@@ -31,7 +31,7 @@ import itertools
 import math
 from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -42,6 +42,7 @@ from cmlkernel import geometry as geo
 from cmlkernel.association.base import AssociationConfig, ChiSquareTable, Hypothesis
 from cmlkernel.errors import AssociationError, CovarianceError
 from cmlkernel.feature import FeatureType, get_feature_type
+from cmlkernel.linalg import symmetrized
 from cmlkernel.state import ROBOT_ID, Entity, EntityKind
 from cmlkernel.types import Measurement, Pairing
 
@@ -405,7 +406,7 @@ def _mahalanobis2(S: Array, nu: Array) -> Array:
             return np.where((a > 0) & (e > 0), y0 * y0 + y1 * y1, np.inf)
     L = np.linalg.cholesky(S)
     y = np.linalg.solve(L, nu[..., None])[..., 0]  # triangular L: forward substitution
-    return np.einsum("...k,...k->...", y, y)
+    return cast(Array, np.einsum("...k,...k->...", y, y))
 
 
 # ---------------------------------------------------------------------------------------
@@ -479,7 +480,7 @@ class JointCompatibility:
             nu[s : s + k] = v
             Rb[s : s + k, s : s + k] = compat.measurements[i].R
         S_all = H @ P[np.ix_(ccols, ccols)] @ H.T + Rb
-        self.S_all = 0.5 * (S_all + S_all.T)
+        self.S_all = symmetrized(S_all)
         self.nu = nu
         self.starts = starts
         self.sizes = sizes
@@ -509,7 +510,7 @@ class JointCompatibility:
     @property
     def L(self) -> Array:
         """Cholesky factor ``(M, M)`` of the current joint innovation covariance (a copy)."""
-        return self._L[: self.M, : self.M].copy()
+        return cast(Array, self._L[: self.M, : self.M].copy())
 
     def S(self, hypothesis: Sequence[int] | None = None) -> Array:
         """Joint innovation covariance ``(M, M)`` of a hypothesis (default: the current)."""
@@ -609,7 +610,7 @@ def _small_cholesky(T: Array) -> Array | None:
             return None
         return np.array([[l00, 0.0], [l10, math.sqrt(e)]])
     try:
-        return cholesky(0.5 * (T + T.T), lower=True, check_finite=False)
+        return cast(Array, cholesky(symmetrized(T), lower=True, check_finite=False))
     except np.linalg.LinAlgError:
         return None
 
@@ -619,7 +620,7 @@ def _forward(L: Array, r: Array) -> Array:
     ``(k, n)``, by forward substitution over the ``k`` rows (vectorized over columns)."""
     k = L.shape[0]
     if k == 1:
-        return r / L[0, 0]
+        return cast(Array, r / L[0, 0])
     out = np.empty(r.shape)
     for a in range(k):
         acc = r[a] - L[a, :a] @ out[:a] if a else r[a]

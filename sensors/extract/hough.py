@@ -29,9 +29,10 @@ the 2 x 2 normal equations solved in closed form.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum, unique
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -149,7 +150,8 @@ def _point_votes(poses: Array, ranges: Array, widths: Array, cfg: HoughConfig,
 class _Table:
     """One vote table: votes sorted by cell, per-cell vote ranges, neighbourhoods."""
 
-    def __init__(self, key: NDArray[np.int64], owner: NDArray[np.intp], neigh) -> None:
+    def __init__(self, key: NDArray[np.int64], owner: NDArray[np.intp],
+                 neigh: Callable[[np.int64], NDArray[np.int64]]) -> None:
         order = np.argsort(key, kind="stable")
         self.key = key[order]
         self.owner = owner[order]
@@ -423,7 +425,7 @@ def _point_on(line: Array, P: Array, r: Array) -> Array:
     """Start of a point fit for returns explained by ``line``: the mean foot point."""
     n = np.array([np.cos(line[1]), np.sin(line[1])])
     feet = P[:, :2] + r[:, None] * n
-    return feet.mean(axis=0)
+    return cast(Array, feet.mean(axis=0))
 
 
 def _unique_votes(key: NDArray[np.int64], owner: NDArray[np.intp]

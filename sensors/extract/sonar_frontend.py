@@ -59,7 +59,7 @@ import logging
 from collections import Counter
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -374,7 +374,7 @@ class SonarFrontEnd:
         order = np.argsort(key, kind="stable")
         n = min(self.config.subset_size, order.size)
         picks = np.unique(np.round(np.linspace(0, order.size - 1, n)).astype(int))
-        return np.asarray(h.members)[order[picks]]
+        return cast(NDArray[np.intp], np.asarray(h.members)[order[picks]])
 
     # ---- diagnostics -------------------------------------------------------------------
     def summary(self) -> dict[str, Any]:
@@ -473,18 +473,18 @@ def _point_segment_distance(x: Array, a: Array, b: Array) -> Array:
     dd = np.sum(d * d, axis=-1)
     s = np.clip(np.sum((x - a) * d, axis=-1) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
     e = x - (a + s[..., None] * d)
-    return np.hypot(e[..., 0], e[..., 1])
+    return cast(Array, np.hypot(e[..., 0], e[..., 1]))
 
 
 def _along(line: Array, pts: Array) -> Array:
     """Coordinates (m) of points ``(k, 2)`` along a line ``(rho, theta)``."""
-    return pts @ np.array([-np.sin(line[1]), np.cos(line[1])])
+    return cast(Array, pts @ np.array([-np.sin(line[1]), np.cos(line[1])]))
 
 
 def _bearings(point: Array, pts: Array) -> Array:
     """Bearings (rad) from ``point`` to points ``(k, 2)``."""
     d = pts - np.asarray(point, dtype=float)[:2]
-    return np.arctan2(d[:, 1], d[:, 0])
+    return cast(Array, np.arctan2(d[:, 1], d[:, 0]))
 
 
 def point_condition(point: Array, sensors: Array, sigma: Array) -> float:

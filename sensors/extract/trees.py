@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cmlkernel.errors import ConfigError
+from cmlkernel.linalg import symmetrized
 from cmlkernel.types import Measurement, MeasurementKind
 from sensors.extract.clustering import breakpoint_clusters
 from sensors.extract.segments import breakpoint_thresholds, scan_resolution
@@ -297,7 +298,7 @@ class TreeExtractor:
         # (cx, cy) -> (range, bearing)
         G = np.array([[p[0] / Dn, p[1] / Dn], [-p[1] / Dn**2, p[0] / Dn**2]])
         cov = G @ C @ G.T
-        cov = 0.5 * (cov + cov.T)
+        cov = symmetrized(cov)
         cov[1, 1] += c.sigma_bearing**2
         return Dn, math.atan2(p[1], p[0]), 2.0 * float(p[2]), cov
 

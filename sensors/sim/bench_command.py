@@ -31,7 +31,7 @@ import numpy as np
 
 from cmlkernel.errors import ConfigError
 from cmlkernel.montecarlo import SweepConfig, SweepInterrupted, sweep_statistics
-from cmlkernel.outputs import atomic_write, safe_name, staged_outputs, write_json
+from cmlkernel.outputs import atomic_write, safe_name, save_figure, staged_outputs, write_json
 from sensors.sim.limits import add_force_option, check_resources, check_runs
 from sensors.sim.nees_command import markdown_table, plain_log_axis, run_scenario_sweep
 from sensors.sim.scenario import Scenario, load_scenario
@@ -235,8 +235,7 @@ def plot_anees_grid(path: Path, curves: dict[str, dict[str, Any]],
     for ax in list(axes.flat)[len(curves):]:
         ax.axis("off")
     fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    save_figure(fig, path, dpi=80, bbox_inches=None)
 
 
 def plot_step_times(path: Path, runs_dir: Path, names: list[str]) -> None:
@@ -261,5 +260,4 @@ def plot_step_times(path: Path, runs_dir: Path, names: list[str]) -> None:
     ax.set_ylabel("filter step (ms)")
     ax.grid(True, axis="y", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    save_figure(fig, path, dpi=80, bbox_inches=None)

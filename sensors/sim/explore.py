@@ -358,7 +358,7 @@ def _result(scenario: Scenario, world: World, cml: Cml, roadmap: Roadmap,
             homing: Homing | None, truth: Array, est: Array, cov: Array, nees: Array,
             phases: list[str], step_ms: Array, dt: float, wall: float, cpu: float
             ) -> ExploreResult:
-    times = np.arange(truth.shape[0]) * dt
+    times = np.arange(truth.shape[0], dtype=float) * dt
     start_true = truth[0]
     start_est = cml.state.x(roadmap.markers[0])
     steps_out = sum(p == Phase.EXPLORE.value for p in phases[1:])

@@ -23,6 +23,7 @@ def plot_homing(path: str | Path, res: Any) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle
 
     from cmlkernel import geometry as geo
     from cmlkernel.feature import get_feature_type
@@ -43,7 +44,7 @@ def plot_homing(path: str | Path, res: Any) -> Path:
     for seg in np.asarray(cfg.walls, dtype=float).reshape(-1, 2, 2):
         ax.plot(seg[:, 0], seg[:, 1], color="0.6", lw=2, zorder=1)
     for x, y, r in np.asarray(cfg.pillars, dtype=float).reshape(-1, 3):
-        ax.add_patch(plt.Circle((x, y), r, color="0.75", zorder=1))
+        ax.add_patch(Circle((x, y), r, color="0.75", zorder=1))
     shown = False
     for f in res.features:
         geom = get_feature_type(f.ftype).geometry(f.x, f.extent)
@@ -103,7 +104,7 @@ def plot_homing(path: str | Path, res: Any) -> Path:
         tr = (res.truth[ret][near, :2] - s0[:2]) * 100
         az.plot(tr[:, 0], tr[:, 1], color="tab:orange", lw=0.6)
     lim = max(2.5, 1.3 * float(np.max(np.abs(np.concatenate([tf, ef])))))
-    az.add_patch(plt.Circle((0, 0), 2.0, fill=False, ls=":", color="0.4"))
+    az.add_patch(Circle((0, 0), 2.0, fill=False, ls=":", color="0.4"))
     az.set_xlim(-lim, lim)
     az.set_ylim(-lim, lim)
     az.set_aspect("equal")

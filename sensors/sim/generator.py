@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -194,7 +195,7 @@ class _PathGeometry:
         rel = pts[:, None, :] - self.a[None, :, :]  # (n, S, 2)
         t = np.clip(np.einsum("nsk,sk->ns", rel, self.d) / self.len**2, 0.0, 1.0)
         foot = self.a[None] + t[..., None] * self.d[None]
-        return np.min(np.hypot(*(pts[:, None, :] - foot).transpose(2, 0, 1)), axis=1)
+        return cast(Array, np.min(np.hypot(*(pts[:, None, :] - foot).transpose(2, 0, 1)), axis=1))
 
 
 @dataclass
@@ -261,7 +262,7 @@ class RoomsConfig:
             require(2 * (p.clearance + p.radius[1]) < min(self.size), "pillars.clearance",
                     "pillars with this clearance do not fit in a room")
 
-    def draw(self, rng: np.random.Generator) -> tuple[list, list]:
+    def draw(self, rng: np.random.Generator) -> tuple[list[list[list[float]]], list[list[float]]]:
         """``(walls, pillars)``: segments ``[[x1, y1], [x2, y2]]`` and ``[x, y, r]``."""
         nx, ny = self.grid
         w, h = self.size

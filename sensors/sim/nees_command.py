@@ -49,7 +49,7 @@ from cmlkernel.montecarlo import (
     run_sweep,
     sweep_statistics,
 )
-from cmlkernel.outputs import atomic_write, safe_name, staged_outputs, write_json
+from cmlkernel.outputs import atomic_write, safe_name, save_figure, staged_outputs, write_json
 from sensors.sim.limits import add_force_option, check_resources, check_runs, check_seed
 from cmlkernel.pipeline import Cml, StepReport, StepTruth
 from sensors.sim.scenario import Scenario, load_scenario
@@ -237,7 +237,8 @@ def explicit_mapping(obj: Any) -> Any:
     return to_mapping(obj)
 
 
-def sweep_fingerprint(scenario: Scenario, master_seed: int, max_steps: int | None) -> dict:
+def sweep_fingerprint(scenario: Scenario, master_seed: int,
+                      max_steps: int | None) -> dict[str, Any]:
     """What identifies a sweep's stored runs (variants and run count may grow): the
     scenario's explicit settings, the master seed and the step cap."""
     return {"scenario": explicit_mapping(scenario), "master_seed": int(master_seed),
@@ -407,8 +408,7 @@ def plot_nees(path: Path, stats: dict[str, Any], dt: float, title: str) -> None:
     runs = next(iter(stats.values()))["summary"].get("runs", 0)
     fig.suptitle(f"{title}: ANEES over {runs} runs")
     fig.tight_layout()
-    fig.savefig(path, dpi=72)
-    plt.close(fig)
+    save_figure(fig, path, dpi=72, bbox_inches=None)
 
 
 def plot_errors(path: Path, stats: dict[str, Any], dt: float, title: str) -> None:
@@ -437,8 +437,7 @@ def plot_errors(path: Path, stats: dict[str, Any], dt: float, title: str) -> Non
     axes[0].legend(fontsize=8, ncol=2, loc="upper left")
     fig.suptitle(f"{title}: RMS errors (solid) and the filter's mean 2-sigma (dashed)")
     fig.tight_layout()
-    fig.savefig(path, dpi=72)
-    plt.close(fig)
+    save_figure(fig, path, dpi=72, bbox_inches=None)
 
 
 def _pct(x: Any) -> str:

@@ -21,6 +21,7 @@ people.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -117,13 +118,13 @@ class _Walker:
                 self._extend = None
                 self.points = np.vstack([self.points, self.points[-1:]])
                 self.t = np.append(self.t[:-1], [self.t[-1], np.inf])[: len(self.points)]
-                return self.points[-1].copy()
+                return cast(Array, self.points[-1].copy())
             self.points = np.vstack([self.points, more])
             self._times()
         i = int(np.clip(np.searchsorted(self.t, time, side="right") - 1, 0, len(self.t) - 2))
         span = self.t[i + 1] - self.t[i]
         a = 0.0 if span <= 0 else (time - self.t[i]) / span
-        return self.points[i] + a * (self.points[i + 1] - self.points[i])
+        return cast(Array, self.points[i] + a * (self.points[i + 1] - self.points[i]))
 
 
 class People:

@@ -12,7 +12,7 @@ import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -44,7 +44,7 @@ def true_feature_state(world: World, ftype: str, label: int | None) -> Array | N
 
 def _true_point(world: World, label: int) -> Array | None:
     if 0 <= label < world.landmarks.shape[0]:
-        return world.landmarks[label]
+        return cast(Array, world.landmarks[label])
     return None
 
 

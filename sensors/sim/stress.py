@@ -166,7 +166,7 @@ def run_family(family: Family, seeds: int, store_dir: Path, config: SweepConfig,
     return run_sweep(StressRun(family.scenario, max_steps), tasks, store, config)
 
 
-def _runs_by_index(result: SweepResult, variant: str) -> dict[int, tuple[int, dict]]:
+def _runs_by_index(result: SweepResult, variant: str) -> dict[int, tuple[int, dict[str, Any]]]:
     return {o.task.index: (o.task.seed, o.values) for o in result.successes(variant)
             if o.values is not None}
 
@@ -263,7 +263,7 @@ def _world_size(per_seed: list[dict[str, Any]]) -> int:
     return max((p["landmarks_observed"] for p in per_seed), default=0)
 
 
-def _share(mask: Array, values: Array) -> float:
+def _share(mask: NDArray[np.bool_], values: Array) -> float:
     ok = np.isfinite(values)
     return float(np.mean(mask[ok])) if ok.any() else math.nan
 

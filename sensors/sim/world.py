@@ -107,8 +107,9 @@ class World:
             walls_r, pillars_r = config.rooms.draw(rng)
             config = dataclasses.replace(
                 config, rooms=None,
-                walls=list(config.walls) + [tuple(map(tuple, w)) for w in walls_r],
-                pillars=list(config.pillars) + [tuple(p) for p in pillars_r])
+                walls=list(config.walls)
+                + [((a[0], a[1]), (b[0], b[1])) for a, b in walls_r],
+                pillars=list(config.pillars) + [(p[0], p[1], p[2]) for p in pillars_r])
         walls = np.asarray(config.walls, dtype=float).reshape(-1, 2, 2)
         return cls(pts, walls, config)
 
