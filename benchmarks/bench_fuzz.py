@@ -88,7 +88,8 @@ def fuzz(name: str, strategy: Any, fn: Any, n: int, deadline_s: float) -> dict[s
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--inputs", type=int, default=10_000, help="inputs per target (10^4)")
-    ap.add_argument("--only", nargs="*", default=None, help="targets: names, or 'log' for every reader")
+    ap.add_argument("--only", nargs="*", default=None,
+                    help="targets: names, or 'log' for every reader")
     ap.add_argument("--deadline", type=float, default=10.0, help="seconds per input (10)")
     ap.add_argument("--out", type=Path, default=Path("out/bench_fuzz.json"))
     args = ap.parse_args()

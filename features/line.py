@@ -36,7 +36,7 @@ from __future__ import annotations
 
 from collections.abc import Hashable
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, cast
 
 import numpy as np
 
@@ -124,7 +124,7 @@ def project(x: Array, points: Array) -> Array:
     """Feet ``(..., 2)`` of world points ``(..., 2)`` on the line ``x = (rho, theta)``."""
     n = _normal(np.asarray(x[1], dtype=float))
     p = np.asarray(points, dtype=float)
-    return p - (p @ n - x[0])[..., None] * n
+    return cast("Array", p - (p @ n - x[0])[..., None] * n)
 
 
 def along(x: Array, points: Array) -> Array:
@@ -526,12 +526,12 @@ class LineFeature(FeatureType):
         R = max_range + margin
         ok = d <= R
         if fov >= 2 * np.pi or not np.isfinite(R):
-            return ok
+            return cast("np.ndarray", ok)
         # the foot of the perpendicular is at bearing theta_r; the chord within range spans
         # +- atan(half chord / distance) around it
         foot = geo.wrap_angle(x[:, 1] - s[2] + np.where(rho_r < 0, np.pi, 0.0))
         half = np.arctan2(np.sqrt(np.maximum(R * R - d * d, 0.0)), d)
-        return ok & (np.abs(foot) <= fov / 2 + half)
+        return cast("np.ndarray", ok & (np.abs(foot) <= fov / 2 + half))
 
     # ---- drawing -----------------------------------------------------------------------
     def geometry(self, x: Array, extent: Any = None) -> Any:
@@ -550,7 +550,7 @@ class LineFeature(FeatureType):
     def position(self, x: Array, extent: Any = None) -> Array:
         """Middle of the extent, or the foot of the perpendicular from the origin (m)."""
         if extent is not None:
-            return np.asarray(extent, dtype=float).mean(axis=0)
+            return cast("Array", np.asarray(extent, dtype=float).mean(axis=0))
         return float(x[0]) * _normal(np.asarray(float(x[1])))
 
     def sample(self, rng: np.random.Generator, size: int | None = None) -> Array:

@@ -16,12 +16,12 @@ from cmlkernel.cli import main
 from cmlkernel.pipeline import Cml, FilterConfig
 from cmlkernel.transient import ConfirmingInitializer, TransientConfig
 from cmlkernel.types import Measurement, MeasurementKind
+from sensors.laser import scanner_from_mapping
 from sensors.sim.explore import Roadmap, explore
+from sensors.sim.geometry_world import GeometryWorld
 from sensors.sim.people import PERSON_LABEL_BASE, People, PeopleConfig, is_person
 from sensors.sim.raycast import LaserSimulator
 from sensors.sim.scenario import scenario_from_mapping
-from sensors.laser import scanner_from_mapping
-from sensors.sim.geometry_world import GeometryWorld
 
 ROOM_WALLS = [[[0, 0], [10, 0]], [[10, 0], [10, 8]], [[10, 8], [0, 8]], [[0, 8], [0, 0]],
               [[5, 0], [5, 0.6]]]

@@ -472,7 +472,8 @@ def hard_problem():
 
 def test_node_budget_falls_back_to_best_so_far():
     ekf, ms = hard_problem()
-    full = Jcbb(AssociationConfig(node_budget=10**6, time_budget=60.0, **SEARCH_ONLY)).associate(ekf, ms)
+    full = Jcbb(AssociationConfig(node_budget=10**6, time_budget=60.0,
+                                  **SEARCH_ONLY)).associate(ekf, ms)
     assert not full.budget_hit and full.fallback is None
     assert full.nodes > 200
     scnn = SequentialCompatibilityNN().associate(ekf, ms)

@@ -45,3 +45,19 @@ def test_kernel_never_names_a_concrete_feature_type():
         text = f.read_text()
         for name in ("PointFeature", "LineFeature", "RegionFeature"):
             assert name not in text, f"{f.relative_to(REPO)} names {name}"
+
+
+
+def test_mypy_strict_is_clean_when_mypy_is_installed() -> None:
+    """``mypy --strict`` on the three packages (the ``dev`` extra); skipped without mypy."""
+    import subprocess
+    import sys
+
+    import pytest
+
+    pytest.importorskip("mypy")
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, "-m", "mypy", "--strict", "-p", "cmlkernel",
+                           "-p", "features", "-p", "sensors"], cwd=root, capture_output=True,
+                          text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-3000:]

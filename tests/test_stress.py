@@ -10,7 +10,7 @@ import pytest
 import features  # noqa: F401  - registers the feature types
 from cmlkernel.cli import main
 from cmlkernel.montecarlo import RunOutcome, SweepResult, Task
-from sensors.sim.stress import Family, family_scores, load_families, observed_landmarks
+from sensors.sim.stress import family_scores, load_families, observed_landmarks
 from sensors.sim.trajectory import generate
 
 SHIPPED = Path(__file__).resolve().parents[1] / "benchmarks" / "scenarios" / "stress"

@@ -31,12 +31,12 @@ extractors. The steps, all in the sensor frame:
    intersected with the fitted line and moved half a beam outwards (half way to the
    other segment's first beam at a corner).
 7. **Support gaps**: no segment bridges a gap in its supporting points: where two
-   successive inliers (in order along the line) lie further apart than
-   ``max_gap_spacings`` times the spacing the scanner leaves between neighbouring beams
-   there (``r * resolution / |cos(incidence)|``, the smaller of the two) plus three stds
-   of their range noise along the line, the segment is cut and both sides are fitted again (a wall seen through a
-   doorway, two collinear walls either side of a room, points a robust fit gave no
-   weight to).
+   successive inliers (in order along the line) lie further apart than ``max_gap_spacings``
+   times the spacing the scanner leaves between neighbouring beams there (``r * resolution /
+   |cos(incidence)|``, the smaller of the two) plus three stds of their range noise along
+   the line, the segment is cut and both sides are fitted again (a wall seen through a
+   doorway, two collinear walls either side of a room, points a robust fit gave no weight
+   to).
 8. **Gates**: too few inliers, a direction std above ``max_sigma_theta``, or a
    ``(rho, theta)`` Gaussian too curved to be honest (``max_curvature``: a short face
    far away, whose direction error moves ``rho`` by ``rho d^2 / 2`` beyond the linear
@@ -52,7 +52,7 @@ import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -343,7 +343,7 @@ def _chi2_table(p: float, size: int) -> Array:
     shared by extractors of the same ``p`` (read-only)."""
     t = chi2.ppf(p, np.maximum(np.arange(size), 1))
     t.setflags(write=False)
-    return t
+    return cast("Array", t)
 
 
 # ---- the extractor ----------------------------------------------------------------------
@@ -560,12 +560,13 @@ class SegmentExtractor:
         def reweighted(parts: list[tuple[int, int]], theta: float) -> Array:
             ii = np.concatenate([np.arange(a + 1, b - 1) for a, b in parts])
             cos2 = np.cos(phi[ii] - theta) ** 2
-            return _moments(x[ii], y[ii], 1.0 / (sig_r[ii] ** 2 * cos2 + floor2)).sum(axis=0)
+            w = 1.0 / (sig_r[ii] ** 2 * cos2 + floor2)
+            return cast("Array", _moments(x[ii], y[ii], w).sum(axis=0))
 
         spans: list[tuple[int, int, int]] = []
         inits: list[Array] = []
         # current span: start, stop, cluster, moments, member ranges, number of points
-        cur: list | None = None
+        cur: list[Any] | None = None
         for s, e, k, m in pieces:
             if (m is None or e - s < c.min_points
                     or math.hypot(x[e - 1] - x[s], y[e - 1] - y[s]) < c.min_length):

@@ -64,14 +64,6 @@ from cmlkernel import geometry as geo
 from cmlkernel.errors import ConfigError
 from cmlkernel.types import GroundTruth, Odometry
 from sensors.laser import RangeNoise, Scan
-from sensors.logs.health import (
-    ClockReport,
-    HealthConfig,
-    LogHealth,
-    repair_clock,
-    retime_between,
-    stamp_resolution,
-)
 from sensors.logs.common import (
     Array,
     BadLine,
@@ -85,7 +77,14 @@ from sensors.logs.common import (
     integer,
     prevalidated,
 )
-
+from sensors.logs.health import (
+    ClockReport,
+    HealthConfig,
+    LogHealth,
+    repair_clock,
+    retime_between,
+    stamp_resolution,
+)
 
 #: the laser message types (each carries the corrected pose of the corrected logs)
 LASER_MESSAGES = ("FLASER", "RLASER", "ROBOTLASER1")

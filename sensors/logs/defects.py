@@ -18,6 +18,7 @@ and the last (logger) of every data line.
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -54,12 +55,16 @@ def _set_times(line: str, f: Callable[[float], str]) -> str:
     return " ".join(tk)
 
 
+def _at_index(f: Callable[[int, float], str], k: int, t: float) -> str:
+    return f(k, t)
+
+
 def _map_times(lines: Sequence[str], f: Callable[[int, float], str],
                kinds: tuple[str, ...] = _DATA) -> Lines:
     out, k = [], 0
     for ln in lines:
         if _stamped(ln) and ln.split()[0] in kinds:
-            out.append(_set_times(ln, lambda t, k=k: f(k, t)))
+            out.append(_set_times(ln, functools.partial(_at_index, f, k)))
             k += 1
         else:
             out.append(ln)

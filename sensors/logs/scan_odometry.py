@@ -59,6 +59,7 @@ from cmlkernel import geometry as geo
 from cmlkernel.config import coerce_enum
 from cmlkernel.ekf import motion_increment
 from cmlkernel.errors import ConfigError
+from cmlkernel.linalg import symmetrized
 from cmlkernel.types import GroundTruth, Odometry, Velocity
 from sensors.laser import Scan
 from sensors.scanmatch.dt_simplex import DtSimplexConfig, DtSimplexMatcher
@@ -218,9 +219,9 @@ def point_to_line_hessian(
 
 def _spd_inverse(A: Array) -> Array:
     """``A^-1`` of a symmetric positive definite ``(3, 3)`` by Cholesky."""
-    c = cho_factor(0.5 * (A + A.T))
+    c = cho_factor(symmetrized(A))
     out = cho_solve(c, np.eye(A.shape[0]))
-    return 0.5 * (out + out.T)
+    return symmetrized(out)
 
 
 def degenerate(H: Array, cov: Array, cfg: ScanOdometryConfig) -> bool:
@@ -395,7 +396,7 @@ class ScanOdometry:
         accepted = strict
         if not accepted and seed is None:
             accepted = relaxed  # nothing else to check a match against
-        elif not accepted and relaxed:
+        elif not accepted and relaxed and seed is not None:
             # the scans disagree with the wheels only when a candidate pairs far more
             # points than the wheel increment does
             qw = match_quality(prev.quality, pts, sigma, seed, cfg.quality)

@@ -32,6 +32,7 @@ import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -201,11 +202,11 @@ class TruthInterpolator:
         if a is None or t < a[0]:
             return None
         if t == a[0]:
-            return a[1].copy()
+            return cast("Array", a[1].copy())
         if b is None:
             return None
         if t == b[0]:
-            return b[1].copy()
+            return cast("Array", b[1].copy())
         if b[0] - a[0] > self.max_gap:
             return None
         h = b[0] - a[0]

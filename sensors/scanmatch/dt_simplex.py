@@ -120,7 +120,7 @@ class DtSimplexMatcher:
         offset = (-grid.origin / h)[:, None]
         trunc = self.config.truncation if self.config.cost is CostKind.TRUNCATED else None
         rot = np.empty((2, 2))
-        inv_k = 1.0 / max(1, p.shape[1])
+        inv_k = 1.0 / max(1, int(p.shape[1]))
         lookup = grid.lookup_cells
         # the border of the grid is at least `margin` from every obstacle, so a cost
         # truncated below it needs no extrapolation outside the grid

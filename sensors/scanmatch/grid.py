@@ -16,6 +16,7 @@ has its centre at ``origin + (col, row) * cell_size``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -158,7 +159,7 @@ class DistanceGrid:
     def to_cells(self, points: Array) -> Array:
         """Continuous cell coordinates ``(2, k)`` (column, row) of points ``(k, 2)`` (m)."""
         p = _points(points, "points")
-        return ((p - self.origin) / self.cell_size).T
+        return cast("Array", ((p - self.origin) / self.cell_size).T)
 
     def lookup_cells(self, q: Array, extrapolate: bool = True) -> Array:
         """:meth:`lookup` at continuous cell coordinates ``q`` ``(2, k)`` (column, row).
@@ -181,7 +182,7 @@ class DistanceGrid:
             raw -= q
             raw *= raw
             d += np.sqrt(raw[0] + raw[1]) * self.cell_size
-        return d
+        return cast("Array", d)
 
 
 @dataclass(frozen=True)
@@ -234,7 +235,7 @@ class OccupancyGrid:
         rows, cols = self.log_odds.shape
         ok = (ij[:, 0] >= 0) & (ij[:, 0] < cols) & (ij[:, 1] >= 0) & (ij[:, 1] < rows)
         ij = ij[ok]
-        return ij[:, 1] * cols + ij[:, 0]
+        return cast("NDArray[np.intp]", ij[:, 1] * cols + ij[:, 0])
 
     def add_scan(self, sensor_pose: Array, angles: Array, ranges: Array) -> None:
         """Integrate one sweep of valid returns.

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import Enum, unique
+from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -286,7 +287,7 @@ class IcpMatcher:
         delta = -cho_solve(cho_factor(H), g)
         out = T + delta
         out[2] = float(geo.wrap_angle(out[2]))
-        return out
+        return cast("Array", out)
 
 
 def _rigid_fit(p: Array, q: Array) -> Array:

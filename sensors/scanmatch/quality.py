@@ -25,10 +25,11 @@ allow, and when enough of them find a partner at all:
   freedom).
 
 A match is accepted when ``overlap >= min_overlap`` and ``normalized_residual <=
-max_normalized_residual``; the *relaxed* test (for a match that no odometry can check)
-takes ``overlap_visible`` instead. A pose that pushes points out of the view raises
-``overlap_visible``, so the relaxed test ranks candidates by their paired points. In a large hall (sparse far returns) the gate and the
-expected residual grow with the spacing, where a fixed 5 cm refuses most good matches.
+max_normalized_residual``; the *relaxed* test (for a match that no odometry can check) takes
+``overlap_visible`` instead. A pose that pushes points out of the view raises
+``overlap_visible``, so the relaxed test ranks candidates by their paired points. In a large
+hall (sparse far returns) the gate and the expected residual grow with the spacing, where a
+fixed 5 cm refuses most good matches.
 
 **Global search** (:func:`global_search`): when no trustworthy seed exists (the wheel
 increment is missing or disagrees with the scans), a coarse search over rotations (the

@@ -22,6 +22,7 @@ import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
 from enum import Enum, unique
+from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -187,7 +188,7 @@ class ScanMatchSlam:
         v = scan.valid.copy()  # type: ignore[union-attr]
         if self.config.max_valid_range is not None:
             v &= scan.ranges < self.config.max_valid_range
-        return v
+        return cast("NDArray[np.bool_]", v)
 
     def step(self, scan: Scan, odometry: Odometry | Array | None = None) -> StepResult:
         """Process one scan.

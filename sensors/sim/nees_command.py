@@ -50,8 +50,8 @@ from cmlkernel.montecarlo import (
     sweep_statistics,
 )
 from cmlkernel.outputs import atomic_write, safe_name, save_figure, staged_outputs, write_json
-from sensors.sim.limits import add_force_option, check_resources, check_runs, check_seed
 from cmlkernel.pipeline import Cml, StepReport, StepTruth
+from sensors.sim.limits import add_force_option, check_resources, check_runs, check_seed
 from sensors.sim.scenario import Scenario, load_scenario
 
 Array = NDArray[np.float64]

@@ -38,9 +38,10 @@ SHAPES = ("waypoints", "circle", "rectangle", "lawnmower", "figure_eight")
 @dataclass
 class TrajectoryConfig:
     """The scenario's ``trajectory`` key: exactly one of ``waypoints`` (a closed loop
-    through them), ``circle``, ``rectangle``, ``lawnmower`` or ``figure_eight``; ``speed`` (m/s), ``loops``, ``dt`` (s) per step. Waypoint following uses a
-    proportional heading controller with gain ``turn_gain`` (1/s) and at most ``max_turn_deg``
-    (deg/s); a waypoint counts as reached within ``switch_distance`` (m)."""
+    through them), ``circle``, ``rectangle``, ``lawnmower`` or ``figure_eight``; ``speed``
+    (m/s), ``loops``, ``dt`` (s) per step. Waypoint following uses a proportional heading
+    controller with gain ``turn_gain`` (1/s) and at most ``max_turn_deg`` (deg/s); a
+    waypoint counts as reached within ``switch_distance`` (m)."""
 
     waypoints: list[tuple[float, float]] | None = None
     circle: CircleConfig | None = None

@@ -18,8 +18,8 @@ from sensors.sim.generator import (  # noqa: F401  (RandomLandmarks: part of the
     RandomLandmarks,
     RoomsConfig,
 )
-from sensors.sim.people import PeopleConfig
 from sensors.sim.limits import check_changes
+from sensors.sim.people import PeopleConfig
 
 Array = NDArray[np.float64]
 
