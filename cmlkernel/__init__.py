@@ -26,9 +26,10 @@ and simulators in ``sensors``; both import from here, never the other way round.
 
 from __future__ import annotations
 
-import importlib
 from importlib.metadata import PackageNotFoundError, version
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from cmlkernel._lazy import lazy_exports
 
 try:
     __version__ = version("cmlkernel")
@@ -107,14 +108,4 @@ if TYPE_CHECKING:  # what a type checker sees; at run time the names load lazily
     from cmlkernel.types import Measurement, MeasurementKind, Odometry, Pairing, Velocity
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'cmlkernel' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals(), __all__)

@@ -20,7 +20,8 @@ to install.
 from __future__ import annotations
 
 import argparse
-from collections.abc import Sequence
+import contextlib
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +54,21 @@ def from_args(args: argparse.Namespace, app_id: str) -> LiveView | None:
     if path is None and url is None:
         return None
     return open_live_view(app_id, path=path, connect=url)
+
+
+@contextlib.contextmanager
+def recording(view: LiveView | None) -> Iterator[LiveView | None]:
+    """Close ``view`` (if any) when the block ends: the recording is moved into place when
+    the block completes and deleted when it raises, so a failed run leaves no partial
+    ``.rrd`` that looks like a whole one."""
+    try:
+        yield view
+    except BaseException:
+        if view is not None:
+            view.close(complete=False)
+        raise
+    if view is not None:
+        view.close()
 
 
 def open_live_view(app_id: str, path: str | Path | None = None,

@@ -936,15 +936,9 @@ def run(args: argparse.Namespace) -> int:
         stage = folder.path
         save_yaml(cfg, stage / "config.yaml")
         folder.final.mkdir(parents=True, exist_ok=True)  # the checkpoint is kept in DIR
-        try:
+        with liveview.recording(view):
             summary, res, extras = execute(dataset, cfg, args, ckpt,
                                            None if view is None else liveview.run_hook(view))
-        except BaseException:
-            if view is not None:
-                view.close(complete=False)
-            raise
-        if view is not None:
-            view.close()
         summary["checkpoints_written"] = ckpt.saved
         summary["resumed_from_step"] = ckpt.resumed_steps
         write_tum(stage / "trajectory.tum", res.times, res.poses)

@@ -12,8 +12,9 @@ Names are resolved on first use, so importing a submodule stays light.
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from cmlkernel._lazy import lazy_exports
 
 _EXPORTS: dict[str, str] = {
     "Scenario": "sensors.sim.scenario",
@@ -36,14 +37,4 @@ if TYPE_CHECKING:
     from sensors.sim.world import World, WorldConfig
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'sensors.sim' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals(), __all__)

@@ -81,13 +81,9 @@ def _run(sc: Scenario, out: Path, args: argparse.Namespace, source: str | None =
             from sensors.sim.live import simulate_hooks
 
             on_sensors, on_step = simulate_hooks(view)
-            try:
+            with liveview.recording(view):
                 res = simulate(sc, progress=args.progress, on_step=on_step,
                                on_sensors=on_sensors)
-            except BaseException:
-                view.close(complete=False)
-                raise
-            view.close()
         summary = res.summary()
         write_outputs(res, stage, plot=not args.no_plot)
         for hook in POST_RUN_HOOKS:

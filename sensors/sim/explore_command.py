@@ -48,14 +48,8 @@ def run(args: argparse.Namespace) -> int:
         stage = folder.path
         save_yaml(sc, stage / "scenario.yaml")
         hook = None if view is None else explore_hook(view)
-        try:
+        with liveview.recording(view):
             res = explore(sc, progress=args.progress, on_step=hook)
-        except BaseException:
-            if view is not None:
-                view.close(complete=False)
-            raise
-        if view is not None:
-            view.close()
         write_tum(stage / "trajectory.tum", res.times, res.estimate)
         write_tum(stage / "trajectory_true.tum", res.times, res.truth)
         if not args.no_plot:
