@@ -1,6 +1,5 @@
 """Line feature: an infinite line ``(rho, theta)`` in the world frame, with segment endpoints
-kept outside the filter (SPMap, paper 001 section 2; REFERENCE.md "Line extraction and
-the line feature").
+kept outside the filter (SPMap, paper 001 section 2; Castellanos & Tardos).
 
 The line is the set of points ``p`` with ``p . (cos theta, sin theta) = rho``: ``theta`` is
 the direction of its normal (rad) and ``rho`` (m) its signed distance from the origin.
@@ -21,7 +20,7 @@ along the line, or the gap between them to be unseen (:meth:`LineFeature.pregate
 extent (:class:`LineExtent`) remembers which of its ends a scan showed to be real ends
 of the surface, and no segment beyond such an end is paired with the line.
 
-Sonar (paper 001 section 3; REFERENCE.md, Polaroid sonar ring): a wall answers a
+Sonar (paper 001 section 3, Polaroid sonar ring): a wall answers a
 transducer specularly, so a line also explains a range-only return
 (``MeasurementKind.RANGE``) as the perpendicular distance from the transducer,
 
@@ -231,7 +230,8 @@ class LineFeature(FeatureType):
     def measure(self, sensor_pose: Array, x: Array, kind: Hashable) -> Prediction:
         """Sensor-frame line ``(rho_r >= 0, theta_r)`` seen from world pose ``sensor_pose``
         ``(..., 3)``; Jacobians w.r.t. the sensor pose ``(..., 2, 3)`` and the line
-        ``(..., 2, 2)`` (REFERENCE.md, with the rho < 0 flip).
+        ``(..., 2, 2)`` (with the rho < 0 flip: rho, theta -> -rho, theta + pi and the rho row
+        negated).
 
         For ``kind`` RANGE (a sonar return): ``z = |rho_r|`` ``(..., 1)``, the perpendicular
         distance, with the rho rows of the same Jacobians ``(..., 1, 3)`` and ``(..., 1, 2)``.

@@ -7,8 +7,8 @@ masked and never turned into points.
 
 A :class:`ScannerModel` describes one real scanner: its beam angles, range limits, range
 noise, scan rate and mounting. It turns the raw ranges of one sweep into a :class:`Scan`,
-refusing sweeps whose length does not match the model. The named models carry the figures
-of ``REFERENCE.md``:
+refusing sweeps whose length does not match the model. The named models carry the
+manufacturers' figures:
 
 * Hokuyo URG-04LX (:func:`urg04lx`): steps 44..725 of 1024 per turn, step 384 straight
   ahead, 20-5600 mm; values below 20 mm are error codes, not ranges.
@@ -335,7 +335,7 @@ class ScannerModel:
 
 @dataclass(frozen=True)
 class Urg04lxConfig:
-    """Hokuyo URG-04LX parameters (the PP reply; REFERENCE.md).
+    """Hokuyo URG-04LX parameters (the figures of its PP reply).
 
     Attributes:
         amin: first valid step (AMIN).
@@ -385,7 +385,7 @@ def urg04lx(config: Urg04lxConfig | None = None, sensor: ArrayLike = (0.0, 0.0, 
     """The Hokuyo URG-04LX model: 682 beams (steps 44..725 of 1024), 0.02-5.6 m.
 
     Args:
-        config: the sensor's parameters (defaults from REFERENCE.md; a PP reply gives the
+        config: the sensor's parameters (defaults from the data sheet; a PP reply gives the
             device's own, see :meth:`sensors.urg.UrgParameters.model`).
         sensor: mounting pose on the robot ``(3,)``.
         sensor_id: name of the scans.

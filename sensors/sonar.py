@@ -1,5 +1,5 @@
 """Polaroid-style sonar rings: transducer layout, returns, and the geometric constraint of
-one return (paper 001 section 3; REFERENCE.md, Polaroid sonar ring).
+one return (paper 001 section 3, Polaroid sonar ring).
 
 A return of range ``r`` from a transducer at world pose ``(x_s, y_s, theta_s)`` with beam
 width ``beta`` says that *some* surface met a ray of the cone at normal incidence (sonar

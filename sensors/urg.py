@@ -1,6 +1,6 @@
 """Hokuyo URG-04LX over the SCIP 2.0 protocol.
 
-The protocol (REFERENCE.md, "Hokuyo URG-04LX and SCIP 2.0"):
+The protocol (Hokuyo URG-04LX, SCIP 2.0):
 
 * A command is two letters, its parameters, an optional ``;tag`` and LF.
 * A reply is the echo of the command, a status line (2 characters + checksum), data lines

@@ -20,7 +20,7 @@ def test_anees_bounds_are_chi_square_quantiles(runs, dof):
 
 
 def test_literature_bounds():
-    # the bounds quoted for N = 50 and 100 runs (REFERENCE.md)
+    # the bounds quoted for N = 50 and 100 runs (Bar-Shalom et al. 2001, section 5.4)
     assert anees_bounds(50, 3) == pytest.approx((2.36, 3.72), abs=0.01)
     assert anees_bounds(50, 2) == pytest.approx((1.48, 2.59), abs=0.01)
     assert anees_bounds(100, 3) == pytest.approx((2.54, 3.50), abs=0.01)

@@ -1,6 +1,6 @@
 """CARMEN log reader (plain or gzip): odometry, laser scans, sonar, corrected poses.
 
-Line layouts (CARMEN logger; see ``../shared/data/README.md`` and ``REFERENCE.md``), each
+Line layouts (CARMEN logger), each
 ending with ``ipc_timestamp ipc_hostname logger_timestamp``:
 
 * ``PARAM name value`` -- kept in :attr:`CarmenReader.params`; ``robot_frontlaser_offset``,

@@ -1,6 +1,6 @@
 """Physics-based sonar ring simulator with a specular reflection model.
 
-For each transducer (paper 001 section 3; REFERENCE.md, Polaroid sonar ring):
+For each transducer (paper 001 section 3, Polaroid sonar ring):
 
 * a wall (segment) answers only when some ray inside the beam meets it within
   ``incidence_tol_deg`` of normal incidence, at the range along that ray, if nothing nearer
