@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -31,7 +31,9 @@ from numpy.typing import NDArray
 from cmlkernel import geometry as geo
 from cmlkernel.errors import ConfigError
 from cmlkernel.metrics import ate_rmse
-from cmlkernel.pipeline import Cml
+from cmlkernel.pipeline import Cml, StepReport
+from cmlkernel.runner import Observation, Runner
+from cmlkernel.types import Measurement, Motion, Odometry, Velocity
 from sensors.extract.regions import region_measurements, within_range
 from sensors.laser import Scan
 from sensors.regionmap import ChangeRecord, Region, RegionMap
@@ -136,15 +138,48 @@ ScanHook = Callable[[int, Scan, Array, GeometryWorld, RegionMap, list[ChangeReco
                      dict[int, Region]], None]
 
 
+def region_events(
+    sc: Scenario, cfg: RegionsConfig, traj: Trajectory, world: GeometryWorld, schedule: Any,
+    sim: Any, laser_rng: np.random.Generator, motion_rng: np.random.Generator,
+    applied: list[tuple[int, WorldChange]], measure: bool = True,
+) -> Iterator[Motion | Observation]:
+    """The event stream of a region run: per step ``k`` (1-based) the world changes due at
+    ``k`` (appended to ``applied``), the noisy odometry, then one
+    :class:`~cmlkernel.runner.Observation` whose ``data`` is the scan simulated from the
+    true pose at the laser's rate (``None`` between scans) and whose measurements are the
+    scan's landmark regions (:func:`sensors.extract.regions.region_measurements` of the
+    returns within the region map's range, ``measurement_noise_scale`` applied; none
+    without ``measure``)."""
+    dt = traj.dt
+    _, laser = laser_sensor(sc)
+    period = max(1, int(round(1.0 / (laser.rate_hz * dt))))
+    rmap_range = min(cfg.d_c, sim.model.max_range)
+    r_scale2 = sc.measurement_noise_scale**2
+    for k in range(traj.steps):
+        step = k + 1
+        t = step * dt
+        applied.extend((step, c) for c in schedule.advance(world, step))
+        v, w = traj.controls[k]
+        yield sc.robot.odometry(v, w, dt, t, motion_rng)
+        scan = None
+        meas: list[Measurement] = []
+        if step % period == 0:
+            scan = sim.simulate(world, traj.poses[step], t, laser_rng).scan
+        if scan is not None and measure:
+            meas = cfg.landmarks.select(region_measurements(
+                within_range(scan, rmap_range), cfg.extraction, cfg.noise))
+            if r_scale2 != 1.0:
+                meas = [dataclasses.replace(m, R=m.R * r_scale2) for m in meas]
+        yield Observation(t, tuple(meas), data=scan)
+
+
 def run_regions(sc: Scenario, mode: RegionMode | None = None, *,
                 progress: bool = False, on_scan: ScanHook | None = None) -> RegionRun:
     """Simulate ``sc`` and build its region map (see :class:`RegionMode`).
 
-    Every step applies the world changes due, then (at the laser's rate) simulates a scan
-    from the true pose; in ``cml`` mode the filter steps with the noisy odometry and, at
-    scans, the region measurements of the scan (the landmark regions, with
-    ``measurement_noise_scale`` applied to their covariance as to every simulated
-    sensor's); the region map is updated from each scan at the true (``map``) or
+    The events come from :func:`region_events`. In ``cml`` mode they drive the filter
+    through :class:`cmlkernel.runner.Runner` (the odometry, and at scans the region
+    measurements); the region map is updated from each scan at the true (``map``) or
     estimated (``cml``) pose, with the estimate's covariance widening the association
     gates (paper 000, section 3.4).
 
@@ -163,11 +198,7 @@ def run_regions(sc: Scenario, mode: RegionMode | None = None, *,
     initial = world.segments.copy()
     traj = generate(sc.trajectory)
     dt = traj.dt
-    period = max(1, int(round(1.0 / (laser.rate_hz * dt))))
     rmap = RegionMap(cfg)
-    rmap_range = min(cfg.d_c, sim.model.max_range)
-    r_scale2 = sc.measurement_noise_scale**2
-    cml = Cml(sc.filter, traj.poses[0], record=False) if mode is RegionMode.CML else None
     K = traj.steps
     est = np.zeros((K + 1, 3))
     est[0] = traj.poses[0]
@@ -175,47 +206,63 @@ def run_regions(sc: Scenario, mode: RegionMode | None = None, *,
     applied: list[tuple[int, WorldChange]] = []
     scan_steps: list[int] = []
     cycle: list[float] = []
-    bar = None
-    if progress:
-        from tqdm import tqdm
+    events = region_events(sc, cfg, traj, world, schedule, sim, laser_rng, motion_rng, applied,
+                           measure=mode is RegionMode.CML)
 
-        bar = tqdm(total=K, desc=sc.name or "regions", unit="step", leave=False)
-    for k in range(K):
-        step = k + 1
-        t = step * dt
-        applied.extend((step, c) for c in schedule.advance(world, step))
-        v, w = traj.controls[k]
-        motion = sc.robot.odometry(v, w, dt, t, motion_rng)
-        odo[step] = geo.compose(odo[k], geo.unicycle_increment(motion.v, motion.omega, dt))
-        scan = None
-        if step % period == 0:
-            scan = sim.simulate(world, traj.poses[step], t, laser_rng).scan
-        if cml is not None:
-            meas = cfg.landmarks.select(region_measurements(
-                within_range(scan, rmap_range), cfg.extraction, cfg.noise)) if scan else []
-            if r_scale2 != 1.0:
-                meas = [dataclasses.replace(m, R=m.R * r_scale2) for m in meas]
-            cml.step(motion, meas, time_s=t)
-            est[step] = cml.state.robot
-        else:
+    def map_scan(step: int, scan: Scan, pose: Array, pose_cov: Array | None) -> None:
+        before = {r.id: r for r in rmap.regions()} if on_scan is not None else {}
+        t0 = time.perf_counter()
+        recs = rmap.update(scan, pose, step=step, pose_cov=pose_cov)
+        cycle.append((time.perf_counter() - t0) * 1e3)
+        scan_steps.append(step)
+        if on_scan is not None:
+            on_scan(step, scan, pose, world, rmap, recs, before)
+
+    def dead_reckon(ev: Motion, step: int) -> None:
+        assert isinstance(ev, Velocity)
+        odo[step] = geo.compose(odo[step - 1], geo.unicycle_increment(ev.v, ev.omega, dt))
+
+    def counted(stream: Iterator[Motion | Observation]) -> Iterator[Motion | Observation]:
+        step = 0
+        for ev in stream:
+            if isinstance(ev, (Odometry, Velocity)):
+                step += 1
+                dead_reckon(ev, step)
+            yield ev
+
+    cml: Cml | None = None
+    if mode is RegionMode.CML:
+        def on_step(c: Cml, rep: StepReport, ev: Any) -> None:
+            est[rep.step] = c.state.robot
+            if ev is not None and ev.data is not None:
+                map_scan(rep.step, ev.data, est[rep.step], c.state.cov[:3, :3])
+
+        runner = Runner(lambda _: Cml(sc.filter, traj.poses[0], record=False),
+                        on_step=on_step, progress="steps" if progress else None,
+                        progress_total=K, progress_label=sc.name or "regions")
+        runner.run(counted(events))
+        cml = runner.cml
+    else:
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=K, desc=sc.name or "regions", unit="step", leave=False)
+        step = 0
+        for ev in counted(events):
+            if not isinstance(ev, Observation):
+                continue
+            step += 1
             est[step] = traj.poses[step]
-        if scan is not None:
-            pose = est[step]
-            pose_cov = cml.state.cov[:3, :3] if cml is not None else None
-            before = {r.id: r for r in rmap.regions()} if on_scan is not None else {}
-            t0 = time.perf_counter()
-            recs = rmap.update(scan, pose, step=step, pose_cov=pose_cov)
-            cycle.append((time.perf_counter() - t0) * 1e3)
-            scan_steps.append(step)
-            if on_scan is not None:
-                on_scan(step, scan, pose, world, rmap, recs, before)
+            if ev.data is not None:
+                map_scan(step, ev.data, est[step], None)
+            if bar is not None:
+                bar.update(1)
         if bar is not None:
-            bar.update(1)
-    if bar is not None:
-        bar.close()
+            bar.close()
     return RegionRun(sc, cfg, mode, rmap, traj, est, odo, scan_steps, applied, world, initial,
                      np.asarray(cycle), cml)
 
 
 __all__ = ["LandmarkConfig", "RegionMode", "RegionRun", "RegionsConfig", "ScanHook",
-           "laser_sensor", "regions_config", "run_regions"]
+           "laser_sensor", "region_events", "regions_config", "run_regions"]

@@ -1,15 +1,18 @@
-"""``cml run``: CML on a real log (Victoria Park, UTIAS MRCLAM, CARMEN, URG rover).
+"""``cml run``: CML on a real log of any registered dataset.
 
-``cml run --dataset victoria-park | utias --robot N | carmen FILE | urg FILE
-[--data-dir DIR] [--config YAML] [--out DIR] [--skip-bad-lines] [--max-time S]``
+``cml run --dataset victoria-park | utias --robot N | carmen FILE | urg FILE | rosbag BAG
+| sonar_uci [FILE] [--data-dir DIR] [--config YAML] [--out DIR] [--skip-bad-lines]
+[--max-time S]``
 
-A reader of :mod:`sensors.logs` streams the log's events; motion between two
-observations is compounded into one increment (exactly what successive EKF predictions
-would do), and every observation becomes one :meth:`cmlkernel.pipeline.Cml.step`.
+Each dataset registers itself (:mod:`sensors.logs.registry`; the built-in ones are in
+:mod:`sensors.logs.datasets`): its reader streams the log's events and its front end turns
+observations into measurements; :class:`cmlkernel.runner.Runner` compounds the motion
+between two observations into one increment (exactly what successive EKF predictions
+would do) and makes every observation one :meth:`cmlkernel.pipeline.Cml.step`.
 Association is never given: the defaults use JCBB; measurement labels (UTIAS barcodes) are
-used only to score it. Laser scans (CARMEN, URG) go through a scan front end first
-(line segments when a LINE feature type is registered, or point features from small
-clusters).
+used only to score it. Laser scans (CARMEN, URG, ROS bags) go through a scan front end
+first (line segments when a LINE feature type is registered, or point features from small
+clusters); sonar rings (UCI) through the sonar front end.
 
 Outputs in ``--out`` (default ``out/<dataset>``): ``config.yaml`` (the resolved
 configuration), ``trajectory.tum`` (the estimated robot pose after every step),
@@ -27,10 +30,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import itertools
 import math
-import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from enum import Enum, unique
 from importlib import resources
@@ -39,20 +40,25 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import cho_factor, cho_solve
 
 from cmlkernel import geometry as geo
 from cmlkernel import liveview
 from cmlkernel.checkpoint import CHECKPOINT_NAME, Checkpointer
 from cmlkernel.config import from_mapping, read_mapping, save_yaml
-from cmlkernel.ekf import motion_increment
 from cmlkernel.errors import CmlError, ConfigError, DataFormatError, NoEventsError
 from cmlkernel.metrics import align_rigid, ate_rmse, relative_pose_errors
 from cmlkernel.outputs import plot_map, staged_outputs, write_json, write_tum
 from cmlkernel.pipeline import Cml, FilterConfig, ImmediateInitializer
+from cmlkernel.runner import MotionAccumulator as MotionAccumulator  # re-exported
+from cmlkernel.runner import (
+    ParameterSpec,
+    Runner,
+    RunnerOptions,
+    RunTrace,
+)
 from cmlkernel.smoothing_command import add_options as add_smoothing_options
 from cmlkernel.smoothing_command import require_check
-from cmlkernel.state import EntityKind, State
+from cmlkernel.state import EntityKind
 from cmlkernel.types import (
     Detections,
     GroundTruth,
@@ -62,30 +68,37 @@ from cmlkernel.types import (
     Velocity,
 )
 from sensors.laser import Scan
-from sensors.logs.carmen import CarmenConfig, CarmenReader
 from sensors.logs.common import Event, PositionFix, resolve_data_dir
-from sensors.logs.health import ClockMonitor, LogHealth
-from sensors.logs.scan_odometry import ScanOdometryConfig, with_odometry
-from sensors.logs.urg import UrgConfig, UrgReader
-from sensors.logs.utias import UtiasConfig, UtiasReader
-from sensors.logs.victoria_park import (
-    STEER_BIAS,
-    SteerBiasConfig,
-    VictoriaParkConfig,
-    VictoriaParkReader,
+from sensors.logs.health import LogHealth
+from sensors.logs.registry import (
+    DatasetSpec,
+    InputKind,
+    Reference,
+    dataset_names,
+    get_dataset,
 )
+from sensors.logs.victoria_park import STEER_BIAS, SteerBiasConfig
 
 Array = NDArray[np.float64]
 
 
 @unique
 class Dataset(str, Enum):
-    """Logs ``cml run`` knows."""
+    """Names of the built-in datasets (shorthands: every function here takes any name
+    registered with :func:`sensors.logs.registry.register_dataset`)."""
 
     VICTORIA_PARK = "victoria-park"
     UTIAS = "utias"
     CARMEN = "carmen"
     URG = "urg"
+    ROSBAG = "rosbag"
+    SONAR_UCI = "sonar_uci"
+
+
+def dataset_spec(dataset: str | DatasetSpec) -> DatasetSpec:
+    """The registered dataset of a name (or the spec itself)."""
+    return dataset if isinstance(dataset, DatasetSpec) else get_dataset(str(
+        dataset.value if isinstance(dataset, Enum) else dataset))
 
 
 # ----------------------------------------------------------------------------- config
@@ -170,65 +183,13 @@ class RunOptions:
                               "min_step_interval")
 
 
-@dataclass(frozen=True)
-class VictoriaParkRun:
-    """``cml run --dataset victoria-park`` configuration."""
-
-    reader: VictoriaParkConfig = field(default_factory=VictoriaParkConfig)
-    filter: FilterConfig = field(default_factory=FilterConfig)
-    run: RunOptions = field(default_factory=RunOptions)
-
-
-@dataclass(frozen=True)
-class UtiasRun:
-    """``cml run --dataset utias`` configuration."""
-
-    reader: UtiasConfig = field(default_factory=UtiasConfig)
-    filter: FilterConfig = field(default_factory=FilterConfig)
-    run: RunOptions = field(default_factory=RunOptions)
-
-
-@dataclass(frozen=True)
-class CarmenRun:
-    """``cml run --dataset carmen`` configuration."""
-
-    reader: CarmenConfig = field(default_factory=CarmenConfig)
-    frontend: ScanFrontEndConfig = field(default_factory=ScanFrontEndConfig)
-    odometry: ScanOdometryConfig = field(default_factory=ScanOdometryConfig)
-    filter: FilterConfig = field(default_factory=FilterConfig)
-    run: RunOptions = field(default_factory=RunOptions)
-
-
-@dataclass(frozen=True)
-class UrgRun:
-    """``cml run --dataset urg`` configuration."""
-
-    reader: UrgConfig = field(default_factory=UrgConfig)
-    frontend: ScanFrontEndConfig = field(default_factory=ScanFrontEndConfig)
-    odometry: ScanOdometryConfig = field(default_factory=ScanOdometryConfig)
-    filter: FilterConfig = field(default_factory=FilterConfig)
-    run: RunOptions = field(default_factory=RunOptions)
-
-
-RUN_CONFIGS: dict[Dataset, type] = {
-    Dataset.VICTORIA_PARK: VictoriaParkRun,
-    Dataset.UTIAS: UtiasRun,
-    Dataset.CARMEN: CarmenRun,
-    Dataset.URG: UrgRun,
-}
-
-#: default configuration file of each dataset, in ``sensors/logs/configs``
-DEFAULT_CONFIGS: dict[Dataset, str] = {
-    Dataset.VICTORIA_PARK: "victoria_park.yaml",
-    Dataset.UTIAS: "utias.yaml",
-    Dataset.CARMEN: "carmen.yaml",
-    Dataset.URG: "urg.yaml",
-}
-
-
-def default_config_data(dataset: Dataset) -> dict[str, Any]:
-    """The packaged default configuration of ``dataset`` as plain data."""
-    ref = resources.files("sensors.logs") / "configs" / DEFAULT_CONFIGS[dataset]
+def default_config_data(dataset: str | DatasetSpec) -> dict[str, Any]:
+    """The packaged default configuration of ``dataset`` as plain data (empty when it
+    has none: the configuration dataclass's defaults)."""
+    spec = dataset_spec(dataset)
+    if spec.default_config is None:
+        return {}
+    ref = resources.files("sensors.logs") / "configs" / spec.default_config
     with resources.as_file(ref) as path:
         return read_mapping(path)
 
@@ -240,7 +201,7 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def load_run_config(dataset: Dataset, path: Path | None = None) -> Any:
+def load_run_config(dataset: str | DatasetSpec, path: Path | None = None) -> Any:
     """The run configuration of ``dataset``: the packaged defaults, overridden key by key by
     the YAML/TOML file ``path`` when given.
 
@@ -253,96 +214,12 @@ def load_run_config(dataset: Dataset, path: Path | None = None) -> Any:
         data = _merge(data, read_mapping(path))
         source = str(path)
     try:
-        return from_mapping(RUN_CONFIGS[dataset], data)
+        return from_mapping(dataset_spec(dataset).config, data)
     except ConfigError as e:
         raise ConfigError(e.message, e.key, source) from None
 
 
 # ----------------------------------------------------------------------------- loop pieces
-
-
-class MotionAccumulator:
-    """Compounds motion events into one robot-frame increment with its covariance.
-
-    ``x (+) u1 (+) u2`` with ``cov = J1 cov J1^T + J2 Q2 J2^T``: one EKF prediction with
-    the result equals the successive predictions (the robot block only depends on the
-    increments).
-
-    Increments that carry ``extra_jacobians`` (dependence on parameters such as a
-    steering bias) compound them too: ``dD/db = J1 dD_acc/db + J2 du/db``.
-    """
-
-    def __init__(self) -> None:
-        self.delta = np.zeros(3)
-        self.cov = np.zeros((3, 3))
-        self.extra: dict[Any, Array] = {}
-        self.time: float | None = None
-        self.count = 0
-
-    def add(self, motion: Odometry | Velocity) -> None:
-        u, Q = motion_increment(motion)
-        new, J1, J2 = geo.compose(self.delta, u, jacobians=True)
-        self.cov = J1 @ self.cov @ J1.T + J2 @ Q @ J2.T
-        ex = motion.extra_jacobians if isinstance(motion, Odometry) else None
-        if self.extra or ex:
-            ex = ex or {}
-            extra: dict[Any, Array] = {}
-            for k in {*self.extra, *ex}:
-                parts = ([J1 @ self.extra[k]] if k in self.extra else []) + (
-                    [J2 @ ex[k]] if k in ex else [])
-                extra[k] = sum(parts[1:], parts[0])
-            self.extra = extra
-        self.delta = new
-        self.time = motion.time
-        self.count += 1
-
-    def take(self, ids: Mapping[Any, int] | None = None) -> Odometry | None:
-        """The compounded increment (``None`` when nothing was added), and reset.
-
-        Args:
-            ids: re-keys the extra Jacobians (parameter name -> state entity id).
-        """
-        if self.count == 0:
-            return None
-        ids = ids or {}
-        ex = {ids.get(k, k): G for k, G in self.extra.items()} or None
-        out = Odometry(
-            delta=self.delta, cov=0.5 * (self.cov + self.cov.T), time=float(self.time or 0.0),
-            extra_jacobians=ex,
-        )
-        self.__init__()  # type: ignore[misc]
-        return out
-
-    def predicted(self, pose: Array, cov: Array, state: State | None = None,
-                  ids: Mapping[Any, int] | None = None) -> tuple[Array, Array]:
-        """The robot pose ``(3,)`` and covariance ``(3, 3)`` now, from the pose and
-        covariance after the last step (with ``state`` and ``ids``, the increment
-        includes the parameters' current estimates; the covariance leaves them out)."""
-        delta = self.delta
-        if state is not None and ids:
-            for k, G in self.extra.items():
-                if k in ids:
-                    delta = delta + G @ state.x(ids[k])
-        new, J1, J2 = geo.compose(pose, delta, jacobians=True)
-        return new, J1 @ cov @ J1.T + J2 @ self.cov @ J2.T
-
-
-@dataclass(frozen=True)
-class ParameterSpec:
-    """A model parameter estimated with the map (a state entity of kind ``PARAMETER``).
-
-    Attributes:
-        name: the key the reader's ``Odometry.extra_jacobians`` use for it.
-        mean: prior mean ``(d,)``.
-        cov: prior covariance ``(d, d)``.
-        random_walk: random-walk covariance density ``(d, d)`` (per second; zero for a
-            constant).
-    """
-
-    name: str
-    mean: Array
-    cov: Array
-    random_walk: Array
 
 
 class ProvisionalInitializer:
@@ -481,6 +358,7 @@ class RunResult:
         cpu: processing time (s, this process's CPU).
         reader_stats: the reader's counts.
         removed_features: provisional features pruned.
+        trace: the runner's record of the run (step timing, NIS, ...).
     """
 
     cml: Cml
@@ -500,6 +378,7 @@ class RunResult:
     cpu: float
     reader_stats: dict[str, Any]
     removed_features: int
+    trace: RunTrace | None = None
 
 
 def run_events(
@@ -513,8 +392,9 @@ def run_events(
     parameters: Sequence[ParameterSpec] = (),
     checkpoint: Checkpointer | None = None,
     on_step: Callable[[Cml, Any, Event], None] | None = None,
+    front_ends: Sequence[Any] = (),
 ) -> RunResult:
-    """Run CML over an event stream.
+    """Run CML over a log's event stream with :class:`cmlkernel.runner.Runner`.
 
     Args:
         events: time-ordered events of a reader.
@@ -532,187 +412,68 @@ def run_events(
             and skips the events it had consumed (:mod:`cmlkernel.checkpoint`); the
             resumed run's results are identical to an uninterrupted run's.
         on_step: ``on_step(cml, report, event)`` after each filter step (a live view).
+        front_ends: front ends that take part in the filter (``attach(cml)``, a sonar
+            front end's grouping), installed when the filter is made.
 
     Returns:
         The :class:`RunResult`.
     """
     from cmlkernel.pipeline import make_initializer
 
-    init = ProvisionalInitializer(options.provisional, make_initializer(filter_config))
-    cml: Cml | None = None
-    acc = MotionAccumulator()
-    times: list[float] = []
-    poses: list[Array] = []
-    t_truth: list[float] = []
-    est_truth: list[Array] = []
-    truth: list[Array] = []
-    nees: list[float] = []
-    t_fix: list[float] = []
-    est_fix: list[Array] = []
-    fix_xy: list[Array] = []
-    fix_jump: list[bool] = []
-    pairs: list[tuple[int | None, int | None]] = []
-    t_first: float | None = None
-    t_end = 0.0
-    t_shown = 0.0
-    last_step = -math.inf
-    bar = _progress_bar(progress, options.max_time)
-    wall0 = time.perf_counter()
-    cpu0 = time.process_time()
-
-    ids: dict[str, int] = {}
-    walks: dict[int, Array] = {}
-    t_state = -math.inf
+    init: Any = make_initializer(filter_config)
+    if options.provisional.min_observations > 0:
+        init = ProvisionalInitializer(options.provisional, init)
 
     def make(pose: Array | None) -> Cml:
-        c = Cml(
-            filter_config,
-            pose if pose is not None else initial_pose,
-            initializer=init,
-            record=options.record,
-        )
-        for spec in parameters:
-            eid = c.state.add(EntityKind.PARAMETER, spec.mean, {}, spec.cov,
-                              info={"name": spec.name})
-            ids[spec.name] = eid
-            if np.any(spec.random_walk):
-                walks[eid] = np.asarray(spec.random_walk, dtype=float)
-        return c
+        cml = Cml(filter_config, pose if pose is not None else initial_pose,
+                  initializer=init, record=options.record)
+        for fe in front_ends:
+            fe.attach(cml)
+        return cml
 
-    consumed = 0
-    resumed = checkpoint.restore() if checkpoint is not None else None
-    if resumed is not None:
-        (init, cml, acc, times, poses, t_truth, est_truth, truth, nees, t_fix, est_fix, fix_xy,
-         fix_jump, pairs, t_first, t_end, last_step, ids, walks, t_state) = resumed.state
-        consumed = resumed.events
-        events = itertools.islice(events, consumed, None)
-    for ev in events:
-        consumed += 1
-        t = float(ev.time)
-        if t_first is None:
-            t_first = t_shown = t
-        if options.max_time is not None and t - t_first > options.max_time:
-            break
-        t_end = t
-        if bar is not None and t - t_shown >= 1.0:
-            bar.update(int(t - t_shown))
-            t_shown += int(t - t_shown)
-        if isinstance(ev, (Odometry, Velocity)):
-            if cml is not None or not start_from_truth:
-                acc.add(ev)
-            continue
-        if isinstance(ev, GroundTruth):
-            if cml is None and start_from_truth:
-                cml = make(ev.pose)
-                continue
-            if cml is None:
-                cml = make(None)
-            p, P = acc.predicted(*cml.robot_pose(), cml.state, ids)
-            t_truth.append(t)
-            est_truth.append(p)
-            truth.append(ev.pose)
-            nees.append(_nees(geo.pose_difference(ev.pose, p), P))
-            continue
-        if isinstance(ev, PositionFix):
-            if cml is None:
-                cml = make(None)
-            p, _ = acc.predicted(*cml.robot_pose(), cml.state, ids)
-            t_fix.append(t)
-            est_fix.append(p)
-            fix_xy.append(ev.xy)
-            fix_jump.append(ev.jump)
-            continue
-        ms = measurements_of(ev)
-        if ms is None:
-            continue
-        if cml is None:
-            if start_from_truth:
-                continue  # no starting pose yet
-            cml = make(None)
-        if t - last_step < options.min_step_interval:
-            continue
-        if walks and t_state > -math.inf:
-            for eid, W in walks.items():
-                cml.ekf.diffuse(eid, W * (t - t_state))
-        rep = cml.step(acc.take(ids), ms, time_s=t)
-        if on_step is not None:
-            on_step(cml, rep, ev)
-        last_step = t_state = t
-        s = cml.state
-        for pr in rep.pairings:
-            fid = pr.feature_id
-            label = s.entity(fid).label if fid in s else init.removed_labels.get(fid)
-            pairs.append((pr.measurement.label, label))
-        times.append(t)
-        poses.append(cml.robot_pose()[0])
-        if checkpoint is not None and checkpoint.due(len(times)):
-            checkpoint.save(consumed, len(times), (
-                init, cml, acc, times, poses, t_truth, est_truth, truth, nees, t_fix, est_fix,
-                fix_xy, fix_jump, pairs, t_first, t_end, last_step, ids, walks, t_state))
-    wall = time.perf_counter() - wall0
-    cpu = time.process_time() - cpu0
-    if bar is not None:
-        bar.close()
-    if cml is None:
-        raise NoEventsError("the log produced no events")
-    # motion after the last observation
-    tail = acc.take(ids)
-    if tail is not None:
-        cml.ekf.predict(tail)
-        times.append(tail.time)
-        poses.append(cml.robot_pose()[0])
-    cml.finish_record()  # the final map, for a smoothing cross-check
-
-    def arr(x: list[Any], shape: tuple[int, ...]) -> Array:
-        return np.array(x, dtype=float).reshape((-1,) + shape)
-
+    runner = Runner(
+        make, measurements_of,
+        RunnerOptions(max_time=options.max_time, min_step_interval=options.min_step_interval,
+                      start_from_truth=start_from_truth),
+        parameters=parameters, on_step=on_step, checkpoint=checkpoint,
+        progress="time" if progress else None, progress_total=options.max_time)
+    try:
+        tr = runner.run(events)
+    except NoEventsError:
+        raise NoEventsError("the log produced no events") from None
+    cml = runner.cml
+    assert cml is not None
     return RunResult(
         cml=cml,
-        times=arr(times, ()),
-        poses=arr(poses, (3,)),
-        truth_times=arr(t_truth, ()),
-        truth_est=arr(est_truth, (3,)),
-        truth_poses=arr(truth, (3,)),
-        truth_nees=arr(nees, ()),
-        fix_times=arr(t_fix, ()),
-        fix_est=arr(est_fix, (3,)),
-        fix_xy=arr(fix_xy, (2,)),
-        fix_jump=np.array(fix_jump, dtype=bool),
-        pairings=pairs,
-        duration=t_end - (t_first or 0.0),
-        wall=wall,
-        cpu=cpu,
+        times=tr.array("times"),
+        poses=tr.array("poses", (3,)),
+        truth_times=tr.array("ref_times"),
+        truth_est=tr.array("ref_est", (3,)),
+        truth_poses=tr.array("ref_poses", (3,)),
+        truth_nees=tr.array("ref_nees"),
+        fix_times=tr.array("fix_times"),
+        fix_est=tr.array("fix_est", (3,)),
+        fix_xy=tr.array("fix_xy", (2,)),
+        fix_jump=np.array(tr.fix_jump, dtype=bool),
+        pairings=list(tr.pairings),
+        duration=tr.duration,
+        wall=tr.wall,
+        cpu=tr.cpu,
         reader_stats={},
-        removed_features=init.removed,
+        removed_features=getattr(cml.initializer, "removed", 0),
+        trace=tr,
     )
-
-
-def _nees(e: Array, P: Array) -> float:
-    try:
-        c = cho_factor(0.5 * (P + P.T))
-    except np.linalg.LinAlgError:
-        return float("nan")
-    return float(e @ cho_solve(c, e))
-
-
-def _progress_bar(enabled: bool, total: float | None = None) -> Any:
-    """A progress bar in seconds of log (``total`` when the run is cut short)."""
-    if not enabled:
-        return None
-    from tqdm import tqdm
-
-    return tqdm(total=None if total is None else int(total), unit="s", desc="log time", leave=False)
 
 
 # ----------------------------------------------------------------------------- summaries
 
 
-def base_summary(dataset: Dataset, res: RunResult) -> dict[str, Any]:
+def base_summary(dataset: str | DatasetSpec, res: RunResult) -> dict[str, Any]:
     """Figures every run has."""
     cml = res.cml
     n_pair = len(res.pairings)
     return {
-        "dataset": dataset.value,
+        "dataset": dataset_spec(dataset).name,
         "steps": int(res.times.size),
         "n_features_mapped": len(cml.state.features()),
         "provisional_features_removed": res.removed_features,
@@ -865,10 +626,13 @@ def rpe_figures(res: RunResult) -> dict[str, Any]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--dataset", required=True, choices=[d.value for d in Dataset], help="which log to run"
-    )
-    p.add_argument("file", nargs="?", type=Path, default=None, help="the log file (carmen, urg)")
+    names = dataset_names()
+    p.add_argument("--dataset", required=True, choices=names,
+                   help="which log to run: " + "; ".join(
+                       f"{n}: {get_dataset(n).help}" for n in names))
+    p.add_argument("file", nargs="?", type=Path, default=None,
+                   help="the log file or bag (" + ", ".join(
+                       n for n in names if get_dataset(n).input is InputKind.FILE) + ")")
     p.add_argument("--robot", type=int, default=None, help="UTIAS robot number (1-5)")
     p.add_argument(
         "--data-dir",
@@ -910,7 +674,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    dataset = Dataset(args.dataset)
+    dataset = get_dataset(args.dataset)
     cfg = load_run_config(dataset, args.config)
     if args.max_time is not None:
         if not (math.isfinite(args.max_time) and args.max_time > 0):
@@ -920,12 +684,13 @@ def run(args: argparse.Namespace) -> int:
     require_check(args)
     smoothing = bool(getattr(args, "smoothing_check", False))
     if smoothing:
-        if dataset is Dataset.VICTORIA_PARK and cfg.reader.steer_bias.estimate:
+        steer_bias = getattr(getattr(cfg, "reader", None), "steer_bias", None)
+        if steer_bias is not None and steer_bias.estimate:
             raise ConfigError("--smoothing-check: the smoother does not model parameter "
                               "states; turn the estimate off", "reader.steer_bias.estimate")
         cfg = _replace_run(cfg, record=True)
     out = args.out or Path("out") / (
-        dataset.value if args.robot is None else f"{dataset.value}-robot{args.robot}"
+        dataset.name if args.robot is None else f"{dataset.name}-robot{args.robot}"
     )
     from threadpoolctl import threadpool_limits
 
@@ -961,7 +726,8 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_identity(dataset: Dataset, cfg: Any, args: argparse.Namespace) -> dict[str, Any]:
+def run_identity(dataset: str | DatasetSpec, cfg: Any,
+                 args: argparse.Namespace) -> dict[str, Any]:
     """What makes a ``cml run`` the same run (its checkpoint fingerprint): the dataset,
     the input file or folder (path, size and modification time), the robot, the reader
     mode and the resolved configuration."""
@@ -969,13 +735,14 @@ def run_identity(dataset: Dataset, cfg: Any, args: argparse.Namespace) -> dict[s
 
     src = args.file if args.file is not None else resolve_data_dir(args.data_dir)
     st = Path(src).stat()
-    return {"dataset": dataset.value, "input": str(Path(src).resolve()), "size": st.st_size,
+    return {"dataset": dataset_spec(dataset).name, "input": str(Path(src).resolve()),
+            "size": st.st_size,
             "mtime_ns": st.st_mtime_ns, "robot": args.robot,
             "skip_bad_lines": bool(args.skip_bad_lines), "config": to_mapping(cfg)}
 
 
 def smoothing_figures(
-    dataset: Dataset, res: RunResult, out: Path, args: argparse.Namespace,
+    dataset: str | DatasetSpec, res: RunResult, out: Path, args: argparse.Namespace,
     truth: dict[int, Array] | None = None,
 ) -> dict[str, Any]:
     """Cross-check the run with GTSAM smoothing (:func:`cmlkernel.smoothing.cross_check`,
@@ -1001,26 +768,27 @@ def smoothing_figures(
             truth_nees=np.full(res.truth_times.size, np.nan),
         )
     figures = summary_figures(check)
-    if dataset is Dataset.VICTORIA_PARK:
+    ref = dataset_spec(dataset).reference
+    if ref is Reference.GPS:
         figures |= {k: v for k, v in gps_figures(sm).items() if k.startswith("ate")}
-    elif dataset is Dataset.UTIAS:
+    elif ref is Reference.TRUTH:
         figures |= {k: v for k, v in truth_figures(sm).items() if "nees" not in k}
         if truth:  # the filter's final map at the smoother's estimates
             figures |= landmark_figures(sm, truth, [
                 (lm.label, check.landmarks[fid][0][:2])
                 for fid, lm in check.problem.landmarks.items() if lm.ekf is not None])
-    elif dataset is Dataset.CARMEN:
+    elif ref is Reference.CORRECTED:
         figures |= rpe_figures(sm) | {
             f"reference_{k}": v for k, v in truth_figures(sm).items() if "nees" not in k
         }
     # A log's record holds no reference at its steps, so the cross-check's own ATE figures
     # are undefined there: fill them with the filter's and the smoother's ATE against the
     # log's reference at the reference times, the figures the summary holds.
-    key = {Dataset.VICTORIA_PARK: "ate_vs_gps_m", Dataset.UTIAS: "ate_rmse_m",
-           Dataset.CARMEN: "reference_ate_rmse_m"}.get(dataset)
+    key = {Reference.GPS: "ate_vs_gps_m", Reference.TRUTH: "ate_rmse_m",
+           Reference.CORRECTED: "reference_ate_rmse_m"}.get(ref)
     if key is not None and key in figures:
-        ekf = (gps_figures(res) if dataset is Dataset.VICTORIA_PARK else
-               {f"reference_{k}" if dataset is Dataset.CARMEN else k: v
+        ekf = (gps_figures(res) if ref is Reference.GPS else
+               {f"reference_{k}" if ref is Reference.CORRECTED else k: v
                 for k, v in truth_figures(res).items()})
         for name, v in (("ekf_ate_rmse_m", ekf.get(key)), ("smoother_ate_rmse_m", figures[key])):
             old = figures.get(name)
@@ -1037,8 +805,60 @@ def _replace_run(cfg: Any, **kw: Any) -> Any:
     return dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, **kw))
 
 
+@dataclass
+class DatasetContext:
+    """What a dataset's ``execute`` gets (:class:`sensors.logs.registry.DatasetSpec`).
+
+    Attributes:
+        spec: the dataset.
+        config: its resolved run configuration (``filter``, ``run`` and its own keys).
+        file: the positional FILE (``None`` when not given).
+        data_dir: ``--data-dir`` (``None``: ``$CML_DATA`` or the default folder).
+        robot: ``--robot`` (``None`` when not given).
+        skip_bad_lines: count malformed lines instead of stopping.
+        progress: show a progress bar.
+        checkpoint: the run's checkpointer.
+        on_step: ``on_step(cml, report, event)`` after each step (a live view).
+    """
+
+    spec: DatasetSpec
+    config: Any
+    file: Path | None = None
+    data_dir: Path | None = None
+    robot: int | None = None
+    skip_bad_lines: bool = False
+    progress: bool = False
+    checkpoint: Checkpointer | None = None
+    on_step: Callable[[Cml, Any, Event], None] | None = None
+
+    def input_file(self) -> Path:
+        """The log FILE.
+
+        Raises:
+            ConfigError: (key ``file``) none was given.
+        """
+        if self.file is None:
+            raise ConfigError(f"the {self.spec.name} dataset needs the log FILE", "file")
+        return self.file
+
+    def data_folder(self) -> Path:
+        """The data folder (``--data-dir``, ``$CML_DATA`` or the default)."""
+        return resolve_data_dir(self.data_dir)
+
+    def run(self, events: Iterator[Event],
+            measurements_of: Callable[[Event], Sequence[Measurement] | None], *,
+            start_from_truth: bool = False, parameters: Sequence[ParameterSpec] = (),
+            front_ends: Sequence[Any] = ()) -> RunResult:
+        """Run ``events`` with the configured filter and loop options (:func:`run_events`)."""
+        return run_events(events, self.config.filter, self.config.run, measurements_of,
+                          start_from_truth=start_from_truth, progress=self.progress,
+                          parameters=parameters, checkpoint=self.checkpoint,
+                          on_step=self.on_step, front_ends=front_ends)
+
+
 def execute(
-    dataset: Dataset, cfg: Any, args: argparse.Namespace, checkpoint: Checkpointer | None = None,
+    dataset: str | DatasetSpec, cfg: Any, args: argparse.Namespace,
+    checkpoint: Checkpointer | None = None,
     on_step: Callable[[Cml, Any, Event], None] | None = None,
 ) -> tuple[dict[str, Any], RunResult, dict[str, Any]]:
     """Run ``dataset`` with ``cfg``; returns the summary, the result and plot extras
@@ -1048,104 +868,24 @@ def execute(
         DataFormatError: the log holds no events of the dataset's format (an empty file,
             a file of another format), naming the file and the format expected.
     """
+    spec = dataset_spec(dataset)
+    if spec.needs_robot and getattr(args, "robot", None) is None:
+        raise ConfigError(f"--robot N is required for the {spec.name} dataset", "robot")
+    ctx = DatasetContext(spec, cfg, getattr(args, "file", None),
+                         getattr(args, "data_dir", None), getattr(args, "robot", None),
+                         bool(getattr(args, "skip_bad_lines", False)),
+                         not getattr(args, "no_progress", False), checkpoint, on_step)
     try:
-        return _execute(dataset, cfg, args, checkpoint, on_step)
+        figures, res, extras, health = spec.execute(ctx)
     except NoEventsError:
-        where = args.file if dataset in (Dataset.CARMEN, Dataset.URG) else args.data_dir
-        raise DataFormatError(f"no {dataset.value} events in this input (expected "
-                              f"{EXPECTED_FORMAT[dataset]})",
+        where = ctx.file if spec.input is InputKind.FILE else ctx.data_dir
+        raise DataFormatError(f"no {spec.name} events in this input (expected "
+                              f"{spec.expected})",
                               str(where or resolve_data_dir(None))) from None
+    return apply_health(base_summary(spec, res) | figures, health), res, extras
 
 
-#: what each dataset's input looks like, for the message on a file of another format
-EXPECTED_FORMAT: dict[Dataset, str] = {
-    Dataset.VICTORIA_PARK: "the Victoria Park text files of odometry, laser and GPS",
-    Dataset.UTIAS: "the UTIAS MRCLAM robot files of odometry and measurements",
-    Dataset.CARMEN: "a CARMEN log: lines 'ODOM x y theta ...', 'FLASER n r1..rn ...'",
-    Dataset.URG: "a URG rover log: lines 'time ticks_l ticks_r ... ranges' of integers",
-}
-
-
-def _execute(
-    dataset: Dataset, cfg: Any, args: argparse.Namespace, checkpoint: Checkpointer | None,
-    on_step: Callable[[Cml, Any, Event], None] | None,
-) -> tuple[dict[str, Any], RunResult, dict[str, Any]]:
-    progress = not getattr(args, "no_progress", False)
-    skip = bool(getattr(args, "skip_bad_lines", False))
-    extras: dict[str, Any] = {}
-    if dataset is Dataset.VICTORIA_PARK:
-        vp = VictoriaParkReader(resolve_data_dir(args.data_dir), cfg.reader, skip)
-        params = steer_bias_parameters(cfg.reader.steer_bias)
-        monitor = ClockMonitor(_stream_of)
-        res = run_events(monitor.watch(vp.events()), cfg.filter, cfg.run, _detections,
-                         progress=progress, parameters=params, checkpoint=checkpoint,
-                         on_step=on_step)
-        health = monitor.health("victoria-park")
-        res.reader_stats = vp.stats.as_dict()
-        summary = base_summary(dataset, res) | gps_figures(res) | parameter_figures(res)
-        extras["fixes"] = res.fix_xy
-    elif dataset is Dataset.UTIAS:
-        if args.robot is None:
-            raise ConfigError("--robot N is required for the utias dataset", "robot")
-        ut = UtiasReader(args.robot, resolve_data_dir(args.data_dir), cfg.reader, skip)
-        monitor = ClockMonitor(_stream_of)
-        res = run_events(
-            monitor.watch(ut.events()), cfg.filter, cfg.run, _detections,
-            start_from_truth=True, progress=progress, checkpoint=checkpoint, on_step=on_step,
-        )
-        health = monitor.health(f"utias robot {args.robot}")
-        res.reader_stats = ut.stats.as_dict()
-        lm = {s: l.xy for s, l in ut.landmarks.items()}
-        summary = (
-            base_summary(dataset, res)
-            | {"robot": args.robot}
-            | truth_figures(res)
-            | landmark_figures(res, lm)
-            | association_figures(res, lm)
-        )
-        extras["landmarks"] = np.array(list(lm.values()))
-        extras["landmark_truth"] = lm
-    elif dataset in (Dataset.CARMEN, Dataset.URG):
-        if args.file is None:
-            raise ConfigError(f"the {dataset.value} dataset needs the log FILE", "file")
-        reader: Any = (
-            CarmenReader(args.file, cfg.reader, skip)
-            if dataset is Dataset.CARMEN
-            else UrgReader(args.file, cfg.reader, skip)
-        )
-        fe = cfg.frontend
-
-        def of(ev: Event) -> Sequence[Measurement] | None:
-            # laser scans only; sonar readings of CARMEN logs are not used by these runs
-            return scan_measurements(ev, fe) if isinstance(ev, Scan) else None
-
-        monitor = ClockMonitor(_stream_of)
-        events, scan_odo = with_odometry(monitor.watch(reader.events()), cfg.odometry)
-        res = run_events(
-            events,
-            cfg.filter,
-            cfg.run,
-            of,
-            progress=progress,
-            start_from_truth=dataset is Dataset.CARMEN and cfg.reader.laser_pose_is_truth,
-            checkpoint=checkpoint,
-            on_step=on_step,
-        )
-        res.reader_stats = reader.stats.as_dict()
-        health = getattr(reader, "health", None) or monitor.health(str(args.file))
-        summary = (
-            base_summary(dataset, res)
-            | {"file": str(args.file), "odometry": cfg.odometry.source.value}
-            | ({"odometry_counts": dict(scan_odo.counts)} if scan_odo is not None else {})
-            | rpe_figures(res)
-            | {f"reference_{k}": v for k, v in truth_figures(res).items()}
-        )
-    else:  # pragma: no cover - argparse restricts the choices
-        raise ConfigError(f"unknown dataset {dataset}", "dataset")
-    return apply_health(summary, health), res, extras
-
-
-def _stream_of(ev: Event) -> str | None:
+def stream_of(ev: Event) -> str | None:
     """The clock stream an event belongs to, for :class:`ClockMonitor`."""
     if isinstance(ev, (Odometry, Velocity)):
         return "motion"
@@ -1185,11 +925,12 @@ def steer_bias_parameters(sb: SteerBiasConfig) -> list[ParameterSpec]:
                           np.diag(np.square(walk)))]
 
 
-def _detections(ev: Event) -> Sequence[Measurement] | None:
+def detections(ev: Event) -> Sequence[Measurement] | None:
+    """The measurements of a ``Detections`` event (``None`` for other events)."""
     return ev.measurements if isinstance(ev, Detections) else None
 
 
-def _plot(path: Path, dataset: Dataset, res: RunResult, extras: dict[str, Any]) -> None:
+def _plot(path: Path, dataset: DatasetSpec, res: RunResult, extras: dict[str, Any]) -> None:
     extra = []
     if "fixes" in extras and len(extras["fixes"]):
         # GPS in the estimate's frame: align the fixes to the estimate
@@ -1202,11 +943,9 @@ def _plot(path: Path, dataset: Dataset, res: RunResult, extras: dict[str, Any]) 
         true_traj=res.truth_poses if res.truth_poses.size else None,
         features=res.cml.map(),
         true_points=extras.get("landmarks"),
-        title=f"cml run {dataset.value}",
+        title=f"cml run {dataset.name}",
         extra_points=extra,
-        true_label={Dataset.CARMEN: "reference trajectory (corrected poses)",
-                    Dataset.UTIAS: "reference trajectory (Vicon)"}.get(
-                        dataset, "reference trajectory"),
+        true_label=dataset.reference_label,
     )
 
 

@@ -9,21 +9,21 @@ the same noise.
 from __future__ import annotations
 
 import dataclasses
-import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
 
-from cmlkernel.consistency import chi2_bound, mahalanobis2, pose_nees
+from cmlkernel.consistency import chi2_bound, mahalanobis2
 from cmlkernel.errors import ConfigError, CovarianceError
 from cmlkernel.feature import get_feature_type
 from cmlkernel.metrics import ate_rmse, heading_rmse
 from cmlkernel.pipeline import Cml, MappedFeature, StepReport, StepTruth
+from cmlkernel.runner import Observation, Runner, RunnerOptions
 from cmlkernel.state import Entity
-from cmlkernel.types import Measurement, Pairing
+from cmlkernel.types import Measurement, Motion, Pairing
 from sensors.sim.scenario import Scenario
 from sensors.sim.trajectory import Trajectory, first_lap, generate
 from sensors.sim.world import World
@@ -93,6 +93,8 @@ class AssociationCounts:
     world: World | None = field(default=None, repr=False, compare=False)
     _keys: dict[tuple[str, int], object] = field(default_factory=dict, repr=False,
                                                  compare=False)
+    _before: dict[int, tuple[str, int | None]] = field(default_factory=dict, repr=False,
+                                                       compare=False)
 
     def feature_key(self, ftype: str, label: int) -> object:
         """What identifies the true feature of type ``ftype`` labelled ``label``: its true
@@ -115,7 +117,16 @@ class AssociationCounts:
         remove a feature it paired, e.g. a sonar front end's free-space rule)."""
         return {e.id: (e.ftype or "", e.label) for e in cml.state.features()}
 
-    def add(self, cml: Cml, report: StepReport, measurements: list[Measurement],
+    def before_step(self, cml: Cml) -> None:
+        """Note the map before a step (:class:`cmlkernel.runner.StepObserver`)."""
+        self._before = self.mapped(cml)
+
+    def after_step(self, cml: Cml, report: StepReport,
+                   measurements: Sequence[Measurement]) -> None:
+        """Score a step against the map noted before it."""
+        self.add(cml, report, measurements, self._before)
+
+    def add(self, cml: Cml, report: StepReport, measurements: Sequence[Measurement],
             mapped_before: dict[int, tuple[str, int | None]]) -> None:
         paired = set()
         for p in report.pairings:
@@ -230,6 +241,38 @@ class SimulationResult:
         return out
 
 
+def simulation_events(
+    scenario: Scenario, world: World, traj: Trajectory, sensors: Sequence[Any],
+    sensor_rngs: Sequence[np.random.Generator], motion_rng: np.random.Generator,
+    steps: int,
+) -> Iterator[Motion | Observation]:
+    """The simulated event stream of ``steps`` steps: per step ``k`` (1-based, time
+    ``k dt``) the noisy odometry of the trajectory's control, then one
+    :class:`~cmlkernel.runner.Observation` with the measurements of every sensor due at
+    ``k`` (at its rate; none between), their covariances scaled by
+    ``measurement_noise_scale**2``, and the step's truth (true poses before and after the
+    motion, true feature states by label)."""
+    dt = traj.dt
+    periods = [max(1, int(round(1.0 / (c.rate_hz * dt)))) for c in scenario.sensors]
+    r_scale2 = scenario.measurement_noise_scale**2
+
+    def true_feature(ent: Entity) -> Array | None:
+        return true_feature_state(world, ent.ftype or "", ent.label)
+
+    for k in range(steps):
+        t = (k + 1) * dt
+        v, w = traj.controls[k]
+        yield scenario.robot.odometry(v, w, dt, t, motion_rng)
+        meas: list[Measurement] = []
+        for s, per, rng in zip(sensors, periods, sensor_rngs):
+            if (k + 1) % per == 0:
+                meas.extend(s.observe(traj.poses[k + 1], t, rng, step=k + 1))
+        if r_scale2 != 1.0:
+            meas = [dataclasses.replace(m, R=m.R * r_scale2) for m in meas]
+        yield Observation(t, tuple(meas), StepTruth(traj.poses[k], traj.poses[k + 1],
+                                                    true_feature))
+
+
 def simulate(
     scenario: Scenario,
     *,
@@ -240,7 +283,8 @@ def simulate(
     on_step: Callable[[int, Cml, StepReport, StepTruth], None] | None = None,
     on_sensors: Callable[[list[Any]], None] | None = None,
 ) -> SimulationResult:
-    """Run ``scenario`` end to end and return its :class:`SimulationResult`.
+    """Run ``scenario`` end to end through :class:`cmlkernel.runner.Runner` and return
+    its :class:`SimulationResult`.
 
     ``on_step(k, cml, report, truth)``, if given, is called after each filter step ``k``
     (1-based) with the pipeline, its report and the step's truth (per-step statistics of
@@ -256,78 +300,52 @@ def simulate(
                           "trajectory")
     world = World.build(scenario.world, np.random.default_rng(world_ss),
                         path=first_lap(traj, scenario.trajectory))
-    dt = traj.dt
     sensors = [c.make(world) for c in scenario.sensors]
     if on_sensors is not None:
         on_sensors(sensors)
     sensor_rngs = [np.random.default_rng(s) for s in sensor_ss]
-    periods = [max(1, int(round(1.0 / (c.rate_hz * dt)))) for c in scenario.sensors]
     motion_rng = np.random.default_rng(motion_ss)
-    r_scale2 = scenario.measurement_noise_scale**2
-
-    cml = Cml(scenario.filter, traj.poses[0], record=record)
-    for s in sensors:  # front ends that take part in the filter (sonar grouping)
-        attach = getattr(s, "attach", None)
-        if callable(attach):
-            attach(cml)
-
-    def true_feature(ent: Entity) -> Array | None:
-        return true_feature_state(world, ent.ftype or "", ent.label)
-
     K = traj.steps if max_steps is None else min(traj.steps, max_steps)
-    est = np.zeros((K + 1, 3))
-    cov = np.zeros((K + 1, 3, 3))
-    nees = np.full(K + 1, np.nan)
-    step_ms = np.zeros(K)
-    step_cpu_ms = np.zeros(K)
-    est[0], cov[0] = cml.robot_pose()
+    start: list[tuple[Array, Array]] = []
+
+    def make_cml(_: Array | None) -> Cml:
+        cml = Cml(scenario.filter, traj.poses[0], record=record)
+        for s in sensors:  # front ends that take part in the filter (sonar grouping)
+            attach = getattr(s, "attach", None)
+            if callable(attach):
+                attach(cml)
+        start.append(cml.robot_pose())
+        return cml
+
+    def hook(cml: Cml, rep: StepReport, ev: Any) -> None:
+        assert on_step is not None
+        on_step(rep.step, cml, rep, ev.truth)
+
     counts = AssociationCounts(world=world)
-    nis_log: list[tuple[int, float, int]] = []
-    bar = _progress(K, progress, scenario.name or "simulate")
-    for k in range(K):
-        t = (k + 1) * dt
-        v, w = traj.controls[k]
-        motion = scenario.robot.odometry(v, w, dt, t, motion_rng)
-        meas: list[Measurement] = []
-        for s, per, rng in zip(sensors, periods, sensor_rngs):
-            if (k + 1) % per == 0:
-                meas.extend(s.observe(traj.poses[k + 1], t, rng, step=k + 1))
-        if r_scale2 != 1.0:
-            meas = [dataclasses.replace(m, R=m.R * r_scale2) for m in meas]
-        mapped_before = counts.mapped(cml)
-        truth = StepTruth(traj.poses[k], traj.poses[k + 1], true_feature)
-        t0, c0 = time.perf_counter(), time.process_time()
-        rep = cml.step(motion, meas, truth, time_s=t)
-        step_ms[k] = (time.perf_counter() - t0) * 1e3
-        step_cpu_ms[k] = (time.process_time() - c0) * 1e3
-        counts.add(cml, rep, meas, mapped_before)
-        if on_step is not None:
-            on_step(k + 1, cml, rep, truth)
-        if rep.update is not None:
-            nis_log.append((k + 1, rep.update.nis, rep.update.dof))
-        est[k + 1], cov[k + 1] = cml.robot_pose()
-        try:
-            nees[k + 1] = pose_nees(est[k + 1], cov[k + 1], traj.poses[k + 1])
-        except CovarianceError:  # singular (e.g. before the heading is uncertain)
-            nees[k + 1] = np.nan
-        if bar is not None:
-            bar.update(1)
-    if bar is not None:
-        bar.close()
+    runner = Runner(make_cml, options=RunnerOptions(max_steps=K), observers=[counts],
+                    on_step=None if on_step is None else hook,
+                    progress="steps" if progress else None, progress_total=K,
+                    progress_label=scenario.name or "simulate")
+    events = simulation_events(scenario, world, traj, sensors, sensor_rngs, motion_rng, K)
+    if K == 0:
+        cml = make_cml(None)
+        tr = runner.trace
+    else:
+        tr = runner.run(events)
+        assert runner.cml is not None
+        cml = runner.cml
+    p0, c0 = start[0]
+    est = np.concatenate([p0[None], tr.array("poses", (3,))])
+    cov = np.concatenate([c0[None], tr.array("covs", (3, 3))])
+    nees = np.concatenate([[np.nan], tr.array("nees")])
     if cml.record is not None:
         cml.record.landmarks_true = {int(i): p.tolist() for i, p in enumerate(world.landmarks)}
         cml.record.meta = {"scenario": scenario.name, "seed": scenario.seed}
-        cml.finish_record()
-    times = np.arange(K + 1, dtype=np.float64) * dt
+    times = np.arange(tr.steps + 1, dtype=np.float64) * traj.dt
     return SimulationResult(scenario, world, traj, times, est, cov, nees,
-                            step_ms, cml.map(), counts, nis_log, cml if keep_cml else None,
+                            tr.array("step_ms"), cml.map(), counts, list(tr.nis),
+                            cml if keep_cml else None,
                             extra={**initializer_summary(cml), **cml.submap_summary()},
-                            step_cpu_ms=step_cpu_ms)
+                            step_cpu_ms=tr.array("step_cpu_ms"))
 
 
-def _progress(total: int, enabled: bool, desc: str) -> Any:
-    if not enabled:
-        return None
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="step", leave=False)
