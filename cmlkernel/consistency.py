@@ -46,6 +46,34 @@ def pose_nees(estimate: ArrayLike, cov: ArrayLike, truth: ArrayLike, rcond: floa
     return mahalanobis2(geo.pose_difference(estimate, truth), C)
 
 
+def pose_nees_many(estimates: ArrayLike, covs: ArrayLike, truths: ArrayLike,
+                   rcond: float = 1e-9) -> Array:
+    """:func:`pose_nees` of ``K`` poses at once: estimates ``(K, 3)``, covariances
+    ``(K, 3, 3)``, truths ``(K, 3)`` -> ``(K,)``; NaN where a covariance is (numerically)
+    singular or not positive definite. One batched eigenvalue test and Cholesky
+    factorization for the whole run instead of ``K`` small ones."""
+    E = geo.pose_difference(np.asarray(estimates, dtype=float).reshape(-1, 3),
+                            np.asarray(truths, dtype=float).reshape(-1, 3))
+    C = np.asarray(covs, dtype=float).reshape(-1, 3, 3)
+    out = np.full(E.shape[0], np.nan)
+    if E.shape[0] == 0:
+        return out
+    w = np.linalg.eigvalsh(0.5 * (C + np.swapaxes(C, -1, -2)))
+    ok = np.flatnonzero((w[:, -1] > 0) & (w[:, 0] > rcond * w[:, -1]))
+    try:
+        L = np.linalg.cholesky(C[ok])
+    except np.linalg.LinAlgError:  # one of them not positive definite: one by one
+        for i in ok:
+            try:
+                out[i] = mahalanobis2(E[i], C[i])
+            except CovarianceError:
+                pass
+        return out
+    y = np.linalg.solve(L, E[ok][..., None])[..., 0]
+    out[ok] = np.einsum("ki,ki->k", y, y)
+    return out
+
+
 def nees(error: ArrayLike, cov: ArrayLike) -> float:
     """NEES of an already-formed error vector (angles wrapped by the caller)."""
     return mahalanobis2(error, cov)

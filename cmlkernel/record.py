@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -125,7 +125,8 @@ class RunRecord:
             head = {"initial_pose": self.initial_pose, "initial_cov": self.initial_cov,
                     "landmarks_true": {str(k): v for k, v in self.landmarks_true.items()},
                     "meta": self.meta,
-                    "final_map": [asdict(f) for f in self.final_map]}
+                    "final_map": [{"feature_id": f.feature_id, "ftype": f.ftype, "x": f.x,
+                                   "cov": f.cov, "label": f.label} for f in self.final_map]}
             f.write(json.dumps(head) + "\n")
             for s in self.steps:
                 f.write(json.dumps(_step_to_json(s)) + "\n")
@@ -259,12 +260,24 @@ def _meas_from(d: dict[str, Any]) -> RecordedMeasurement:
     return RecordedMeasurement(d["kind"], d["z"], d["R"], d["sensor"], d.get("label"))
 
 
-def _step_to_json(s: StepRecord) -> dict[str, Any]:
-    from dataclasses import asdict
+def _meas_to_json(m: RecordedMeasurement) -> dict[str, Any]:
+    return {"kind": m.kind, "z": m.z, "R": m.R, "sensor": m.sensor, "label": m.label}
 
-    d = asdict(s)
-    d["pose_steps"] = {str(k): v for k, v in s.pose_steps.items()}
-    return d
+
+def _step_to_json(s: StepRecord) -> dict[str, Any]:
+    """A step as plain data (the fields of :class:`StepRecord`, written out: a generic
+    ``dataclasses.asdict`` deep-copies every nested list and costs more than the run)."""
+    return {
+        "step": s.step, "time": s.time, "delta": s.delta, "delta_cov": s.delta_cov,
+        "pairings": [{"measurement": _meas_to_json(p.measurement),
+                      "feature_id": p.feature_id, "pose_id": p.pose_id,
+                      "feature_label": p.feature_label} for p in s.pairings],
+        "inits": [{"feature_id": i.feature_id, "ftype": i.ftype, "x": i.x,
+                   "measurements": [_meas_to_json(m) for m in i.measurements],
+                   "steps": i.steps} for i in s.inits],
+        "pose_steps": {str(k): v for k, v in s.pose_steps.items()},
+        "robot": s.robot, "robot_cov": s.robot_cov, "truth": s.truth,
+    }
 
 
 def _step_from_json(d: dict[str, Any]) -> StepRecord:

@@ -39,7 +39,7 @@ from numpy.typing import NDArray
 
 from cmlkernel import geometry as geo
 from cmlkernel.checkpoint import Checkpointer
-from cmlkernel.consistency import mahalanobis2, pose_nees
+from cmlkernel.consistency import mahalanobis2, pose_nees_many
 from cmlkernel.ekf import motion_increment
 from cmlkernel.errors import ConfigError, CovarianceError, NoEventsError
 from cmlkernel.linalg import symmetrized
@@ -48,6 +48,9 @@ from cmlkernel.state import EntityKind, State
 from cmlkernel.types import Detections, GroundTruth, Measurement, Odometry, Velocity
 
 Array = NDArray[np.float64]
+
+_NO_TRUTH = np.full(3, np.nan)
+_NO_TRUTH.setflags(write=False)
 
 
 # ----------------------------------------------------------------------------- events
@@ -200,8 +203,10 @@ class RunTrace:
         times: time of each filter step (s).
         poses: the robot estimate ``(3,)`` after each step.
         covs: its covariance ``(3, 3)``.
+        truths: the true robot pose ``(3,)`` after each step (NaN without truth).
         nees: the robot NEES (3 dof) after each step against the step's truth (NaN
-            without truth, or while the covariance is singular).
+            without truth, or while the covariance is singular; computed when the run
+            ends).
         step_ms, step_cpu_ms: wall and CPU time of each ``Cml.step`` (ms).
         nis: ``(step, nis, dof)`` of every update.
         pairings: ``(measurement label, feature label)`` of every association pairing.
@@ -210,12 +215,15 @@ class RunTrace:
         fix_times, fix_est, fix_xy, fix_jump: position fixes with the estimate.
         t_first, t_end: times of the first and last event used (s).
         wall, cpu: processing time of the whole loop (s; reading the events included).
+        score_cpu_s: CPU time spent outside ``Cml.step`` on each step: the observers
+            (scoring), the step hook and the trace (s).
     """
 
     times: list[float] = field(default_factory=list)
     poses: list[Array] = field(default_factory=list)
     covs: list[Array] = field(default_factory=list)
     nees: list[float] = field(default_factory=list)
+    truths: list[Array] = field(default_factory=list)
     step_ms: list[float] = field(default_factory=list)
     step_cpu_ms: list[float] = field(default_factory=list)
     nis: list[tuple[int, float, int]] = field(default_factory=list)
@@ -232,6 +240,7 @@ class RunTrace:
     t_end: float = 0.0
     wall: float = 0.0
     cpu: float = 0.0
+    score_cpu_s: float = 0.0
 
     @property
     def steps(self) -> int:
@@ -452,6 +461,10 @@ class Runner:
         tail = loop.acc.take(loop.ids)  # motion after the last observation
         if tail is not None:
             self._step(loop.cml, tail, (), None, tail.time, None)
+        s0 = time.process_time()
+        # the NEES of every step against its truth, in one batch (NaN without truth)
+        tr.nees = pose_nees_many(tr.poses, tr.covs, tr.truths).tolist() if tr.truths else []
+        tr.score_cpu_s += time.process_time() - s0
         tr.wall += time.perf_counter() - wall0
         tr.cpu += time.process_time() - cpu0
         loop.cml.finish_record()  # the final map, for a smoothing cross-check
@@ -479,8 +492,10 @@ class Runner:
         if loop.walks and loop.last_step > -math.inf:
             for eid, W in loop.walks.items():
                 cml.ekf.diffuse(eid, W * (t - loop.last_step))
+        s0 = time.process_time()
         for ob in loop.observers:
             ob.before_step(cml)
+        tr.score_cpu_s += time.process_time() - s0
         w0, c0 = time.perf_counter(), time.process_time()
         rep = cml.step(motion, ms, truth, time_s=t)
         tr.step_ms.append((time.perf_counter() - w0) * 1e3)
@@ -491,6 +506,7 @@ class Runner:
         if self.on_step is not None:
             self.on_step(cml, rep, event)
         self._score(cml, rep, truth, t)
+        tr.score_cpu_s += time.process_time() - c0 - tr.step_cpu_ms[-1] / 1e3
 
     def _score(self, cml: Cml, rep: StepReport, truth: StepTruth | None, t: float) -> None:
         """The one scoring path of every step: labels of the pairings, NIS, the
@@ -511,13 +527,7 @@ class Runner:
         tr.times.append(t)
         tr.poses.append(pose)
         tr.covs.append(cov)
-        if truth is None:
-            tr.nees.append(float("nan"))
-        else:
-            try:
-                tr.nees.append(pose_nees(pose, cov, truth.pose))
-            except CovarianceError:  # singular (e.g. before the heading is uncertain)
-                tr.nees.append(float("nan"))
+        tr.truths.append(_NO_TRUTH if truth is None else np.asarray(truth.pose, dtype=float))
 
 
 def run(

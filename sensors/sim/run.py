@@ -9,6 +9,7 @@ the same noise.
 from __future__ import annotations
 
 import dataclasses
+from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, cast
@@ -21,7 +22,7 @@ from cmlkernel.errors import ConfigError, CovarianceError
 from cmlkernel.feature import get_feature_type
 from cmlkernel.metrics import ate_rmse, heading_rmse
 from cmlkernel.pipeline import Cml, MappedFeature, StepReport, StepTruth
-from cmlkernel.runner import Observation, Runner, RunnerOptions
+from cmlkernel.runner import Observation, Runner, RunnerOptions, RunTrace
 from cmlkernel.state import Entity
 from cmlkernel.types import Measurement, Motion, Pairing
 from sensors.sim.scenario import Scenario
@@ -93,8 +94,16 @@ class AssociationCounts:
     world: World | None = field(default=None, repr=False, compare=False)
     _keys: dict[tuple[str, int], object] = field(default_factory=dict, repr=False,
                                                  compare=False)
-    _before: dict[int, tuple[str, int | None]] = field(default_factory=dict, repr=False,
-                                                       compare=False)
+    #: the map as of the last step: feature id -> (ftype, label), kept up to date step by
+    #: step (read again only when the state changed otherwise), with the count of each true
+    #: feature's key and of each feature type among its labelled features
+    _map: dict[int, tuple[str, int | None]] = field(default_factory=dict, repr=False,
+                                                    compare=False)
+    _map_keys: Counter[tuple[str, object]] = field(default_factory=Counter, repr=False,
+                                                   compare=False)
+    _map_types: Counter[str] = field(default_factory=Counter, repr=False, compare=False)
+    _synced: bool = field(default=False, repr=False, compare=False)
+    _pre: tuple[int, int] = field(default=(0, 0), repr=False, compare=False)
 
     def feature_key(self, ftype: str, label: int) -> object:
         """What identifies the true feature of type ``ftype`` labelled ``label``: its true
@@ -118,16 +127,55 @@ class AssociationCounts:
         return {e.id: (e.ftype or "", e.label) for e in cml.state.features()}
 
     def before_step(self, cml: Cml) -> None:
-        """Note the map before a step (:class:`cmlkernel.runner.StepObserver`)."""
-        self._before = self.mapped(cml)
+        """Note the state's size before a step (:class:`cmlkernel.runner.StepObserver`)."""
+        s = cml.state
+        if not self._synced:
+            self._resync(cml)
+        self._pre = (s.next_id, len(s))
+
+    def _resync(self, cml: Cml) -> None:
+        self._map.clear()
+        self._map_keys.clear()
+        self._map_types.clear()
+        for e in cml.state.features():
+            self._note(e.id, e.ftype or "", e.label)
+        self._synced = True
+
+    def _note(self, fid: int, ftype: str, label: int | None) -> None:
+        self._map[fid] = (ftype, label)
+        if label is not None:
+            self._map_keys[(ftype, self.feature_key(ftype, label))] += 1
+            self._map_types[ftype] += 1
 
     def after_step(self, cml: Cml, report: StepReport,
                    measurements: Sequence[Measurement]) -> None:
-        """Score a step against the map noted before it."""
-        self.add(cml, report, measurements, self._before)
+        """Score a step against the map before it, then bring the map up to date: the
+        step's new features are noted (O(new features)); when the state gained or lost
+        anything else (ids are never reused: ``next_id`` counts every addition), the map
+        is read again (O(map))."""
+        self._score(cml, report, measurements, self._map, self._map_keys, self._map_types)
+        s = cml.state
+        added = 0
+        for fid in report.new_features:
+            if fid in s and fid not in self._map:
+                e = s.entity(fid)
+                self._note(fid, e.ftype or "", e.label)
+                added += 1
+        next_id, size = self._pre
+        if s.next_id - next_id != added or len(s) - size != added:
+            self._resync(cml)
 
     def add(self, cml: Cml, report: StepReport, measurements: Sequence[Measurement],
             mapped_before: dict[int, tuple[str, int | None]]) -> None:
+        """Score one step given the map before it (:meth:`mapped`)."""
+        keys = Counter((ft, self.feature_key(ft, lab)) for ft, lab in mapped_before.values()
+                       if lab is not None)
+        types = Counter(ft for ft, _ in keys)
+        self._score(cml, report, measurements, mapped_before, keys, types)
+
+    def _score(self, cml: Cml, report: StepReport, measurements: Sequence[Measurement],
+               mapped_before: dict[int, tuple[str, int | None]],
+               keys: Counter[tuple[str, object]], types: Counter[str]) -> None:
         paired = set()
         for p in report.pairings:
             ok = self._true(cml, p, mapped_before)
@@ -140,13 +188,11 @@ class AssociationCounts:
             ok = self._true(cml, p, mapped_before)
             self.batch_true_pairings += ok
             self.batch_false_pairings += not ok
-        keys = {(ft, self.feature_key(ft, lab)) for ft, lab in mapped_before.values()
-                if lab is not None}
-        types = {ft for ft, _ in keys}
+        present = [ft for ft, n in types.items() if n > 0]
         for m in measurements:
             if m.label is None or id(m) in paired:
                 continue
-            if any((ft, self.feature_key(ft, m.label)) in keys for ft in types):
+            if any(keys.get((ft, self.feature_key(ft, m.label)), 0) > 0 for ft in present):
                 self.missed_pairings += 1
         for fid in report.new_features:
             if cml.state.entity(fid).label is None:
@@ -195,6 +241,7 @@ class SimulationResult:
     cml: Cml | None = None
     extra: dict[str, Any] = field(default_factory=dict)
     step_cpu_ms: Array | None = None  #: (K,) CPU time of each filter step
+    trace: RunTrace | None = None  #: the runner's record of the run
 
     def landmark_nees(self) -> Array:
         """NEES (2 dof) of each mapped feature that has a true position (points)."""
@@ -346,6 +393,6 @@ def simulate(
                             tr.array("step_ms"), cml.map(), counts, list(tr.nis),
                             cml if keep_cml else None,
                             extra={**initializer_summary(cml), **cml.submap_summary()},
-                            step_cpu_ms=tr.array("step_cpu_ms"))
+                            step_cpu_ms=tr.array("step_cpu_ms"), trace=tr)
 
 
