@@ -17,7 +17,10 @@ The supported names of the kernel, importable from the package itself::
 - the state: :class:`State`, :class:`EntityKind`, :data:`ROBOT_ID`;
 - consistency statistics: :func:`nees`, :func:`nis`, :func:`pose_nees`,
   :func:`chi2_bound`, :func:`anees`, :func:`anees_bounds`;
-- the errors: :class:`CmlError` and its family.
+- the errors: :class:`CmlError` and its family;
+- the run loop over an event stream: :func:`run`, :class:`Runner`, :class:`RunnerOptions`,
+  :class:`RunTrace`, and the events :class:`Observation`, :class:`GroundTruth`,
+  :class:`Detections` (``cmlkernel.runner``).
 
 Names are resolved on first use (PEP 562), so ``import cmlkernel.geometry`` stays light.
 The built-in feature types live in the ``features`` package and the front ends, readers
@@ -71,6 +74,13 @@ _EXPORTS: dict[str, str] = {
     "UnknownEntityError": "cmlkernel.errors",
     "UnknownFeatureTypeError": "cmlkernel.errors",
     "AssociationError": "cmlkernel.errors",
+    "GroundTruth": "cmlkernel.types",
+    "Detections": "cmlkernel.types",
+    "run": "cmlkernel.runner",
+    "Runner": "cmlkernel.runner",
+    "RunnerOptions": "cmlkernel.runner",
+    "RunTrace": "cmlkernel.runner",
+    "Observation": "cmlkernel.runner",
 }
 
 __all__ = [
@@ -80,7 +90,8 @@ __all__ = [
     "EntityKind", "ROBOT_ID", "nees", "nis", "pose_nees", "chi2_bound", "anees",
     "anees_bounds", "CmlError", "ConfigError", "DataFormatError", "ShapeError",
     "NonFiniteError", "CovarianceError", "UnknownEntityError", "UnknownFeatureTypeError",
-    "AssociationError",
+    "AssociationError", "GroundTruth", "Detections", "run", "Runner", "RunnerOptions",
+    "RunTrace", "Observation",
 ]
 
 if TYPE_CHECKING:  # what a type checker sees; at run time the names load lazily
@@ -104,8 +115,17 @@ if TYPE_CHECKING:  # what a type checker sees; at run time the names load lazily
         register_feature,
     )
     from cmlkernel.pipeline import Cml, FilterConfig, MappedFeature, StepReport, StepTruth
+    from cmlkernel.runner import Observation, Runner, RunnerOptions, RunTrace, run
     from cmlkernel.state import ROBOT_ID, EntityKind, State
-    from cmlkernel.types import Measurement, MeasurementKind, Odometry, Pairing, Velocity
+    from cmlkernel.types import (
+        Detections,
+        GroundTruth,
+        Measurement,
+        MeasurementKind,
+        Odometry,
+        Pairing,
+        Velocity,
+    )
 
 
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals(), __all__)
