@@ -87,7 +87,7 @@ class FeatureDeletion:
                                  (m, float(attrs["max_range"]), float(attrs["fov"])))
         if not views:
             return []
-        heading_sigma = math.sqrt(max(float(state.cov[2, 2]), 0.0))
+        heading_sigma = math.sqrt(max(float(state.cov_at(2, 2)), 0.0))
         narrow = 2.0 * self.config.heading_sigmas * heading_sigma
         by_type: dict[str, list[int]] = {}
         for e in state.features():

@@ -4,9 +4,10 @@ Prediction compounds an odometry increment (or a unicycle ``(v, omega)`` arc) on
 robot pose and touches only the robot's rows and columns: O(n). The update takes a list of
 pairings, builds the Jacobian only over the entities involved (block-sparse: never a dense
 ``m x n`` matrix of zeros), factors the innovation covariance with Cholesky and updates the
-covariance in place as ``P -= W W^T`` with ``W = P H^T L^{-T}``, which keeps it symmetric
-(exactly up to 192 states, to round-off beyond: see :meth:`State.subtract_outer`). An optional
-Joseph form is available for ill-conditioned problems.
+covariance in place as ``P -= W W^T`` with ``W = P H^T L^{-T}``: one BLAS ``dsyrk`` on the
+upper triangle the state keeps (:meth:`State.subtract_outer`), so the covariance stays exactly
+symmetric. Only the touched columns ``P H^T`` are read (:meth:`State.cov_rows`), never the
+whole matrix. An optional Joseph form is available for ill-conditioned problems.
 
 Linearization points (``Linearization``):
 
@@ -151,21 +152,18 @@ class Ekf:
             F[0, 2] = -dxy[1]
             F[1, 2] = dxy[0]
         Q = Ju @ Qu @ Ju.T
-        n = s.n
-        P = s.cov
         if bidx is None:
-            P[:3, 3:n] = F @ P[:3, 3:n]
-            P[3:n, :3] = P[:3, 3:n].T
-            Prr = F @ P[:3, :3] @ F.T + Q
+            rows = s.cov_rows(np.arange(3))  # the robot rows, contiguous in the upper triangle
+            cross = F @ rows[:, 3:]
+            Prr = F @ rows[:, :3] @ F.T + Q
         else:
             # x_r' = f(x_r, u(b)): the robot rows are [F G'] applied to the (r, b) rows,
             # G' = Ju G the pose's Jacobian w.r.t. b; still O(n)
             Gw = Ju @ Gb
-            rows = F @ P[:3, :n] + Gw @ P[bidx, :n]  # new P_r* (old robot column aside)
+            rows = F @ s.cov_rows(np.arange(3)) + Gw @ s.cov_rows(bidx)  # new P_r*
             Prr = rows[:, :3] @ F.T + rows[:, bidx] @ Gw.T + Q
-            P[:3, 3:n] = rows[:, 3:n]
-            P[3:n, :3] = rows[:, 3:n].T
-        P[:3, :3] = symmetrized(Prr)
+            cross = rows[:, 3:]
+        s.set_robot_rows(cross, symmetrized(Prr))
         s.robot[:] = new
         self._prev_prior_xy = new[:2].copy()
         self.robot_prior = new.copy()
@@ -177,7 +175,7 @@ class Ekf:
         Q = np.asarray(Q, dtype=float)
         if Q.shape != (ent.dim, ent.dim):
             raise ShapeError(f"diffuse: Q must be {ent.dim}x{ent.dim}, got {Q.shape}")
-        self.state.cov[ent.slice, ent.slice] += symmetrized(Q)
+        self.state.add_to_block(np.arange(ent.offset, ent.offset + ent.dim), symmetrized(Q))
 
     def reset_priors(self) -> None:
         """Take the current robot estimate as the FEJ priors (a new local map's base)."""
@@ -221,10 +219,9 @@ class Ekf:
 
     def innovation_covariance(self, lin: Linearized) -> tuple[Array, Array]:
         """``P H^T`` ``(n, M)`` and ``S = H P H^T + R`` ``(M, M)`` for a linearization."""
-        P = self.state.cov
-        # P symmetric: P H^T = (H P[cols, :])^T; gathering rows is contiguous, and the
-        # transpose is the Fortran-ordered array the triangular solve works on in place
-        PHt = (lin.H @ P[lin.cols]).T
+        # P symmetric: P H^T = (H P[cols, :])^T over the touched rows only; the transpose
+        # is the Fortran-ordered array the triangular solve works on in place
+        PHt = (lin.H @ self.state.cov_rows(lin.cols)).T
         S = lin.H @ PHt[lin.cols] + lin.R
         return PHt, symmetrized(S)
 
@@ -254,10 +251,10 @@ class Ekf:
         nis = float(v @ v)
         s.mean[:] += W @ v
         s.wrap_angles()
-        P = s.cov
         if not self.joseph:
             s.subtract_outer(W)
         else:
+            P = s.cov
             # Joseph form (I - K H) P (I - K H)^T + K R K^T with the sparse H:
             # P - K (H P) - (P H^T) K^T + K (H P H^T + R) K^T, each term a low-rank product.
             K = solve_triangular(L, W.T, lower=True, trans="T", check_finite=False).T

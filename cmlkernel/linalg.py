@@ -3,11 +3,14 @@
 * :func:`symmetrized` -- the symmetric part ``(A + A^T) / 2`` of a square matrix, the one
   way a covariance or information matrix is made exactly symmetric after a product or a
   solve has left rounding asymmetry in it.
+* :func:`syrk_upper_inplace` -- ``P += alpha W W^T`` on the upper triangle of the leading
+  ``n x n`` block of larger row-major storage, in place: one BLAS ``dsyrk``.
 """
 
 from __future__ import annotations
 
-from typing import cast
+import ctypes
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -23,3 +26,73 @@ def symmetrized(a: Array) -> Array:
     without moving it by more than that rounding.
     """
     return cast(Array, 0.5 * (a + a.T))
+
+
+# ---- BLAS rank-k update in place on strided storage -------------------------------------
+# ``scipy.linalg.blas.dsyrk`` copies any output that is not contiguous, so it cannot update
+# an n x n block of larger storage in place. The same BLAS routine is reached through the
+# function pointer scipy exports for Cython (``scipy.linalg.cython_blas``), which takes the
+# leading dimension explicitly.
+_c_int_p = ctypes.POINTER(ctypes.c_int)
+_c_double_p = ctypes.POINTER(ctypes.c_double)
+_c_char_p = ctypes.c_char_p
+
+
+def _cython_blas(name: str, argtypes: list[Any]) -> Any:
+    try:
+        from scipy.linalg import cython_blas
+
+        capsule = cython_blas.__pyx_capi__[name]
+        get_name = ctypes.pythonapi.PyCapsule_GetName
+        get_name.restype = ctypes.c_char_p
+        get_name.argtypes = [ctypes.py_object]
+        get_ptr = ctypes.pythonapi.PyCapsule_GetPointer
+        get_ptr.restype = ctypes.c_void_p
+        get_ptr.argtypes = [ctypes.py_object, ctypes.c_char_p]
+        ptr = get_ptr(capsule, get_name(capsule))
+    except (ImportError, AttributeError, KeyError, ValueError):  # pragma: no cover
+        return None
+    if not ptr:  # pragma: no cover
+        return None
+    return ctypes.CFUNCTYPE(None, *argtypes)(ptr)
+
+
+_DSYRK = _cython_blas("dsyrk", [_c_char_p, _c_char_p, _c_int_p, _c_int_p, _c_double_p,
+                                _c_double_p, _c_int_p, _c_double_p, _c_double_p, _c_int_p])
+
+
+def syrk_upper_inplace(storage: Array, n: int, W: Array, alpha: float = -1.0) -> None:
+    """``P += alpha W W^T`` on the upper triangle (``P[i, j]``, ``j >= i``) of the leading
+    ``n x n`` block ``P = storage[:n, :n]`` of a C-ordered square array, in place.
+
+    Row-major storage seen column-major is its transpose, so its upper triangle is the
+    lower triangle of the column-major view with the storage width as leading dimension:
+    one BLAS ``dsyrk`` (``uplo = 'L'``, ``trans = 'N'``), ``n^2 k`` flops, no temporary,
+    the lower triangle of ``P`` not touched. ``W`` ``(n, k)`` is made Fortran-ordered
+    (a copy only when it is not).
+
+    Raises:
+        ShapeError: ``storage`` is not a C-contiguous square float64 array of width at
+            least ``n``, or ``W`` does not have ``n`` rows.
+    """
+    from cmlkernel.errors import ShapeError
+
+    if (storage.ndim != 2 or storage.shape[0] != storage.shape[1] or storage.dtype != np.float64
+            or not storage.flags.c_contiguous or storage.shape[0] < n):
+        raise ShapeError("syrk storage must be a C-contiguous square float64 array")
+    if W.ndim != 2 or W.shape[0] != n:
+        raise ShapeError(f"W must have {n} rows, got {W.shape}")
+    k = W.shape[1]
+    if n == 0 or k == 0:
+        return
+    Wf = np.asfortranarray(W, dtype=np.float64)
+    if _DSYRK is None:  # pragma: no cover - scipy without the Cython BLAS table
+        block = storage[:n, :n]
+        upper = np.triu_indices(n)
+        block[upper] += alpha * (Wf @ Wf.T)[upper]
+        return
+    ci = ctypes.c_int
+    _DSYRK(b"L", b"N", ctypes.byref(ci(n)), ctypes.byref(ci(k)),
+           ctypes.byref(ctypes.c_double(alpha)), Wf.ctypes.data_as(_c_double_p),
+           ctypes.byref(ci(n)), ctypes.byref(ctypes.c_double(1.0)),
+           storage.ctypes.data_as(_c_double_p), ctypes.byref(ci(storage.shape[1])))

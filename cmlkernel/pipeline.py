@@ -383,7 +383,7 @@ class Cml:
         """The robot's pose ``(3,)`` and covariance ``(3, 3)`` in the map frame (with local
         maps: compounded onto the finished maps' bases)."""
         if self.local_maps is None:
-            return self.state.robot.copy(), self.state.cov[:3, :3].copy()
+            return self.state.robot.copy(), self.state.robot_cov
         return self.local_maps.robot(self.state)
 
     def global_state(self) -> State:
@@ -408,7 +408,8 @@ class Cml:
         for e in s.features():
             sl = e.slice
             out.append(MappedFeature(e.id, e.ftype or "", s.mean[sl].copy(),
-                                     s.cov[sl, sl].copy(), e.extent, e.label, e.created))
+                                     s.cov_block(np.arange(sl.start, sl.stop)), e.extent,
+                                     e.label, e.created))
         return out
 
 

@@ -7,8 +7,22 @@ initialization function with its Jacobians (paper 001, section 4, equations 5-6,
 trajectory-state expansion that follows), keeping every cross-covariance; removing an
 entity marginalizes it (drops its rows and columns) and compacts the storage.
 
-Storage is preallocated and doubles when full, so adding an entity copies the covariance
-only O(log n) times over a run.
+Storage. The covariance lives in one square row-major array of the state's capacity
+(its leading ``n x n`` block is the covariance). The **upper triangle** ``P[i, j]``,
+``j >= i``, is authoritative; it is the lower triangle of the column-major (BLAS) view, so
+the EKF update ``P -= W W^T`` is one in-place ``dsyrk`` on it
+(:func:`cmlkernel.linalg.syrk_upper_inplace`: half the work of a full product, no
+temporary). The lower triangle is mirrored from the upper one only when the whole matrix
+is asked for (:attr:`State.cov`); the filter and the association read the covariance
+through accessors that read the upper triangle (:meth:`State.cov_at`,
+:meth:`State.cov_block`, :meth:`State.cov_rows`), so a step never pays that mirror.
+
+When full, the storage grows by a tenth (at least 16 states) in place: the buffer is
+reallocated (``ndarray.resize``: ``realloc``, which for large blocks is ``mremap`` on Linux,
+without a second copy) and the rows moved to their new stride from the last one backwards.
+The peak memory of a run is then about ``8 (1.1)^2`` bytes per element of the final
+covariance, instead of the old block and the new one alive together. When a view of the
+old storage is held elsewhere the growth copies instead (the view stays valid).
 """
 
 from __future__ import annotations
@@ -17,19 +31,24 @@ import copy
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from enum import Enum, unique
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import blas
 
 from cmlkernel import geometry as geo
 from cmlkernel.errors import CovarianceError, NonFiniteError, ShapeError, UnknownEntityError
-from cmlkernel.linalg import symmetrized
+from cmlkernel.linalg import symmetrized, syrk_upper_inplace
 
 Array = NDArray[np.float64]
 
 ROBOT_ID = 0
+
+#: the storage grows by ``capacity // GROWTH_DIVISOR`` (at least :data:`GROWTH_MIN`) states
+GROWTH_DIVISOR = 10
+GROWTH_MIN = 16
+#: rows per block of the mirror of the upper triangle onto the lower one
+_MIRROR_BLOCK = 128
 
 
 @unique
@@ -98,8 +117,17 @@ class State:
     Args:
         robot_pose: initial robot pose ``(3,)`` (x m, y m, theta rad).
         robot_cov: its covariance ``(3, 3)``, symmetric positive semi-definite.
-        capacity: initial storage size (grows by a quarter, at least 16: the storage's
-            padding is work for :meth:`subtract_outer`).
+        capacity: initial storage size (grows by a tenth, at least 16).
+
+    Attributes:
+        reallocations: storage growths so far.
+        mirrors: times the lower triangle was rebuilt from the upper one (a full
+            :attr:`cov` read after an update); the filter's own reads never cause one.
+        layout_version: bumped whenever entities are removed or the state restarts
+            (offsets may move; appending an entity does not bump it).
+        cov_writes: bumped whenever the covariance may have grown or changed outside the
+            filter's update (a whole-matrix :attr:`cov` view handed out, a block added):
+            indexes that rely on feature covariances only shrinking refresh on it.
     """
 
     def __init__(self, robot_pose: Array, robot_cov: Array, capacity: int = 64):
@@ -109,7 +137,12 @@ class State:
             raise CovarianceError("robot_cov is not symmetric positive semi-definite")
         cap = max(int(capacity), 3)
         self._x = np.zeros(cap)
-        self._P = np.zeros((cap, cap))
+        self._buf: Array = np.zeros(cap * cap)
+        self._P: Array = self._buf.reshape(cap, cap)
+        self._sym = True  # the lower triangle mirrors the upper one
+        self.mirrors = 0
+        self.layout_version = 0
+        self.cov_writes = 0
         self._n = 3
         self._x[:3] = pose
         self._x[2] = geo.wrap_angle(pose[2])
@@ -143,8 +176,80 @@ class State:
 
     @property
     def cov(self) -> Array:
-        """View ``(n, n)`` of the covariance (writes go to the state)."""
+        """View ``(n, n)`` of the whole covariance (writes go to the state; write both
+        triangles). Mirrors the upper triangle onto the lower one first when an update
+        left it stale (O(n^2)): the filter's own reads use :meth:`cov_at`,
+        :meth:`cov_block` and :meth:`cov_rows` instead, and a view taken before an
+        update is stale below the diagonal after it."""
+        if not self._sym:
+            self._mirror()
+        self.cov_writes += 1
         return self._P[: self._n, : self._n]
+
+    def _mirror(self) -> None:
+        n, P, b = self._n, self._P, _MIRROR_BLOCK
+        for r in range(0, n, b):
+            e = min(r + b, n)
+            D = P[r:e, r:e]
+            D[...] = np.triu(D) + np.triu(D, 1).T
+            if e < n:
+                P[e:n, r:e] = P[r:e, e:n].T
+        self._sym = True
+        self.mirrors += 1
+
+    def cov_at(self, rows: Any, cols: Any) -> Array:
+        """Covariance entries ``P[rows, cols]`` for broadcasting integer index arrays (as
+        numpy's fancy indexing), read from the upper triangle: no mirror."""
+        r = np.asarray(rows, dtype=np.intp)
+        c = np.asarray(cols, dtype=np.intp)
+        if self._sym:
+            return self._P[r, c]
+        return self._P[np.minimum(r, c), np.maximum(r, c)]
+
+    def cov_block(self, idx: Any) -> Array:
+        """``P[idx][:, idx]`` ``(k, k)`` (a copy, exactly symmetric) for state indices
+        ``idx`` ``(k,)`` in any order."""
+        i = np.asarray(idx, dtype=np.intp).ravel()
+        return self.cov_at(i[:, None], i[None, :])
+
+    def cov_rows(self, idx: Any) -> Array:
+        """Whole rows ``P[idx, :n]`` ``(k, n)`` (a copy) for state indices ``idx`` ``(k,)``:
+        the entries right of the diagonal from the rows, those left of it from the
+        columns above the largest index (O(k n))."""
+        i = np.asarray(idx, dtype=np.intp).ravel()
+        n = self._n
+        out = self._P[i, :n]
+        if self._sym or i.size == 0:
+            return out
+        hi = int(i.max())
+        if hi > 0:
+            left = self._P[:hi, i].T  # (k, hi): P[j, i] for j < hi, upper where j < i
+            mask = np.arange(hi)[None, :] < i[:, None]
+            np.copyto(out[:, :hi], left, where=mask)
+        return out
+
+    @property
+    def robot_cov(self) -> Array:
+        """The robot pose's covariance ``(3, 3)`` (a copy)."""
+        P = self._P[:3, :3]
+        return cast(Array, np.triu(P) + np.triu(P, 1).T)
+
+    def add_to_block(self, idx: Any, Q: Array) -> None:
+        """``P[idx][:, idx] += Q`` for state indices ``idx`` ``(k,)`` and a symmetric
+        ``Q`` ``(k, k)``, on both triangles."""
+        i = np.asarray(idx, dtype=np.intp).ravel()
+        self._P[np.ix_(i, i)] += Q
+        self.cov_writes += 1
+
+    def set_robot_rows(self, cross: Array, Prr: Array) -> None:
+        """Set the robot's covariance ``P_rr = Prr`` ``(3, 3)`` (symmetric) and its
+        cross-covariances ``P_r* = cross`` ``(3, n - 3)`` (the prediction's O(n) write)."""
+        n = self._n
+        P = self._P
+        P[:3, 3:n] = cross
+        P[:3, :3] = Prr
+        if self._sym:
+            P[3:n, :3] = cross.T
 
     @property
     def robot(self) -> Array:
@@ -191,7 +296,7 @@ class State:
     def marginal(self, ids: Iterable[int]) -> tuple[Array, Array]:
         """Mean and covariance (copies) of the entities ``ids`` jointly."""
         idx = self.indices(list(ids))
-        return self._x[idx].copy(), self._P[np.ix_(idx, idx)].copy()
+        return self._x[idx].copy(), self.cov_block(idx)
 
     @property
     def angle_indices(self) -> NDArray[np.intp]:
@@ -207,49 +312,60 @@ class State:
         idx = self.angle_indices
         self._x[idx] = geo.wrap_angle(self._x[idx])
 
-    def subtract_outer(self, W: Array, block: int = 192) -> None:
+    def subtract_outer(self, W: Array) -> None:
         """``P -= W W^T`` in place, ``W`` ``(n, M)`` (the EKF's covariance update).
 
-        Up to ``block`` states numpy forms ``W W^T`` as a symmetric rank-M product, exactly
-        symmetric. Beyond, by blocks of storage rows: a block of whole rows of the storage
-        is contiguous memory, and numpy's in-place arithmetic runs 2-3x faster on that than
-        on the strided ``(n, n)`` view. The product is taken against ``W`` padded with zero
-        rows to the storage width, so the padding columns are left as they are; entries
-        ``(i, j)`` and ``(j, i)`` come from different product tiles and agree to round-off
-        (1e-16 relative per update; :meth:`check` allows 1e-9). No ``n x n`` temporary is
-        held.
+        One BLAS ``dsyrk`` on the upper triangle of the storage (the lower triangle of its
+        column-major view, the storage width as leading dimension): ``n^2 M`` flops, no
+        ``n x n`` temporary, the padding beyond ``n`` untouched. The lower triangle is
+        left stale until the whole matrix is read (:attr:`cov`).
         """
         n = self._n
         if W.shape[0] != n:
             raise ShapeError(f"W must have {n} rows, got {W.shape}")
-        if n <= block:
-            self.cov[:] -= W @ W.T
-            return
-        rows = self._P[:n]  # (n, capacity), C-contiguous
-        Wp = np.zeros((rows.shape[1], W.shape[1]), order="F")
-        Wp[:n] = W
-        Wb = np.ascontiguousarray(W)
-        for r in range(0, n, block):
-            # the block's transpose is Fortran-ordered: BLAS updates it in place,
-            # rows^T -= Wp W_r^T (no temporary)
-            c = rows[r : r + block].T
-            out = blas.dgemm(-1.0, Wp, Wb[r : r + block], beta=1.0, c=c, trans_b=1,
-                             overwrite_c=1)
-            if out is not c and not np.shares_memory(out, c):  # pragma: no cover
-                c[...] = out
+        syrk_upper_inplace(self._P, n, W)
+        self._sym = False
 
     # ---- augmentation ------------------------------------------------------------------
     def _reserve(self, extra: int) -> None:
         need = self._n + extra
-        if need <= self.capacity:
+        cap = self.capacity
+        if need <= cap:
             return
-        cap = max(self.capacity + max(self.capacity // 4, 16), need)
-        x = np.zeros(cap)
-        P = np.zeros((cap, cap))
-        x[: self._n] = self._x[: self._n]
-        P[: self._n, : self._n] = self._P[: self._n, : self._n]
-        self._x, self._P = x, P
+        new = max(cap + max(cap // GROWTH_DIVISOR, GROWTH_MIN), need)
+        n = self._n
+        x = np.zeros(new)
+        x[:n] = self._x[:n]
+        self._x = x
+        if not self._grow_in_place(cap, new):
+            P = np.empty((new, new))
+            P[:n, :n] = self._P[:n, :n]
+            self._buf, self._P = P, P
         self.reallocations += 1
+
+    def _grow_in_place(self, old: int, new: int) -> bool:
+        """Reallocate the covariance buffer to ``new x new`` and move its rows to the new
+        stride, last row first (each row's new place lies past the old places of the rows
+        before it). False, with nothing changed, when the buffer is not an array of its
+        own or a view of it is held elsewhere."""
+        buf = self._buf
+        if buf.base is not None or not buf.flags.c_contiguous or buf.size != old * old:
+            return False
+        del buf
+        self._P = np.empty((0, 0))  # drop the storage's own view before the resize
+        try:
+            self._buf.resize((new * new,), refcheck=True)
+        except ValueError:
+            self._P = self._buf.reshape(old, old)
+            return False
+        buf = self._buf
+        n = self._n
+        upper = not self._sym  # only the upper triangle needs to move
+        for i in range(n - 1, 0, -1):
+            lo = i if upper else 0
+            buf[i * new + lo : i * new + n] = buf[i * old + lo : i * old + n]
+        self._P = buf.reshape(new, new)
+        return True
 
     def add(
         self,
@@ -294,13 +410,14 @@ class State:
         P = self._P
         cross = np.zeros((d, n))
         for e, G in blocks:
-            cross += G @ P[e.slice, :n]
+            cross += G @ self.cov_rows(np.arange(e.offset, e.offset + e.dim))
         block = N.copy()
         for e, G in blocks:
             block += cross[:, e.slice] @ G.T
         block = symmetrized(block)
-        P[n : n + d, :n] = cross
         P[:n, n : n + d] = cross.T
+        if self._sym:
+            P[n : n + d, :n] = cross
         P[n : n + d, n : n + d] = block
         self._x[n : n + d] = mean
         eid = self._next_id
@@ -355,6 +472,7 @@ class State:
                 ent.offset -= shift
         self._n = n - shift
         self._angles = None
+        self.layout_version += 1
 
     def restart(self, robot_pose: Array, robot_cov: Array) -> None:
         """Drop every entity but the robot and set the robot to ``robot_pose`` ``(3,)`` with
@@ -368,8 +486,10 @@ class State:
         self._x[:3] = pose
         self._x[2] = geo.wrap_angle(pose[2])
         self._P[:3, :3] = symmetrized(cov)
+        self._sym = True
         robot.first_estimate = self._x[:3].copy()
         self._angles = None
+        self.layout_version += 1
 
     @classmethod
     def from_arrays(cls, mean: Array, cov: Array, entities: Iterable[Entity],
@@ -382,7 +502,13 @@ class State:
         if cov.shape != (n, n):
             raise ShapeError(f"cov must be {n}x{n}, got {cov.shape}")
         s._x = mean
-        s._P = cov
+        s._P = cov if cov.dtype == np.float64 and cov.flags.c_contiguous else (
+            np.ascontiguousarray(cov, dtype=np.float64))
+        s._buf = s._P
+        s._sym = True
+        s.mirrors = 0
+        s.layout_version = 0
+        s.cov_writes = 0
         s._n = n
         s._entities = {e.id: e for e in sorted(entities, key=lambda e: e.offset)}
         if s._entities.get(ROBOT_ID) is None or s._entities[ROBOT_ID].offset != 0:
@@ -412,7 +538,12 @@ class State:
         s = State.__new__(State)
         n = self._n
         s._x = self._x[:n].copy()
-        s._P = self._P[:n, :n].copy()
+        s._P = self.cov.copy()
+        s._buf = s._P
+        s._sym = True
+        s.mirrors = 0
+        s.layout_version = 0
+        s.cov_writes = 0
         s._n = n
         s._entities = copy.deepcopy(self._entities)
         s._next_id = self._next_id

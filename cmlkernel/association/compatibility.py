@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Hashable, Sequence
+from collections.abc import Hashable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, cast
 
@@ -40,10 +40,11 @@ from scipy.special import chdtri
 
 from cmlkernel import geometry as geo
 from cmlkernel.association.base import AssociationConfig, ChiSquareTable, Hypothesis
+from cmlkernel.association.spatial import view_index
 from cmlkernel.errors import AssociationError, CovarianceError
 from cmlkernel.feature import FeatureType, get_feature_type
 from cmlkernel.linalg import symmetrized
-from cmlkernel.state import ROBOT_ID, Entity, EntityKind
+from cmlkernel.state import ROBOT_ID, Entity, EntityKind, State
 from cmlkernel.types import Measurement, Pairing
 
 if TYPE_CHECKING:
@@ -174,8 +175,18 @@ def candidate_features(
     range test keeps the margin in metres alone.
     """
     state = ekf.state
+    if not measurements:
+        return []
+    heading_sigma = math.sqrt(max(float(state.cov_at(2, 2)), 0.0))
+    widen = 2.0 * math.sqrt(float(chdtri(1, 1.0 - config.gate_probability))) * heading_sigma
+    n_sigma = math.sqrt(float(chdtri(2, 1.0 - config.gate_probability)))
+    robot_sigma = math.sqrt(max(float(np.linalg.eigvalsh(state.robot_cov[:2, :2])[-1]), 0.0))
+    robot = state.robot.copy()
+    views: dict[tuple[Hashable, bytes, float, float], Measurement] = {}
+    for m in measurements:
+        views.setdefault((m.kind, m.sensor.tobytes(), *_view_limits(m, config)), m)
     if candidates is None:
-        ents = state.features()
+        ents = _indexed_candidates(state, views, robot, robot_sigma, n_sigma, config)
     else:
         ents = [state.entity(int(c)) for c in candidates]
         for e in ents:
@@ -183,16 +194,8 @@ def candidate_features(
                 raise AssociationError(
                     f"candidate entity {e.id} is a {e.kind.value}, not a feature"
                 )
-    if not ents or not measurements:
+    if not ents:
         return []
-    robot = state.robot.copy()
-    heading_sigma = math.sqrt(max(float(state.cov[2, 2]), 0.0))
-    widen = 2.0 * math.sqrt(float(chdtri(1, 1.0 - config.gate_probability))) * heading_sigma
-    n_sigma = math.sqrt(float(chdtri(2, 1.0 - config.gate_probability)))
-    robot_sigma = math.sqrt(max(float(np.linalg.eigvalsh(state.cov[:2, :2])[-1]), 0.0))
-    views: dict[tuple[Hashable, bytes, float, float], Measurement] = {}
-    for m in measurements:
-        views.setdefault((m.kind, m.sensor.tobytes(), *_view_limits(m, config)), m)
     by_type: dict[str, list[Entity]] = {}
     for e in ents:
         by_type.setdefault(str(e.ftype), []).append(e)
@@ -201,7 +204,7 @@ def candidate_features(
         ft = get_feature_type(name)
         idx = np.array([e.offset for e in group])[:, None] + np.arange(group[0].dim)
         X = state.mean[idx]
-        margins = _range_margins(state.cov, idx, ft.state_angles, robot_sigma, n_sigma)
+        margins = _range_margins(state, idx, ft.state_angles, robot_sigma, n_sigma)
         mask = np.zeros(len(group), dtype=bool)
         for (kind, _, max_range, fov), m in views.items():
             if kind not in ft.measurement_kinds:
@@ -219,13 +222,33 @@ def candidate_features(
     return [e for e in ents if e.id in keep]
 
 
+def _indexed_candidates(
+    state: State, views: Mapping[tuple[Hashable, bytes, float, float], Measurement],
+    robot: Array, robot_sigma: float, n_sigma: float, config: AssociationConfig,
+) -> list[Entity]:
+    """Every feature of ``state`` that the view test of :func:`candidate_features` may
+    accept for one of ``views``, in storage order, from the state's spatial index
+    (:mod:`cmlkernel.association.spatial`): the features near the sensors, plus those
+    the index cannot place. All the features when some view has no range limit."""
+    ranges = [v[2] for v in views]
+    if not ranges or any(math.isinf(r) for r in ranges):
+        return state.features()
+    index = view_index(state, max(0.5 * max(ranges), 1.0))
+    radius = max(ranges) + config.view_margin + VIEW_MARGIN_STEP
+    centres = [geo.compose(robot, m.sensor)[:2] for m in views.values()]
+    ids = index.candidates(state, centres, radius, robot_sigma, n_sigma)
+    ents = [state.entity(i) for i in ids]
+    ents.sort(key=lambda e: e.offset)
+    return ents
+
+
 #: the range extensions of :func:`candidate_features` are rounded up to multiples of this
 #: (m), so that features of similar uncertainty share one ``in_view`` call
 VIEW_MARGIN_STEP = 0.05
 
 
 def _range_margins(
-    P: Array, idx: NDArray[np.intp], angles: Sequence[int], robot_sigma: float,
+    state: State, idx: NDArray[np.intp], angles: Sequence[int], robot_sigma: float,
     n_sigma: float,
 ) -> Array:
     """Per-feature extension (m) of the sensor range in the view pre-filter: ``n_sigma``
@@ -247,15 +270,15 @@ def _range_margins(
     f, d = idx.shape
     if d >= 2 and 0 not in angles and 1 not in angles:
         pos = idx[:, :2]  # (f, 2)
-        Pff = P[pos[:, :, None], pos[:, None, :]]  # (f, 2, 2)
-        Pfr = P[pos][:, :, :2]  # (f, 2, 2): rows of the feature, robot x, y columns
-        C = Pff + P[:2, :2] - Pfr - np.swapaxes(Pfr, 1, 2)
+        Pff = state.cov_at(pos[:, :, None], pos[:, None, :])  # (f, 2, 2)
+        Pfr = state.cov_at(pos[:, :, None], np.arange(2)[None, None, :])  # (f, 2, 2)
+        C = Pff + state.robot_cov[:2, :2] - Pfr - np.swapaxes(Pfr, 1, 2)
         a, b, c = C[:, 0, 0], C[:, 0, 1], C[:, 1, 1]
         lam = 0.5 * (a + c) + np.sqrt(np.maximum(0.25 * (a - c) ** 2 + b * b, 0.0))
         extra = n_sigma * np.sqrt(np.maximum(lam, 0.0))
     else:
         lin = [k for k in range(d) if k not in set(angles)]
-        var = P[idx[:, lin], idx[:, lin]] if lin else np.zeros((f, 1))
+        var = state.cov_at(idx[:, lin], idx[:, lin]) if lin else np.zeros((f, 1))
         extra = n_sigma * (robot_sigma + np.sqrt(np.maximum(var.max(axis=1), 0.0)))
     return np.ceil(extra / VIEW_MARGIN_STEP) * VIEW_MARGIN_STEP
 
@@ -308,10 +331,9 @@ def individual_compatibility(
     if m == 0 or f == 0:
         return Compatibility(tuple(measurements), tuple(features), d2, d2 < 0, threshold,
                              d2 < 0, near_t, where, blocks)
-    P = state.cov
     robot = state.robot.copy()
     lin = jacobian_points(ekf, features)
-    Prr = P[:3, :3]
+    Prr = state.robot_cov
     # measurements grouped by (kind, size, sensor mounting); a kind seen from many
     # mountings (a sonar ring) makes one group with per-row sensor poses
     mgroups: dict[tuple[Hashable, int, bytes], list[int]] = {}
@@ -329,8 +351,8 @@ def individual_compatibility(
         dim = ents[0].dim
         idx = np.array([e.offset for e in ents])[:, None] + np.arange(dim)  # (f_g, d)
         X = state.mean[idx]  # (f_g, d)
-        Pff = P[idx[:, :, None], idx[:, None, :]]  # (f_g, d, d)
-        Prf = np.moveaxis(P[:3][:, idx], 0, 1)  # (f_g, 3, d)
+        Pff = state.cov_at(idx[:, :, None], idx[:, None, :])  # (f_g, d, d)
+        Prf = state.cov_at(np.arange(3)[None, :, None], idx[:, None, :])  # (f_g, 3, d)
         for (kind, k, _), rows_l in mgroups.items():
             if kind not in ft.measurement_kinds:
                 continue
@@ -453,7 +475,6 @@ class JointCompatibility:
         self.pairs = [(int(i), int(j)) for i, j in pairs]
         self.index = {p: q for q, p in enumerate(self.pairs)}
         N = len(self.pairs)
-        P = ekf.state.cov
         # reduced columns: the robot then every feature used by some pairing
         col_of: dict[int, int] = {}
         cols = [np.arange(3)]
@@ -479,7 +500,7 @@ class JointCompatibility:
             H[s : s + k, c : c + Hf.shape[1]] = Hf
             nu[s : s + k] = v
             Rb[s : s + k, s : s + k] = compat.measurements[i].R
-        S_all = H @ P[np.ix_(ccols, ccols)] @ H.T + Rb
+        S_all = H @ ekf.state.cov_block(ccols) @ H.T + Rb
         self.S_all = symmetrized(S_all)
         self.nu = nu
         self.starts = starts

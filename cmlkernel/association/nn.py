@@ -10,6 +10,7 @@ the joint test against the pairings already made, which still commits greedily.
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
@@ -28,6 +29,7 @@ from cmlkernel.association.compatibility import (
     individual_compatibility,
     joint_nis,
 )
+from cmlkernel.state import EntityKind, State
 from cmlkernel.types import Measurement, Pairing
 
 if TYPE_CHECKING:
@@ -138,6 +140,43 @@ class SequentialCompatibilityNN(GatedAssociator):
         return hypothesis_from(jc.compat, jc, hyp, tests)
 
 
+class _LabelIndex:
+    """``label -> feature id`` of a state, kept in step: features appended since the last
+    look are added (a later feature with a label takes it over, as in storage order);
+    rebuilt after a removal or a restart (``State.layout_version``)."""
+
+    def __init__(self) -> None:
+        self.by_label: dict[int, int] = {}
+        self.seen_next = 1
+        self.layout = -1
+
+    def sync(self, state: State) -> dict[int, int]:
+        if state.layout_version != self.layout:
+            self.by_label = {e.label: e.id for e in state.features() if e.label is not None}
+            self.layout = state.layout_version
+        elif state.next_id != self.seen_next:
+            for i in range(self.seen_next, state.next_id):
+                if i in state:
+                    e = state.entity(i)
+                    if e.kind is EntityKind.FEATURE and e.label is not None:
+                        self.by_label[e.label] = e.id
+        self.seen_next = state.next_id
+        return self.by_label
+
+
+_LABELS: weakref.WeakKeyDictionary[State, _LabelIndex] = weakref.WeakKeyDictionary()
+
+
+def label_index(state: State) -> dict[int, int]:
+    """``label -> feature id`` over the features of ``state`` (the last in storage order
+    for a label held twice), maintained incrementally across calls: O(new features) a
+    step instead of a pass over the map."""
+    idx = _LABELS.get(state)
+    if idx is None:
+        idx = _LABELS[state] = _LabelIndex()
+    return idx.sync(state)
+
+
 class KnownAssociation:
     """Pairs each measurement with the feature whose entity ``label`` equals the
     measurement's ``label`` (simulation truth, barcodes). Unlabeled measurements have no
@@ -159,8 +198,11 @@ class KnownAssociation:
     ) -> Hypothesis:
         validate_measurements(measurements)
         state = ekf.state
-        ents = state.features() if candidates is None else [state.entity(c) for c in candidates]
-        by_label = {e.label: e.id for e in ents if e.label is not None}
+        if candidates is None:
+            by_label = label_index(state)
+        else:
+            ents = [state.entity(c) for c in candidates]
+            by_label = {e.label: e.id for e in ents if e.label is not None}
         pairings: list[Pairing] = []
         unpaired: list[int] = []
         for i, m in enumerate(measurements):
