@@ -28,7 +28,7 @@ from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import blas, cholesky, solve_triangular
+from scipy.linalg import blas, lapack, solve_triangular
 
 from cmlkernel import geometry as geo
 from cmlkernel.errors import CmlError, CovarianceError, ShapeError
@@ -236,18 +236,18 @@ class Ekf:
     def update_linearized(self, lin: Linearized, pairings: Sequence[Pairing] = ()) -> UpdateResult:
         s = self.state
         PHt, S = self.innovation_covariance(lin)
-        try:
-            L = cholesky(S, lower=True, check_finite=False)
-        except np.linalg.LinAlgError:
+        # LAPACK and BLAS directly: scipy's cholesky / solve_triangular wrappers cost
+        # 20-30 us a call, a third of the fixed cost of an update
+        L, info = lapack.dpotrf(S, lower=1, clean=1)  # Fortran-ordered factor
+        if info != 0 or not np.all(np.isfinite(L)):
             raise CovarianceError(
                 f"innovation covariance of {len(pairings)} pairing(s) is not positive definite"
-            ) from None
+            )
         # W = P H^T L^-T  (n x M);  K = W L^-1;  dx = W L^-1 nu
         PHt_kept = PHt.copy() if self.joseph else PHt
         # L in Fortran order: dtrsm on a C-ordered factor is ~100x slower (OpenBLAS)
-        W = blas.dtrsm(1.0, np.asfortranarray(L), PHt, side=1, lower=1, trans_a=1,
-                       overwrite_b=not self.joseph)
-        v = solve_triangular(L, lin.nu, lower=True, check_finite=False)
+        W = blas.dtrsm(1.0, L, PHt, side=1, lower=1, trans_a=1, overwrite_b=not self.joseph)
+        v = blas.dtrsv(L, lin.nu, lower=1)
         nis = float(v @ v)
         s.mean[:] += W @ v
         s.wrap_angles()
@@ -284,22 +284,33 @@ def linearize_pairings(state: State, pairings: Sequence[Pairing],
         lin_point: where to evaluate the Jacobians, per entity (FEJ, ideal); None: at the
             current estimate.
     """
+    # one pass over the pairings: entities, their columns in order of first use, rows
+    ents = state._entities  # direct lookups: the per-update cost must not grow with M
     order: dict[int, int] = {}
-    col_parts: list[NDArray[np.intp]] = []
+    col_off: list[int] = []
+    col_dim: list[int] = []
     width = 0
-    starts = []
+    starts: list[int] = []
     M = 0
     groups: dict[tuple[Any, ...], list[int]] = {}
-    pose_of = []
+    pose_of: list[Entity] = []
+    feat_of: list[Entity] = []
     for i, p in enumerate(pairings):
-        pe = state.entity(ROBOT_ID if p.pose_id is None else p.pose_id)
-        fe = state.entity(p.feature_id)
+        pid = ROBOT_ID if p.pose_id is None else p.pose_id
+        pe = ents.get(pid) or state.entity(pid)
+        fe = ents.get(p.feature_id) or state.entity(p.feature_id)
         pose_of.append(pe)
-        for e in (pe, fe):
-            if e.id not in order:
-                order[e.id] = width
-                col_parts.append(np.arange(e.offset, e.offset + e.dim))
-                width += e.dim
+        feat_of.append(fe)
+        if pid not in order:
+            order[pid] = width
+            col_off.append(pe.offset)
+            col_dim.append(pe.dim)
+            width += pe.dim
+        if fe.id not in order:
+            order[fe.id] = width
+            col_off.append(fe.offset)
+            col_dim.append(fe.dim)
+            width += fe.dim
         m = p.measurement
         starts.append(M)
         M += m.dim
@@ -307,29 +318,40 @@ def linearize_pairings(state: State, pairings: Sequence[Pairing],
     H = np.zeros((M, width))
     nu = np.zeros(M)
     R = np.zeros((M, M))
+    x = state.mean
     for (ftype, kind, k, _), idx in groups.items():
         ft = get_feature_type(ftype)
-        fents = [state.entity(pairings[i].feature_id) for i in idx]
+        fents = [feat_of[i] for i in idx]
         pents = [pose_of[i] for i in idx]
         meas = [pairings[i].measurement for i in idx]
         sensor = meas[0].sensor
         d = fents[0].dim
-        X = state.mean[np.array([e.offset for e in fents])[:, None] + np.arange(d)]
-        poses = state.mean[np.array([e.offset for e in pents])[:, None] + np.arange(3)]
+        foff = np.fromiter((e.offset for e in fents), dtype=np.intp, count=len(idx))
+        poff = np.fromiter((e.offset for e in pents), dtype=np.intp, count=len(idx))
+        X = x[foff[:, None] + np.arange(d)]
+        poses = x[poff[:, None] + np.arange(3)]
         est = ft.predict(poses, X, kind, sensor)
         jac = est if lin_point is None else ft.predict(
             np.stack([lin_point(e) for e in pents]), np.stack([lin_point(e) for e in fents]),
             kind, sensor)
         g = len(idx)
-        rows = np.array([starts[i] for i in idx])[:, None] + np.arange(k)  # (g, k)
-        nu[rows] = ft.innovation(np.stack([m.z for m in meas]), est.z, kind)
-        cp = np.array([order[e.id] for e in pents])[:, None] + np.arange(3)  # (g, 3)
-        cf = np.array([order[e.id] for e in fents])[:, None] + np.arange(d)  # (g, d)
-        H[rows[:, :, None], cp[:, None, :]] = np.broadcast_to(jac.H_pose, (g, k, 3))
-        H[rows[:, :, None], cf[:, None, :]] = np.broadcast_to(jac.H_feature, (g, k, d))
-        for r, m in zip(rows, meas, strict=True):
-            R[r[0] : r[0] + k, r[0] : r[0] + k] = m.R
-    cols = np.concatenate(col_parts) if col_parts else np.zeros(0, dtype=np.intp)
+        rows = np.fromiter((starts[i] for i in idx), dtype=np.intp, count=g)[:, None] \
+            + np.arange(k)  # (g, k)
+        Z = np.array([m.z for m in meas], dtype=float).reshape(g, k)
+        nu[rows] = ft.innovation(Z, est.z, kind)
+        cp = np.fromiter((order[e.id] for e in pents), dtype=np.intp, count=g)[:, None] \
+            + np.arange(3)  # (g, 3)
+        cf = np.fromiter((order[e.id] for e in fents), dtype=np.intp, count=g)[:, None] \
+            + np.arange(d)  # (g, d)
+        H[rows[:, :, None], cp[:, None, :]] = jac.H_pose
+        H[rows[:, :, None], cf[:, None, :]] = jac.H_feature
+        R[rows[:, :, None], rows[:, None, :]] = np.array([m.R for m in meas]).reshape(g, k, k)
+    if col_off:
+        dims = np.asarray(col_dim, dtype=np.intp)
+        cols = np.repeat(np.asarray(col_off, dtype=np.intp) - np.cumsum(dims) + dims, dims) \
+            + np.arange(width)
+    else:
+        cols = np.zeros(0, dtype=np.intp)
     slices = [slice(st, st + p.measurement.dim) for st, p in zip(starts, pairings, strict=True)]
     return Linearized(nu, H, cols, R, slices)
 
