@@ -539,6 +539,27 @@ class State:
         s.reallocations = 0
         return s
 
+    # ---- pickling (checkpoints, copies) ------------------------------------------------
+    def __getstate__(self) -> dict[str, Any]:
+        """The compact mean and whole covariance instead of the storage map (which does
+        not pickle)."""
+        d = self.__dict__.copy()
+        n = self._n
+        d["_P"] = self.cov.copy()
+        d["_x"] = self._x[:n].copy()
+        d["_mm"] = None
+        d["_sym"] = True
+        return d
+
+    def __setstate__(self, d: dict[str, Any]) -> None:
+        self.__dict__.update(d)
+        n = int(d["_n"])
+        cap = max(n, 3)
+        self._mm, self._P = _new_storage(cap)
+        self._P[:n, :n] = d["_P"][:n, :n]
+        self._x = np.zeros(cap)
+        self._x[:n] = d["_x"][:n]
+
     # ---- checks and copies -------------------------------------------------------------
     def check(self, tol: float = 1e-9) -> None:
         """Raise :class:`CovarianceError` unless the covariance is finite, symmetric and

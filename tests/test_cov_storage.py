@@ -144,3 +144,19 @@ def test_remove_after_an_update_keeps_the_marginal():
     s.remove(ids[5])
     Ekf(s).update(pairings_for(rng, s, 3))
     s.check()
+
+
+def test_a_state_pickles_and_copies_with_its_covariance():
+    import copy
+    import pickle
+
+    rng = np.random.default_rng(2)
+    s = grown_state(rng, 30)
+    Ekf(s).update(pairings_for(rng, s, 3))  # only the upper triangle current
+    for t in (pickle.loads(pickle.dumps(s)), copy.deepcopy(s)):
+        assert np.array_equal(t.cov, s.cov) and np.array_equal(t.mean, s.mean)
+        assert [e.id for e in t] == [e.id for e in s]
+        t.add(EntityKind.FEATURE, np.zeros(2), {ROBOT_ID: np.ones((2, 3))}, np.eye(2),
+              ftype="point")  # grows from its compact storage
+        Ekf(t).update(pairings_for(rng, t, 2))
+        t.check()

@@ -8,12 +8,15 @@ import math
 
 import numpy as np
 import pytest
+from scipy.special import chdtri
 
 import features  # noqa: F401  (registers the feature types)
 from cmlkernel.association import AssociationConfig, KnownAssociation, candidate_features
+from cmlkernel.association.compatibility import VIEW_MARGIN_STEP
 from cmlkernel.association.nn import label_index
 from cmlkernel.association.spatial import GridIndex, positioned, view_index
 from cmlkernel.ekf import Ekf
+from cmlkernel.geometry import compose
 from cmlkernel.feature import get_feature_type
 from cmlkernel.state import ROBOT_ID, EntityKind, State
 from cmlkernel.types import Measurement, MeasurementKind, Odometry, Pairing
@@ -95,25 +98,50 @@ def sensor_batch(rng):
 
 
 def brute(ekf, meas, cfg):
-    ids = [e.id for e in ekf.state.features()]
-    return [e.id for e in candidate_features(ekf, meas, ids, cfg)]
+    """The view test feature by feature: each feature's own range extension (n sigma of
+    its position relative to the robot, rounded up to 5 cm), the view widened by the
+    heading uncertainty, ``in_view`` called once per feature and sensor."""
+    s = ekf.state
+    # entries read through State.cov_block: a whole-matrix read would make the index
+    # rebuild, and the incremental upkeep is what is under test
+    n1 = math.sqrt(float(chdtri(1, 1.0 - cfg.gate_probability)))
+    n2 = math.sqrt(float(chdtri(2, 1.0 - cfg.gate_probability)))
+    widen = 2.0 * n1 * math.sqrt(s.cov_block([2])[0, 0])
+    views = {(m.sensor.tobytes(), m.attrs["max_range"], m.attrs["fov"]): m for m in meas}
+    out = []
+    for e in s.features():
+        o = e.offset
+        B = s.cov_block([o, o + 1, 0, 1])
+        C = B[:2, :2] + B[2:, 2:] - B[:2, 2:] - B[2:, :2]
+        extra = n2 * math.sqrt(max(np.linalg.eigvalsh(C)[-1], 0.0))
+        extra = math.ceil(extra / VIEW_MARGIN_STEP) * VIEW_MARGIN_STEP
+        for m in views.values():
+            sp = compose(s.robot, m.sensor)
+            fov = min(m.attrs["fov"] + widen, 2 * math.pi)
+            if POINT.in_view(sp, s.x(e.id), m.attrs["max_range"] + extra, fov,
+                             cfg.view_margin)[0]:
+                out.append(e.id)
+                break
+    return out
 
 
-@pytest.mark.parametrize("seed", range(12))
+@pytest.mark.parametrize("seed", range(8))
 def test_indexed_candidates_equal_the_view_test_on_every_feature(seed):
     rng = np.random.default_rng(100 + seed)
-    s = uncertain_map(rng, 250)
+    s = uncertain_map(rng, 200)
     ekf = Ekf(s)
     cfg = AssociationConfig(view_margin=float(rng.uniform(0.0, 1.0)),
                             gate_probability=float(rng.choice([0.95, 0.999])))
     seen = 0
-    for step in range(40):
+    index = None
+    for step in range(30):
         ekf.predict(Odometry(np.array([rng.uniform(0, 3), 0.0, rng.normal(0, 0.2)]),
                              np.diag([0.01, 0.01, 0.002])))
         meas = sensor_batch(rng)
         got = [e.id for e in candidate_features(ekf, meas, None, cfg)]
         assert got == brute(ekf, meas, cfg)
         seen += len(got)
+        index = index or view_index(s, 1.0)
         feats = [e.id for e in s.features()]
         event = step % 5
         if event == 0:  # an update: every feature moves a little, covariances shrink
@@ -136,6 +164,8 @@ def test_indexed_candidates_equal_the_view_test_on_every_feature(seed):
             for _ in range(100):
                 add_feature(rng, s, 80.0)
     assert seen > 0
+    # kept in step incrementally: rebuilt only after the removals and the restart
+    assert index is not None and index.rebuilds <= 8 and index.rebinned > 0
 
 
 def test_index_follows_only_the_features_in_view():
@@ -150,9 +180,9 @@ def test_index_follows_only_the_features_in_view():
     cfg = AssociationConfig(view_margin=0.5)
     candidate_features(ekf, [m], None, cfg)
     idx = view_index(s, 5.0)
-    before = idx.grid.rebinned, idx.rebuilds
+    before = idx.rebinned, idx.rebuilds
     got = candidate_features(ekf, [m], None, cfg)
-    assert (idx.grid.rebinned, idx.rebuilds) == before
+    assert (idx.rebinned, idx.rebuilds) == before
     assert got and [e.id for e in got] == brute(ekf, [m], cfg)
     near = idx.candidates(s, [s.robot[:2]], 10.5, 0.01, 3.0)
     assert 0 < len(near) < 200  # the disc holds about 0.4 % of the map

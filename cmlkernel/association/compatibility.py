@@ -40,7 +40,7 @@ from scipy.special import chdtri
 
 from cmlkernel import geometry as geo
 from cmlkernel.association.base import AssociationConfig, ChiSquareTable, Hypothesis
-from cmlkernel.association.spatial import view_index
+from cmlkernel.association.spatial import positioned, view_index
 from cmlkernel.errors import AssociationError, CovarianceError
 from cmlkernel.feature import FeatureType, get_feature_type
 from cmlkernel.linalg import symmetrized
@@ -206,6 +206,7 @@ def candidate_features(
         X = state.mean[idx]
         margins = _range_margins(state, idx, ft.state_angles, robot_sigma, n_sigma)
         mask = np.zeros(len(group), dtype=bool)
+        by_position = positioned(name)
         for (kind, _, max_range, fov), m in views.items():
             if kind not in ft.measurement_kinds:
                 continue
@@ -214,6 +215,16 @@ def candidate_features(
                 mask[:] = True
                 break
             sp = geo.compose(robot, m.sensor)
+            if by_position and not math.isinf(max_range):
+                # the type's range test is ``|p - sensor| <= range + margin`` and the rest
+                # of its test does not depend on the range: one call at the largest
+                # extension, then each feature's own range
+                ok = np.asarray(ft.in_view(sp, X, max_range + float(margins.max()), fov,
+                                           config.view_margin), dtype=bool)
+                d = X[:, :2] - sp[:2]
+                r = np.hypot(d[:, 0], d[:, 1])
+                mask |= ok & (r <= (max_range + margins) + config.view_margin)
+                continue
             for extra in np.unique(margins):
                 sel = np.flatnonzero(margins == extra)
                 mask[sel] |= np.asarray(ft.in_view(sp, X[sel], max_range + float(extra), fov,

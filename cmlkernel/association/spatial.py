@@ -168,15 +168,25 @@ class GridIndex:
         return out
 
 
+_POSITIONED: dict[str, bool] = {}
+
+
 def positioned(ftype: str) -> bool:
     """Whether features of ``ftype`` are indexed by position: the type overrides
-    ``in_view`` and its first two state components are a position, not angles."""
+    ``in_view`` and its first two state components are a position, not angles. For such
+    a type ``in_view`` is taken to test the range as ``|p - sensor| <= max_range +
+    margin`` (``p`` the first two components) with the rest of its test independent of
+    the range, as the point and region types do."""
     from cmlkernel.feature import FeatureType
 
-    ft = get_feature_type(ftype)
-    angles = set(ft.state_angles)
-    return (ft.dim >= 2 and 0 not in angles and 1 not in angles
-            and type(ft).in_view is not FeatureType.in_view)
+    known = _POSITIONED.get(ftype)
+    if known is None:
+        ft = get_feature_type(ftype)
+        angles = set(ft.state_angles)
+        known = (ft.dim >= 2 and 0 not in angles and 1 not in angles
+                 and type(ft).in_view is not FeatureType.in_view)
+        _POSITIONED[ftype] = known
+    return known
 
 
 class ViewIndex:
@@ -198,6 +208,7 @@ class ViewIndex:
         self._cov_writes = state.cov_writes
         self._sigma_max = 0.0
         self.rebuilds = 0
+        self.rebinned = 0
         self._add_from(state, 1)
 
     # ---- keeping in step ---------------------------------------------------------------
@@ -265,7 +276,7 @@ class ViewIndex:
         keys = self.grid.slots()
         if keys:
             offs = np.fromiter((self._offset[k] for k in keys), dtype=np.intp, count=len(keys))
-            self.grid.refresh(state.mean[offs[:, None] + np.arange(2)])
+            self.rebinned += self.grid.refresh(state.mean[offs[:, None] + np.arange(2)])
         wide = [i for i in self._aside if i in self._offset]
         if wide:
             self._place(state, [state.entity(i) for i in wide])
