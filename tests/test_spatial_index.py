@@ -16,8 +16,8 @@ from cmlkernel.association.compatibility import VIEW_MARGIN_STEP
 from cmlkernel.association.nn import label_index
 from cmlkernel.association.spatial import GridIndex, positioned, view_index
 from cmlkernel.ekf import Ekf
-from cmlkernel.geometry import compose
 from cmlkernel.feature import get_feature_type
+from cmlkernel.geometry import compose
 from cmlkernel.state import ROBOT_ID, EntityKind, State
 from cmlkernel.types import Measurement, MeasurementKind, Odometry, Pairing
 
