@@ -25,7 +25,13 @@ spatial index, individual and joint compatibility) and the update, on a map of 1
 per 40 m^2 (a 200 x 200 m square) seen by a 15 m, 180 deg range-bearing sensor from a robot
 driving 0.6 m a step, with dsyrk at the same n beside it; medians over the steps.
 
-Run: ``.venv/bin/python benchmarks/bench_ekf.py`` (``--step`` for the step table only)
+A third (``--view``) times the view pre-filter of association
+(``candidate_features``, every feature of the map as the candidates) on maps of 500 to
+2000 landmarks at the same density, from 60 robot poses inside the map: its cost follows
+the features near the sensor, not the map.
+
+Run: ``.venv/bin/python benchmarks/bench_ekf.py`` (``--step`` / ``--view`` for those tables
+only)
 """
 
 from __future__ import annotations
@@ -152,12 +158,38 @@ def step_table(steps: int, rng: np.random.Generator) -> None:
           f"(p90 {np.percentile(cpu['step'], 90) * 1e3:.3f} ms)  dsyrk {fl[0] * 1e3:.3f} ms")
 
 
+def view_table(sizes: list[int], rng: np.random.Generator) -> None:
+    """Median CPU of ``candidate_features`` over the whole map against the map size."""
+    from cmlkernel.association import candidate_features
+
+    cfg = AssociationConfig(view_margin=0.5)
+    R = np.diag([0.1**2, np.radians(1.0) ** 2])
+    print(f"{'landmarks':>9} {'n':>6} {'view ms':>8} {'candidates':>10}")
+    for size in sizes:
+        s, _ = landmark_map(size, 1.0 / 40.0, rng)
+        ekf = Ekf(s)
+        side = float(np.sqrt(size * 40.0))
+        meas = [Measurement(MeasurementKind.RANGE_BEARING, [5.0, 0.1 * i], R,
+                            attrs={"max_range": 15.0, "fov": np.pi}) for i in range(10)]
+        cpu, found = [], []
+        for _ in range(60):
+            s.robot[:] = [*rng.uniform(0.1 * side, 0.9 * side, 2), rng.uniform(-np.pi, np.pi)]
+            c0 = time.process_time()
+            got = candidate_features(ekf, meas, None, cfg)
+            cpu.append(time.process_time() - c0)
+            found.append(len(got))
+        print(f"{size:>9} {s.n:>6} {statistics.median(cpu) * 1e3:>8.3f} "
+              f"{statistics.median(found):>10.0f}", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=31)
     ap.add_argument("--features", type=int, nargs="+", default=[100, 300, 1000, 2000])
     ap.add_argument("--step", action="store_true", help="the 1000-landmark step table only")
     ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--view", action="store_true", help="the view pre-filter table only")
+    ap.add_argument("--view-sizes", type=int, nargs="+", default=[500, 1000, 2000])
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     with threadpool_limits(1):
@@ -165,6 +197,9 @@ def main() -> None:
         print(f"BLAS (1 thread): {info}")
         if args.step:
             step_table(args.steps, rng)
+            return
+        if args.view:
+            view_table(args.view_sizes, rng)
             return
         print(f"{'n':>6} {'k':>3} {'update ms':>10} {'cov ms':>8} {'lin ms':>7} "
               f"{'fixed ms':>9} {'floor ms':>9} {'upd/floor':>9} {'cov/floor':>9} "

@@ -121,6 +121,24 @@ def _advise_huge(mm: mmap.mmap) -> None:
             pass
 
 
+#: ``madvise(MADV_COLLAPSE)`` (Linux 6.1): fold a range's small pages into huge pages now
+_MADV_COLLAPSE = 25
+#: storage of at least this many bytes is collapsed into huge pages after growing to
+#: twice the size it had at its last collapse (the collapses copy about twice the final
+#: storage over a run)
+_COLLAPSE_BYTES = 8 << 20
+
+
+def _collapse_huge(mm: mmap.mmap) -> bool:
+    """Fold the map's pages into huge pages (the pages kept by ``mremap`` stay small:
+    the rank update over them ran 15-25 % slower). False where the kernel cannot."""
+    try:
+        mm.madvise(_MADV_COLLAPSE)
+    except (OSError, ValueError):
+        return False
+    return True
+
+
 def _check_array(a: Array, shape: tuple[int, ...], name: str) -> Array:
     a = np.asarray(a, dtype=float)
     if a.shape != shape:
@@ -158,6 +176,7 @@ class State:
         self._x = np.zeros(cap)
         self._mm: mmap.mmap | None
         self._mm, self._P = _new_storage(cap)
+        self._collapsed = 0  # storage bytes at the last collapse into huge pages
         self._sym = True  # the lower triangle mirrors the upper one
         self.mirrors = 0
         self.layout_version = 0
@@ -384,6 +403,10 @@ class State:
             lo = i if upper else 0
             buf[i * new + lo : i * new + n] = buf[i * old + lo : i * old + n]
         self._P = buf.reshape(new, new)
+        size = 8 * new * new
+        if size >= _COLLAPSE_BYTES and size >= 2 * self._collapsed:
+            _collapse_huge(mm)
+            self._collapsed = size
         return True
 
     def add(
@@ -510,6 +533,19 @@ class State:
         self._angles = None
         self.layout_version += 1
 
+    def _take_arrays(self, mean: Array, cov: Array) -> None:
+        """Storage over ``mean`` ``(n,)`` and the C-ordered ``cov`` ``(n, n)`` themselves
+        (no map: the first growth copies into one), both triangles current."""
+        self._x = mean
+        self._P = cov
+        self._mm = None
+        self._collapsed = 0
+        self._sym = True
+        self.mirrors = 0
+        self.layout_version = 0
+        self.cov_writes = 0
+        self._n = mean.shape[0]
+
     @classmethod
     def from_arrays(cls, mean: Array, cov: Array, entities: Iterable[Entity],
                     next_id: int) -> State:
@@ -520,15 +556,8 @@ class State:
         n = mean.shape[0]
         if cov.shape != (n, n):
             raise ShapeError(f"cov must be {n}x{n}, got {cov.shape}")
-        s._x = mean
-        s._P = cov if cov.dtype == np.float64 and cov.flags.c_contiguous else (
-            np.ascontiguousarray(cov, dtype=np.float64))
-        s._mm = None
-        s._sym = True
-        s.mirrors = 0
-        s.layout_version = 0
-        s.cov_writes = 0
-        s._n = n
+        s._take_arrays(mean, cov if cov.dtype == np.float64 and cov.flags.c_contiguous
+                       else np.ascontiguousarray(cov, dtype=np.float64))
         s._entities = {e.id: e for e in sorted(entities, key=lambda e: e.offset)}
         if s._entities.get(ROBOT_ID) is None or s._entities[ROBOT_ID].offset != 0:
             raise ShapeError("the robot entity must be at offset 0")
@@ -577,14 +606,7 @@ class State:
         """A deep copy with compact storage."""
         s = State.__new__(State)
         n = self._n
-        s._x = self._x[:n].copy()
-        s._P = self.cov.copy()
-        s._mm = None
-        s._sym = True
-        s.mirrors = 0
-        s.layout_version = 0
-        s.cov_writes = 0
-        s._n = n
+        s._take_arrays(self._x[:n].copy(), self.cov.copy())
         s._entities = copy.deepcopy(self._entities)
         s._next_id = self._next_id
         s._angles = None
