@@ -49,11 +49,12 @@ Array = NDArray[np.float64]
 #: a between-maps search stops after this many interpretation-tree nodes (best found kept)
 NODE_BUDGET = 3_000
 #: searches for shared features per join (each after fusing what the one before found)
-PASSES = 4
+PASSES = 8
 #: pairings with uncertain features (a loop) a hypothesis must hold to keep them
 MIN_LOOP_PAIRINGS = 3
-#: rigid transforms sampled for the consensus order of a loop's candidates
-CONSENSUS_SAMPLES = 400
+#: uncertain levels (a loop) one search takes, the most voted first; the rest wait for
+#: the next pass, which the fused pairings have made more certain
+LOOP_LEVELS = 40
 #: ``Entity.info`` key of a feature that may duplicate one of its own map's: it takes
 #: part in the next join's search on the other map's side
 PENDING = "join_pending"
@@ -217,37 +218,30 @@ def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
         pos = np.stack([ft.position(s.x(e.id), e.extent) for e in group])
         tr = np.array([np.trace(P[e.slice, e.slice]) for e in group])
         tree = cKDTree(pos)
-        trees[ftype] = (tree, group, float(np.sqrt(tr.max())))
+        offsets = np.array([e.offset for e in group], dtype=np.intp)
+        trees[ftype] = (tree, group, float(np.sqrt(tr.max())), pos, offsets)
         if len(group) > 1:
             spacing.append(tree.query(pos, k=2)[0][:, 1])
     for eb in ents_b:
         if eb.ftype not in trees:
             continue
-        tree, group, sa = trees[eb.ftype or ""]
+        tree, group, sa, pos, offsets = trees[eb.ftype or ""]
         ft = get_feature_type(eb.ftype or "")
         g = _gate(eb.dim, probability)
         radius = np.sqrt(g) * (sa + np.sqrt(np.trace(P[eb.slice, eb.slice])))
-        cands = []
-        for k in tree.query_ball_point(ft.position(s.x(eb.id), eb.extent), radius):
-            ea = group[k]
-            d = _difference(s, ea, eb)
-            S = (P[ea.slice, ea.slice] + P[eb.slice, eb.slice] - P[ea.slice, eb.slice]
-                 - P[eb.slice, ea.slice])
-            try:
-                L = cholesky(S, lower=True, check_finite=False)
-            except LinAlgError:
-                continue
-            v = solve_triangular(L, d, lower=True, check_finite=False)
-            d2 = float(v @ v)
-            if d2 <= g:
-                pos_a = ft.position(s.x(ea.id), ea.extent)
-                cands.append((d2, ea, float(np.trace(S)), pos_a,
-                              2.0 * float(np.sum(np.log(np.diag(L))))))
-        if cands:
+        pos_b = ft.position(s.x(eb.id), eb.extent)
+        ks = np.asarray(tree.query_ball_point(pos_b, radius), dtype=np.intp)
+        if ks.size == 0:
+            continue
+        d2, trace, logdet = _individual(s, offsets[ks], eb)
+        ok = np.flatnonzero(d2 <= g)
+        if ok.size:
             # by likelihood, -2 ln p = d2 + ln det S: an uncertain feature is not the
             # better candidate for being Mahalanobis-near
-            cands.sort(key=lambda c: c[0] + c[4])
-            levels.append((eb, cands, ft.position(s.x(eb.id), eb.extent)))
+            ok = ok[np.argsort(d2[ok] + logdet[ok], kind="stable")]
+            cands = [(float(d2[o]), group[ks[o]], float(trace[o]), pos[ks[o]],
+                      float(logdet[o])) for o in ok]
+            levels.append((eb, cands, pos_b))
     radius = 0.5 * float(np.median(np.concatenate(spacing))) if spacing else 0.0
     # where the maps meet, a pairing both of whose features have no other candidate and
     # whose relative uncertainty is under half the spacing is certain: fused first, by
@@ -258,12 +252,12 @@ def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
               if len(cs) == 1 and uses[cs[0][1].id] == 1 and cs[0][2] <= radius * radius]
     if direct:
         return SharedFeatures(direct, 0.0, 0, False)
+    loose = {eb.id for eb, cs, _ in levels if min(c[2] for c in cs) > radius * radius}
     levels = _order_levels(levels, radius)
     hyp = _search(s, [(eb, [(c[0], c[1]) for c in cs]) for eb, cs, _ in levels],
                   probability, node_budget)
     # a loop closure of one or two pairings is not verified by the joint test: those wait
     # for a later join that shares more of the loop
-    loose = {eb.id for eb, cs, _ in levels if min(c[2] for c in cs) > radius * radius}
     n_loose = sum(1 for _, b in hyp.pairs if b in loose)
     if 0 < n_loose < MIN_LOOP_PAIRINGS:
         hyp.pairs = [(a, b) for a, b in hyp.pairs if b not in loose]
@@ -272,20 +266,60 @@ def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
     return hyp
 
 
+def _individual(s: State, offsets: NDArray[np.intp],
+                eb: Entity) -> tuple[Array, Array, Array]:
+    """The individual test of ``eb`` against the features (of its type) at ``offsets``,
+    batched: each pairing's squared Mahalanobis distance of ``x_a - x_b`` (angles
+    wrapped) under ``S = P_aa + P_bb - P_ab - P_ba``, ``tr S`` and ``ln det S``, by
+    Cholesky factors; a pairing whose ``S`` is not positive definite gets an infinite
+    distance."""
+    P, x = s.cov, s.mean
+    dim = eb.dim
+    ia = offsets[:, None] + np.arange(dim)  # (k, dim)
+    ib = np.arange(eb.offset, eb.offset + dim)
+    d = x[ia] - x[ib]
+    ang = list(eb.angle_indices)
+    if ang:
+        d[:, ang] = geo.wrap_angle(d[:, ang])
+    Sab = P[ia[:, :, None], ib[None, None, :]]
+    S = P[ia[:, :, None], ia[:, None, :]] + P[np.ix_(ib, ib)] - Sab - Sab.transpose(0, 2, 1)
+    k = offsets.size
+    d2 = np.full(k, np.inf)
+    logdet = np.zeros(k)
+    trace = np.trace(S, axis1=1, axis2=2)
+    try:
+        good = np.arange(k)
+        L = np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:  # some not positive definite: those left out
+        good = np.array([i for i in range(k) if np.all(np.linalg.eigvalsh(S[i]) > 0)],
+                        dtype=np.intp)
+        if good.size == 0:
+            return d2, trace, logdet
+        L = np.linalg.cholesky(S[good])
+    v = np.linalg.solve(L, d[good][..., None])[..., 0]  # L v = d, L lower triangular
+    d2[good] = np.einsum("ki,ki->k", v, v)
+    logdet[good] = 2.0 * np.sum(np.log(np.diagonal(L, axis1=1, axis2=2)), axis=1)
+    return d2, trace, logdet
+
+
 def _order_levels(levels: list[tuple[Entity, list[Any], Array]], radius: float,
-                  samples: int = CONSENSUS_SAMPLES) -> list[tuple[Entity, list[Any], Array]]:
-    """The search order: levels, and the candidates within each level.
+                  reach: float | None = None) -> list[tuple[Entity, list[Any], Array]]:
+    """The levels to search and their order, and the candidates' order within each level.
 
     Where the two maps meet, a feature's pairing is certain (the relative uncertainty
     ``sqrt(tr S)`` under ``radius``, half the median spacing of the features): those
-    levels come first. Elsewhere a loop closes with one rigid drift: the true pairings'
-    positions agree with one rotation and translation of B's estimates onto A's, while
-    wrong ones scatter. A consensus transform is sampled (two uncertain levels and one
-    candidate each give a rigid transform; the one under which most levels have a
-    candidate within ``radius`` wins, ``samples`` draws from a fixed seed), each
-    uncertain level's candidates are ordered by their residual under it, and the levels
-    it explains come next. The first dive of the search then follows the consensus,
-    which pins the drift before the other uncertain levels are tried; nearest neighbours
+    levels come first, their candidates by likelihood. Elsewhere a loop closes with one
+    drift that is locally a translation: each uncertain candidate proposes the shift
+    ``p_A - p_B`` of its pairing, and a true pairing's shift is proposed again by the
+    true candidates of the levels around it (within ``reach`` in B, ten ``radius`` by
+    default), while a wrong one's is met only by chance. Each candidate's vote is the
+    number of other levels within ``reach`` holding a candidate of the same shift (within
+    ``radius``; one k-d tree over all shifts). The levels whose best candidate has at
+    least ``MIN_LOOP_PAIRINGS`` votes, more than any other candidate of the level, are
+    searched, the most voted first (at most ``LOOP_LEVELS`` of them, with their candidates
+    of at least half the best's votes, the most voted first): the first dive then
+    follows the consensus and pins the drift; the other uncertain levels are left to the
+    next pass, by when the fused pairings have made them certain. Nearest neighbours
     alone would pair features that a drift of one spacing has swapped.
     """
     levels.sort(key=lambda lv: lv[1][0][2])
@@ -295,36 +329,34 @@ def _order_levels(levels: list[tuple[Entity, list[Any], Array]], radius: float,
     loose = [lv for lv in levels if lv[1][0][2] > radius * radius]
     if len(loose) < MIN_LOOP_PAIRINGS:
         return levels
+    reach = 10.0 * radius if reach is None else reach
+    counts = np.array([len(cs) for _, cs, _ in loose])
+    owner = np.repeat(np.arange(len(loose)), counts)
     pa = np.concatenate([np.stack([c[3] for c in cs]) for _, cs, _ in loose])  # (C, 2)
-    owner = np.concatenate([np.full(len(cs), k) for k, (_, cs, _) in enumerate(loose)])
-    pb = np.stack([p for _, _, p in loose])[owner]  # (C, 2), each candidate's B position
-    rng = np.random.default_rng(0)
-    best_votes, best = 0, (np.eye(2), np.zeros(2))
-    for _ in range(samples):
-        i, j = rng.integers(0, owner.size, 2)
-        if owner[i] == owner[j]:
+    pb = np.stack([p for _, _, p in loose])  # (levels, 2)
+    shift = pa - pb[owner]
+    pairs = cKDTree(shift).query_pairs(radius, output_type="ndarray")
+    i, j = pairs[:, 0], pairs[:, 1]
+    keep = (owner[i] != owner[j]) & (np.hypot(*(pb[owner[i]] - pb[owner[j]]).T) <= reach)
+    i, j = i[keep], j[keep]
+    nl = len(loose)
+    # distinct other levels agreeing with each candidate
+    keys = np.unique(np.concatenate([i * nl + owner[j], j * nl + owner[i]]))
+    votes = np.bincount(keys // nl, minlength=owner.size)
+    start = np.concatenate([[0], np.cumsum(counts)])
+    voted: list[tuple[int, tuple[Entity, list[Any], Array]]] = []
+    for k, (eb, cs, p) in enumerate(loose):
+        v = votes[start[k] : start[k + 1]]
+        order = np.argsort(-v, kind="stable")
+        top = int(v[order[0]])
+        if top < MIN_LOOP_PAIRINGS or (len(order) > 1 and v[order[1]] >= top):
             continue
-        db, da = pb[j] - pb[i], pa[j] - pa[i]
-        if np.hypot(*db) < 2 * radius:
-            continue
-        ang = np.arctan2(da[1], da[0]) - np.arctan2(db[1], db[0])
-        R = geo.rotation(ang)
-        t = pa[i] - R @ pb[i]
-        hit = np.hypot(*(pb @ R.T + t - pa).T) <= radius
-        votes = np.unique(owner[hit]).size
-        if votes > best_votes:
-            best_votes, best = votes, (R, t)
-    if best_votes < MIN_LOOP_PAIRINGS:
-        return levels
-    R, t = best
-    agree: list[tuple[Entity, list[Any], Array]] = []
-    rest: list[tuple[Entity, list[Any], Array]] = []
-    for lv in loose:
-        eb, cs, p = lv
-        moved = R @ p + t
-        cs.sort(key=lambda c: float(np.hypot(*(c[3] - moved))))
-        (agree if np.hypot(*(cs[0][3] - moved)) <= radius else rest).append(lv)
-    return sure + agree + rest
+        keep_c = [cs[o] for o in order if v[o] >= max(MIN_LOOP_PAIRINGS, top / 2)]
+        voted.append((top, (eb, keep_c, p)))
+    if len(voted) < MIN_LOOP_PAIRINGS:
+        return sure
+    voted.sort(key=lambda tv: -tv[0])
+    return sure + [lv for _, lv in voted[:LOOP_LEVELS]]
 
 
 def _search(s: State, levels: list[tuple[Entity, list[tuple[float, Entity]]]],
@@ -407,7 +439,13 @@ def _search(s: State, levels: list[tuple[Entity, list[tuple[float, Entity]]]],
                 stack[-1][1] += 1
                 nodes += 1
                 if nodes > node_budget:
+                    # every node's hypothesis passed the joint test: the path so far is
+                    # one too, kept if it pairs more than the best leaf reached
                     budget_hit = True
+                    path = [(a.id, b.id) for a, b in zip(hyp_a, hyp_b, strict=True)
+                            if a is not None]
+                    if len(path) > len(best):
+                        best, best_nis = path, nis
                     break
                 if choice == len(cands):  # star branch: this level unpaired
                     stack.append([level + 1, 0])
