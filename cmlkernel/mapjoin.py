@@ -159,6 +159,20 @@ def stack(a: State, b: State) -> tuple[State, list[int], list[int]]:
     return joined, [e.id for e in a.features()], ids_b
 
 
+def marginal_map(s: State, ids: Sequence[int]) -> State:
+    """The map of ``s``'s robot and the features ``ids`` alone, with their marginal
+    covariance (a Gaussian's marginal: the other features dropped, nothing else
+    changed); ids and entity data kept."""
+    ents = [s.entity(ROBOT_ID)] + [s.entity(i) for i in ids]
+    x, P = s.marginal([e.id for e in ents])
+    out = []
+    offset = 0
+    for e in ents:
+        out.append(_moved(e, e.id, offset, e.extent))
+        offset += e.dim
+    return State.from_arrays(x, P, out, s.next_id)
+
+
 def _moved(e: Entity, eid: int, offset: int, extent: object) -> Entity:
     return Entity(eid, e.kind, e.dim, offset, ftype=e.ftype, extent=extent, label=e.label,
                   created=e.created, first_estimate=e.first_estimate, info=dict(e.info))

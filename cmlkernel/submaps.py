@@ -18,25 +18,32 @@ Finished maps are joined (:mod:`cmlkernel.mapjoin`) in one of two orders:
   keeps the total cost of joining O(n^2) amortized.
 
 :meth:`LocalMaps.joined` gives the joined map of everything so far (the finished maps and
-a copy of the current local map) without changing what the run goes on with; the robot's
-pose in the global frame is its local pose compounded onto the chain of finished maps'
-robots (independent pieces, so the covariances add through the Jacobians).
+a copy of the current local map) without changing what the run goes on with. The robot's
+pose in the global frame is its local pose compounded onto the current map's base
+(independent pieces, so the covariances add through the Jacobians): the robot of the
+finished maps joined, which for divide and conquer (finished maps not yet joined with
+each other) comes from a join of their marginal maps over the features they may share
+(:meth:`LocalMaps.base`), computed when a map closes.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from enum import Enum, unique
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
 from cmlkernel import geometry as geo
 from cmlkernel.config import require
+from cmlkernel.consistency import chi2_bound
 from cmlkernel.errors import CmlError
+from cmlkernel.feature import get_feature_type
 from cmlkernel.linalg import symmetrized
-from cmlkernel.mapjoin import NODE_BUDGET, join
+from cmlkernel.mapjoin import NODE_BUDGET, join, marginal_map
 from cmlkernel.state import EntityKind, State
 
 Array = NDArray[np.float64]
@@ -101,6 +108,10 @@ class SubmapStats:
     shared_features_fused: int = 0
     budget_hits: int = 0
     join_cpu_ms_total: float = 0.0
+    #: joins of marginal maps for the on-line base of divide and conquer (not counted in
+    #: ``joins``) and their CPU time
+    online_joins: int = 0
+    online_cpu_ms_total: float = 0.0
 
     def as_dict(self) -> dict[str, Any]:
         return {"submaps": self.submaps, "joins": self.joins,
@@ -153,6 +164,7 @@ class LocalMaps:
         self.distance = 0.0
         self._last_xy = state.robot[:2].copy()
         self._base = None
+        self.base()  # within the step that closed the map
 
     def _join(self, a: State, b: State) -> State:
         joined, js = join(a, b, self.config.gate_probability, self.config.node_budget)
@@ -177,14 +189,37 @@ class LocalMaps:
 
     def base(self) -> tuple[Array, Array]:
         """The current local map's base in the global frame ``(3,)`` and its covariance
-        ``(3, 3)``: the finished maps' robots compounded in order."""
+        ``(3, 3)``: the robot of the finished maps joined (computed when a map closes).
+
+        Sequential joining holds one finished map, whose robot it is. Divide and conquer
+        holds several, not yet joined with each other: compounding their robots in order
+        would leave out every feature they share (the overlap of adjacent lanes, a loop),
+        which the full join applies only when their turn comes. The base is instead the
+        robot of the sequential join of their *marginal* maps (:func:`marginal_map`): each
+        holds its robot and the features that may be shared with another finished map
+        (within the individual gate of any of that map's features in the global frame).
+        The features left out enter no pairing, so (for the same pairings) the robot's
+        joined estimate is the full join's, at a cost that follows the overlap instead of
+        the map."""
         if self._base is None:
-            pose = np.zeros(3)
-            cov = np.zeros((3, 3))
-            for f in self.finished:
-                pose, cov = compound(pose, cov, f.state.robot, f.state.cov[:3, :3])
-            self._base = (pose, cov)
+            self._base = self._online_base()
         return self._base
+
+    def _online_base(self) -> tuple[Array, Array]:
+        maps = [f.state for f in self.finished]
+        if not maps:
+            return np.zeros(3), np.zeros((3, 3))
+        if len(maps) == 1:
+            return maps[0].robot.copy(), maps[0].cov[:3, :3].copy()
+        c0 = time.process_time()
+        keep = shared_candidates(maps, self.config.gate_probability)
+        acc = marginal_map(maps[0], keep[0])
+        for m, ids in zip(maps[1:], keep[1:], strict=True):
+            acc, _ = join(acc, marginal_map(m, ids), self.config.gate_probability,
+                          self.config.node_budget)
+        self.stats.online_joins += len(maps) - 1
+        self.stats.online_cpu_ms_total += (time.process_time() - c0) * 1e3
+        return acc.robot.copy(), acc.cov[:3, :3].copy()
 
     def robot(self, state: State) -> tuple[Array, Array]:
         """The robot's global pose ``(3,)`` and covariance ``(3, 3)`` from the local
@@ -211,6 +246,43 @@ class LocalMaps:
             out = parts[0]
         self._joined = (tag, out)
         return out
+
+
+def shared_candidates(maps: list[State], probability: float) -> list[list[int]]:
+    """Per map of a chain (each map's base the robot of the one before), the ids of its
+    features that may be shared with another map of the chain: within the individual
+    gate's radius ``sqrt(chi2) (s_f + s_max)`` of another map's feature in the global
+    frame, where ``s_f`` bounds the feature's global uncertainty (its own, plus its base's
+    position and heading through the lever arm) and ``s_max`` the other map's largest."""
+    pose, cov = np.zeros(3), np.zeros((3, 3))
+    pts: list[Array] = []
+    sig: list[Array] = []
+    ids: list[list[int]] = []
+    for m in maps:
+        feats = m.features()
+        ids.append([e.id for e in feats])
+        if feats:
+            loc = np.stack([get_feature_type(e.ftype or "").position(m.x(e.id), e.extent)
+                            for e in feats])
+            own = np.sqrt([np.trace(m.cov[e.slice, e.slice]) for e in feats])
+            pts.append(geo.transform_point(pose, loc))
+            sig.append(own + np.sqrt(np.trace(cov[:2, :2]))
+                       + np.sqrt(cov[2, 2]) * np.hypot(loc[:, 0], loc[:, 1]))
+        else:
+            pts.append(np.zeros((0, 2)))
+            sig.append(np.zeros(0))
+        pose, cov = compound(pose, cov, m.robot, m.cov[:3, :3])
+    g = float(np.sqrt(chi2_bound(2, probability)))
+    keep: list[list[int]] = []
+    for i in range(len(maps)):
+        near = np.zeros(len(ids[i]), dtype=bool)
+        for j in range(len(maps)):
+            if j == i or not len(ids[i]) or not len(ids[j]):
+                continue
+            r = g * (sig[i] + sig[j].max())
+            near |= cKDTree(pts[j]).query_ball_point(pts[i], r, return_length=True) > 0
+        keep.append([e for e, k in zip(ids[i], near, strict=True) if k])
+    return keep
 
 
 def compound(a: Array, Pa: Array, b: Array, Pb: Array) -> tuple[Array, Array]:

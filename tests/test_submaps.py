@@ -16,7 +16,7 @@ from cmlkernel.feature import Initialization, get_feature_type, register_feature
 from cmlkernel.mapjoin import join, shared_features, stack
 from cmlkernel.pipeline import Cml, FilterConfig
 from cmlkernel.state import ROBOT_ID, EntityKind, State
-from cmlkernel.submaps import SubmapConfig
+from cmlkernel.submaps import SubmapConfig, shared_candidates
 from cmlkernel.types import Measurement, Odometry
 from features.line import LineFeature
 from features.point import PointFeature
@@ -40,9 +40,11 @@ class _LinearOffset(OffsetFeature):
         return geo.transform_point(pose, np.asarray(x, float).reshape(-1, 2), jacobians=True)
 
 
-def _linear_run(seed: int, submaps: SubmapConfig | None, steps: int = 120):
+def _linear_run(seed: int, submaps: SubmapConfig | None, steps: int = 120,
+                poses: list | None = None):
     """A robot driving along x (heading exactly 0) past a 4 m grid of landmarks, seen
-    within 6 m as noisy offsets with labels; known association."""
+    within 6 m as noisy offsets with labels; known association. ``poses``, if given,
+    receives the robot's global pose and covariance after each step."""
     rng = np.random.default_rng(seed)
     gx, gy = np.meshgrid(np.arange(-2.0, 70.0, 4.0), np.array([-4.0, 0.5, 4.0]))
     marks = np.column_stack([gx.ravel(), gy.ravel()]) + rng.normal(0, 0.3, (gx.size, 2))
@@ -61,6 +63,8 @@ def _linear_run(seed: int, submaps: SubmapConfig | None, steps: int = 120):
                             + rng.multivariate_normal(np.zeros(2), R), R, label=int(i))
                 for i in near]
         cml.step(odo, meas)
+        if poses is not None:
+            poses.append(cml.robot_pose())
     return cml
 
 
@@ -113,6 +117,31 @@ def test_divide_and_conquer_equals_sequential_to_round_off(seed):
     for lab in a:
         np.testing.assert_allclose(b[lab][0], a[lab][0], rtol=0, atol=1e-9)
         np.testing.assert_allclose(b[lab][1], a[lab][1], rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", [3, 5])
+def test_divide_and_conquer_robot_on_line_equals_sequential(seed):
+    # on line, divide and conquer holds several finished maps not yet joined with each
+    # other; the robot's global estimate still takes every feature they share into account
+    # (the marginal maps' join), so it is sequential joining's at every step
+    seq: list = []
+    dc: list = []
+    _linear_run(seed, SubmapConfig(max_distance=5.0, joining="sequential"), 110, seq)
+    cml = _linear_run(seed, SubmapConfig(max_distance=5.0, joining="divide_and_conquer"),
+                      110, dc)
+    assert cml.local_maps.stats.online_joins >= 5
+    for (xs, Ps), (xd, Pd) in zip(seq, dc, strict=True):
+        np.testing.assert_allclose(xd, xs, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(Pd, Ps, rtol=0, atol=1e-9)
+    # the marginal maps keep every feature that another finished map shares
+    maps = [f.state for f in cml.local_maps.finished]
+    assert len(maps) >= 2
+    keep = shared_candidates(maps, 0.999)
+    for i, m in enumerate(maps):
+        others = {e.label for j, o in enumerate(maps) if j != i for e in o.features()}
+        shared = {e.id for e in m.features() if e.label in others}
+        assert shared <= set(keep[i])
+    assert sum(map(len, keep)) < sum(len(m.features()) for m in maps)
 
 
 def _random_map(rng: np.random.Generator, k: int, ftype: str, label0: int) -> State:
