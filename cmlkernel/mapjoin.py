@@ -541,18 +541,19 @@ def join(a: State, b: State, probability: float = 0.99,
     """Join map ``b`` (base: ``a``'s robot pose) into map ``a``: stack both with their
     cross-covariances, find the shared features by JCBB between the maps, fuse them.
 
-    Features of ``a`` that an earlier join left unresolved (uncertain candidates, too few
-    to close a loop; ``Entity.info[PENDING]``) are then searched against the rest of
-    ``a``; whatever stays unresolved is marked for the next join.
+    Features of either map that an earlier join left unresolved (uncertain candidates, too
+    few to close a loop; ``Entity.info[PENDING]``) are then searched against the rest of
+    the joined map; whatever stays unresolved is marked for the next join.
     """
     t0, c0 = time.perf_counter(), time.process_time()
     s, ids_a, ids_b = stack(a, b)
-    pending = [i for i in ids_a if s.entity(i).info.pop(PENDING, False)]
+    pending = [i for i in (*ids_a, *ids_b) if s.entity(i).info.pop(PENDING, False)]
     stats = JoinStats(0, 0, False, 0.0)
     unresolved = _resolve(s, ids_a, ids_b, probability, node_budget, stats)
     pending = [i for i in pending if i in s]
     if pending:
-        rest = [i for i in ids_a if i in s and i not in set(pending)]
+        waiting = set(pending)
+        rest = [e.id for e in s.features() if e.id not in waiting]
         unresolved += _resolve(s, rest, pending, probability, node_budget, stats)
     for i in unresolved:
         if i in s:
