@@ -50,6 +50,8 @@ Array = NDArray[np.float64]
 NODE_BUDGET = 3_000
 #: searches for shared features per join (each after fusing what the one before found)
 PASSES = 8
+#: iterations of a loop closure's relinearized fusion (:func:`_relinearized`)
+RELINEARIZE = 2
 #: pairings with uncertain features (a loop) a hypothesis must hold to keep them
 MIN_LOOP_PAIRINGS = 3
 #: uncertain levels (a loop) one search takes, the most voted first; the rest wait for
@@ -90,11 +92,25 @@ def stack(a: State, b: State) -> tuple[State, list[int], list[int]]:
     Returns the joined state (robot, ``a``'s features, ``b``'s features in ``a``'s base)
     and the feature ids from ``a`` and from ``b``.
     """
+    joined, ids_a, ids_b, _ = _stack(a, b)
+    return joined, ids_a, ids_b
+
+
+def _stack(a: State, b: State, keep_base: bool = False,
+           prior: tuple[Array, Array] | None = None
+           ) -> tuple[State, list[int], list[int], int | None]:
+    """:func:`stack`, optionally keeping ``b``'s base (``a``'s robot) as a pose entity
+    after the features (its id returned; the joined function is then invertible), and
+    with ``prior``, the means ``(x_a, x_b)`` of the maps as they were estimated: the
+    joined mean is then ``f(z) + J (z_0 - z)``, the prior's mean linearized at the means
+    ``z`` of ``a`` and ``b`` (Gauss-Newton's linearization point), the covariance
+    ``J P_0 J^T`` with ``J`` at ``z``."""
     _check_map(a, "the first map")
     _check_map(b, "the second map")
     nA, nB = a.n, b.n
     mB = nB - 3
-    n = nA + mB
+    n = nA + mB + (3 if keep_base else 0)
+    nF = nA + mB  # the features' end
     ra = a.robot.copy()
     r, ja, jb = geo.compose(ra, b.robot, jacobians=True)
     x = np.empty(n)
@@ -123,7 +139,7 @@ def stack(a: State, b: State) -> tuple[State, list[int], list[int]]:
         extents.append(get_feature_type(e.ftype or "").extent_to_parent(ra, e.extent))
     P = np.empty((n, n))
     PA, PB = a.cov, b.cov
-    FA, FB = slice(3, nA), slice(nA, n)
+    FA, FB = slice(3, nA), slice(nA, nF)
     Par = PA[:3, :3]
     # A's part: J_A = [ja 0; 0 I; Jp 0] over (robot, A features)
     P[FA, FA] = PA[3:, 3:]
@@ -140,6 +156,29 @@ def stack(a: State, b: State) -> tuple[State, list[int], list[int]]:
     P[FA, FB] = P[FB, FA].T
     P[:3, FB] = P[FB, :3].T
     P[FB, FB] = symmetrized(P[FB, FB])
+    if prior is not None:
+        dA = prior[0] - a.mean
+        dB = prior[1] - b.mean
+        dA[2], dB[2] = geo.wrap_angle(dA[2]), geo.wrap_angle(dB[2])
+        for e in a.features():
+            ang = [e.offset + k for k in e.angle_indices]
+            dA[ang] = geo.wrap_angle(dA[ang])
+        for e in feats_b:
+            ang = [e.offset + k for k in e.angle_indices]
+            dB[ang] = geo.wrap_angle(dB[ang])
+        x[:3] += ja @ dA[:3] + jb @ dB[:3]
+        x[FA] += dA[3:]
+        x[FB] += Jp @ dA[:3] + np.asarray(Jx @ dB[3:])
+    base_id = None
+    if keep_base:
+        # the base is A's robot: J rows [I 0] over A's part
+        B = slice(nF, n)
+        x[B] = ra if prior is None else ra + dA[:3]
+        P[B, B] = Par
+        P[B, :3] = Par @ ja.T
+        P[B, FA] = PA[:3, 3:]
+        P[B, FB] = Par @ Jp.T
+        P[:nF, B] = P[B, :nF].T
     robot = Entity(ROBOT_ID, EntityKind.ROBOT, 3, 0, first_estimate=r.copy())
     ents = [robot]
     for e in a.features():
@@ -154,9 +193,12 @@ def stack(a: State, b: State) -> tuple[State, list[int], list[int]]:
             eid, next_id = next_id, next_id + 1
         ents.append(_moved(e, eid, nA + e.offset - 3, ext))
         ids_b.append(eid)
+    if keep_base:
+        base_id, next_id = next_id, next_id + 1
+        ents.append(Entity(base_id, EntityKind.POSE, 3, nF))
     joined = State.from_arrays(x, P, ents, next_id)
     joined.wrap_angles()
-    return joined, [e.id for e in a.features()], ids_b
+    return joined, [e.id for e in a.features()], ids_b, base_id
 
 
 def marginal_map(s: State, ids: Sequence[int]) -> State:
@@ -199,6 +241,8 @@ class SharedFeatures:
     #: B features whose only candidates were uncertain (a loop not yet closed) and that
     #: paired with none: they may be shared, and are searched again at the next join
     unresolved: list[int] = field(default_factory=list)
+    #: pairings of uncertain features (a loop closed) among ``pairs``
+    loop: int = 0
 
 
 def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
@@ -210,11 +254,12 @@ def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
     sqrt(tr P_b))`` around its position, a k-d tree query), then the individual Mahalanobis
     test at ``probability``. Pairings that are certain where the maps meet (one candidate
     each way, relative uncertainty under half the features' median spacing) are returned
-    alone, to be fused first; otherwise the search (:func:`_order_levels` gives its order)
-    maximizes the pairings, then the likelihood (joint NIS + ln det S), every node's
-    hypothesis passing the joint test at ``probability``. A loop closure (pairings of
-    uncertain features) of fewer than ``MIN_LOOP_PAIRINGS`` is dropped; the uncertain
-    features left unpaired are reported as ``unresolved``.
+    alone, to be fused first; otherwise the search
+    (:func:`_order_levels` gives its order) maximizes the pairings, then the likelihood
+    (joint NIS + ln det S), every node's hypothesis passing the joint test at
+    ``probability``. A loop closure (pairings of uncertain features) of fewer than
+    ``MIN_LOOP_PAIRINGS`` is dropped; the uncertain features left unpaired are reported
+    as ``unresolved``.
     """
     ents_a = [s.entity(i) for i in ids_a]
     ents_b = [s.entity(i) for i in ids_b]
@@ -275,6 +320,8 @@ def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
     n_loose = sum(1 for _, b in hyp.pairs if b in loose)
     if 0 < n_loose < MIN_LOOP_PAIRINGS:
         hyp.pairs = [(a, b) for a, b in hyp.pairs if b not in loose]
+        n_loose = 0
+    hyp.loop = n_loose
     paired = {b for _, b in hyp.pairs}
     hyp.unresolved = [b for b in loose if b not in paired]
     return hyp
@@ -498,10 +545,10 @@ def _search(s: State, levels: list[tuple[Entity, list[tuple[float, Entity]]]],
     return SharedFeatures(best, float(best_nis) if best else 0.0, nodes, budget_hit)
 
 
-def fuse(s: State, pairs: Sequence[tuple[int, int]]) -> None:
+def fuse(s: State, pairs: Sequence[tuple[int, int]], remove: bool = True) -> None:
     """Impose ``x_a = x_b`` for each pair ``(a, b)`` (one joint EKF update with zero
-    noise), then marginalize the ``b`` copies out; ``a`` keeps its id, and its label when
-    it has one."""
+    noise), then (with ``remove``) marginalize the ``b`` copies out; ``a`` keeps its id,
+    and its label when it has one."""
     if not pairs:
         return
     order: dict[int, int] = {}
@@ -533,7 +580,8 @@ def fuse(s: State, pairs: Sequence[tuple[int, int]]) -> None:
         if ea.label is None:
             ea.label = eb.label
         ea.info["observations"] = ea.info.get("observations", 0) + eb.info.get("observations", 0)
-    s.remove(*(b for _, b in pairs))
+    if remove:
+        s.remove(*(b for _, b in pairs))
 
 
 def join(a: State, b: State, probability: float = 0.99,
@@ -544,17 +592,34 @@ def join(a: State, b: State, probability: float = 0.99,
     Features of either map that an earlier join left unresolved (uncertain candidates, too
     few to close a loop; ``Entity.info[PENDING]``) are then searched against the rest of
     the joined map; whatever stays unresolved is marked for the next join.
+
+    A loop closed between the maps moves ``b``'s base far from the estimate that ``b``'s
+    features were brought to ``a``'s frame with (the joined function's Jacobians), an
+    error that grows with the heading correction and the lever arm: the fusion is then
+    relinearized (:func:`_relinearized`), and the features left are searched again.
     """
     t0, c0 = time.perf_counter(), time.process_time()
-    s, ids_a, ids_b = stack(a, b)
+    s, ids_a, ids_b, base = _stack(a, b, keep_base=True)
+    assert base is not None
     pending = [i for i in (*ids_a, *ids_b) if s.entity(i).info.pop(PENDING, False)]
     stats = JoinStats(0, 0, False, 0.0)
-    unresolved = _resolve(s, ids_a, ids_b, probability, node_budget, stats)
-    pending = [i for i in pending if i in s]
+    fused: list[tuple[int, int]] = []
+    unresolved, loop = _resolve(s, ids_a, ids_b, probability, node_budget, stats, fused)
+    if loop:
+        s = _relinearized(a, b, s, ids_b, base, fused)
+        gone = {y for _, y in fused}
+        kept = {x for x, _ in fused}
+        unresolved, _ = _resolve(s, [i for i in ids_a if i not in kept],
+                                 [i for i in ids_b if i not in gone], probability,
+                                 node_budget, stats, fused)
+    gone = {y for _, y in fused}
+    pending = [i for i in pending if i not in gone]
     if pending:
         waiting = set(pending)
-        rest = [e.id for e in s.features() if e.id not in waiting]
-        unresolved += _resolve(s, rest, pending, probability, node_budget, stats)
+        rest = [e.id for e in s.features() if e.id not in waiting and e.id not in gone]
+        more, _ = _resolve(s, rest, pending, probability, node_budget, stats, fused)
+        unresolved += more
+    s.remove(*{y for _, y in fused}, base)
     for i in unresolved:
         if i in s:
             s.entity(i).info[PENDING] = True
@@ -563,12 +628,57 @@ def join(a: State, b: State, probability: float = 0.99,
     return s, stats
 
 
+def _relinearized(a: State, b: State, s: State, ids_b: list[int], base: int,
+                  pairs: list[tuple[int, int]], iterations: int = RELINEARIZE) -> State:
+    """The fusion of ``pairs`` in the joined map of ``a`` and ``b``, relinearized.
+
+    ``s`` is the joined map (its base kept as the pose ``base``) after an EKF fusion of
+    ``pairs`` linearized at the maps' estimates ``z_0``. The joined function ``f`` is
+    invertible with the base kept: ``z = f^-1(s)`` gives both maps' means at the fused
+    estimate (``a``: the base and its features; ``b``: its robot and features brought back
+    into its own base). Each iteration (iterated EKF, a Gauss-Newton step on the prior
+    ``N(z_0, P_0)`` under the exact constraints) re-stacks the maps at ``z`` with the
+    prior's mean ``f(z) + J (z_0 - z)`` and covariance ``J P_0 J^T`` and fuses every pair
+    again. Without a loop, or in a linear-Gaussian world, ``z`` is ``z_0`` and nothing
+    changes."""
+    feats_b = b.features()
+    za, zb = a.mean.copy(), b.mean.copy()
+    for _ in range(iterations):
+        # z = f^-1(s): the means of both maps at the fused estimate
+        pose = s.x(base).copy()
+        inv = geo.inverse(pose)
+        xa = za.copy()
+        xa[:3] = pose
+        xa[3:] = s.mean[3 : a.n]
+        xb = zb.copy()
+        xb[:3] = geo.compose(inv, s.robot)
+        by_type: dict[str, list[int]] = {}
+        for k, e in enumerate(feats_b):
+            by_type.setdefault(e.ftype or "", []).append(k)
+        for ftype, ks in by_type.items():
+            X = np.stack([s.x(ids_b[k]) for k in ks])
+            Xc, _, _ = get_feature_type(ftype).to_parent(inv, X)
+            for k, xc in zip(ks, Xc, strict=True):
+                e = feats_b[k]
+                xb[e.slice] = xc
+        ak = State.from_arrays(xa, a.cov, [_moved(e, e.id, e.offset, e.extent) for e in a],
+                               a.next_id)
+        bk = State.from_arrays(xb, b.cov, [_moved(e, e.id, e.offset, e.extent) for e in b],
+                               b.next_id)
+        s, _, _, _ = _stack(ak, bk, keep_base=True, prior=(za, zb))
+        fuse(s, pairs, remove=False)
+    return s
+
+
 def _resolve(s: State, ids_a: list[int], ids_b: list[int], probability: float,
-             node_budget: int, stats: JoinStats) -> list[int]:
+             node_budget: int, stats: JoinStats,
+             fused: list[tuple[int, int]]) -> tuple[list[int], bool]:
     """Find and fuse the features ``ids_b`` share with ``ids_a``, searching again after
-    each fusion (which re-linearizes the rest) until nothing more pairs; returns the
-    ``ids_b`` left unresolved."""
+    each fusion (which re-linearizes the rest) until nothing more pairs; the ``b`` copies
+    stay in ``s`` (the pairs are appended to ``fused``). Returns the ``ids_b`` left
+    unresolved and whether a loop closed (pairings of uncertain features)."""
     unresolved: list[int] = []
+    loop = False
     for _ in range(PASSES):
         hyp = shared_features(s, ids_a, ids_b, probability, node_budget)
         stats.nodes += hyp.nodes
@@ -576,10 +686,12 @@ def _resolve(s: State, ids_a: list[int], ids_b: list[int], probability: float,
         unresolved = hyp.unresolved
         if not hyp.pairs:
             break
-        fuse(s, hyp.pairs)
+        fuse(s, hyp.pairs, remove=False)
+        fused.extend(hyp.pairs)
+        loop |= hyp.loop > 0
         stats.shared += len(hyp.pairs)
         done_a = {a_ for a_, _ in hyp.pairs}
         done_b = {b_ for _, b_ in hyp.pairs}
         ids_a = [i for i in ids_a if i not in done_a]
         ids_b = [i for i in ids_b if i not in done_b]
-    return unresolved
+    return unresolved, loop

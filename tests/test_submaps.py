@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from cmlkernel import geometry as geo
+from cmlkernel import mapjoin
 from cmlkernel.errors import ConfigError
 from cmlkernel.feature import Initialization, get_feature_type, register_feature
 from cmlkernel.mapjoin import join, shared_features, stack
@@ -231,6 +232,74 @@ def test_between_maps_search_finds_the_shared_features():
     joined.check()
 
 
+def test_relinearized_fusion_is_the_constrained_maximum_a_posteriori():
+    # a loop: A's robot (B's base) has a heading uncertain to 0.15 rad, B's features lie
+    # 20-40 m from its base, so the fusion linearized at the prior is far off; iterated
+    # it reaches the maximum of N(z; z_0, P_0) under x_A,i = T(x_A,R, x_B,j), computed
+    # here independently by Gauss-Newton over both maps' states
+    rng = np.random.default_rng(11)
+    pf = PointFeature()
+    base = np.array([30.0, 5.0, 0.4])
+    marks = rng.uniform(-40, 40, (12, 2)) + base[:2]
+    a = State(base + np.array([0.5, -0.4, 0.12]), np.diag([0.3, 0.3, 0.15**2]))
+    for i in range(8):
+        a.add(EntityKind.FEATURE, marks[i] + rng.normal(0, 0.05, 2),
+              {ROBOT_ID: rng.normal(0, 0.05, (2, 3))}, np.eye(2) * 0.05**2, ftype=pf.name,
+              label=i)
+    b = State(np.array([1.0, 0.2, 0.05]), np.diag([0.02, 0.02, 0.001]))
+    local = geo.inverse_transform_point(base, marks)
+    for i in range(4, 12):
+        b.add(EntityKind.FEATURE, local[i] + rng.normal(0, 0.05, 2),
+              {ROBOT_ID: rng.normal(0, 0.02, (2, 3))}, np.eye(2) * 0.04**2, ftype=pf.name,
+              label=i)
+    s, ids_a, ids_b, base_id = mapjoin._stack(a, b, keep_base=True)
+    pairs = [(i, j) for i in ids_a for j in ids_b if s.entity(i).label == s.entity(j).label]
+    assert len(pairs) == 4
+    mapjoin.fuse(s, pairs, remove=False)
+    s = mapjoin._relinearized(a, b, s, ids_b, base_id, pairs, iterations=12)
+    # the independent computation over z = (x_A, x_B)
+    nA = a.n
+    z0 = np.concatenate([a.mean, b.mean])
+    P0 = np.zeros((z0.size, z0.size))
+    P0[:nA, :nA], P0[nA:, nA:] = a.cov, b.cov
+    off = {e.id: e.offset for e in a.features()}
+    offb = {e.id: nA + e.offset for e in b.features()}
+    raw = [(off[i], offb[next(e.id for e in b.features()
+                              if e.label == s.entity(j).label)]) for i, j in pairs]
+
+    def c(z):
+        return np.concatenate([z[i : i + 2] - geo.transform_point(z[:3], z[j : j + 2])
+                               for i, j in raw])
+
+    def jac(f, z, h=1e-7):
+        return np.column_stack([(f(z + h * e) - f(z - h * e)) / (2 * h)
+                                for e in np.eye(z.size)])
+
+    z = z0.copy()
+    for _ in range(30):
+        C = jac(c, z)
+        K = P0 @ C.T @ np.linalg.inv(C @ P0 @ C.T)
+        z = z0 - K @ (c(z) + C @ (z0 - z))
+
+    def joined(z):  # robot, A's features, B's unpaired features in A's base
+        out = [geo.compose(z[:3], z[nA : nA + 3]), z[3:nA]]
+        out += [geo.transform_point(z[:3], z[j : j + 2]) for j in sorted(offb.values())
+                if j not in {jj for _, jj in raw}]
+        return np.concatenate(out)
+
+    C = jac(c, z)
+    K = P0 @ C.T @ np.linalg.inv(C @ P0 @ C.T)
+    Pz = P0 - K @ C @ P0
+    J = jac(joined, z)
+    s.remove(*(j for _, j in pairs), base_id)
+    np.testing.assert_allclose(s.mean, joined(z), atol=1e-6)
+    np.testing.assert_allclose(s.cov, J @ Pz @ J.T, atol=1e-6)
+    # one EKF fusion at the prior's linearization is measurably off
+    s1, ids_a, ids_b = stack(a, b)
+    mapjoin.fuse(s1, pairs)
+    assert np.max(np.abs(s1.mean - joined(z))) > 1e-3
+
+
 def _scenario(submaps):
     return {
         "seed": 1,
@@ -262,13 +331,12 @@ def test_submaps_refuse_delayed_initialization():
         scenario_from_mapping(data, "s.yaml")
 
 
-@pytest.mark.parametrize("seed", range(5))
-def test_thousand_landmark_loop_closes_without_duplicates(seed):
+@pytest.mark.parametrize("joining, seed", [("sequential", k) for k in range(5)])
+def test_thousand_landmark_loop_closes_without_duplicates(joining, seed):
     """A 640 m loop through 1000 landmarks (1 per 40 m^2, 15 m range), local maps of 60
-    features joined sequentially: the joined map holds each landmark once, the start seen
-    again included, and the robot's global estimate is consistent. (Divide and conquer on
-    the same worlds: ``benchmarks/bench_scale.py``.)"""
-    joining = "sequential"
+    features: the joined map holds each landmark once, the start seen again included, and
+    the robot's global estimate is consistent on line (divide and conquer and larger
+    worlds: ``benchmarks/bench_scale.py``)."""
     from sensors.sim.run import simulate
     from sensors.sim.scale import scale_scenario
 
