@@ -49,11 +49,14 @@ Array = NDArray[np.float64]
 #: a between-maps search stops after this many interpretation-tree nodes (best found kept)
 NODE_BUDGET = 3_000
 #: searches for shared features per join (each after fusing what the one before found)
-PASSES = 4
+PASSES = 8
+#: iterations of a loop closure's relinearized fusion (:func:`_relinearized`)
+RELINEARIZE = 2
 #: pairings with uncertain features (a loop) a hypothesis must hold to keep them
 MIN_LOOP_PAIRINGS = 3
-#: rigid transforms sampled for the consensus order of a loop's candidates
-CONSENSUS_SAMPLES = 400
+#: uncertain levels (a loop) one search takes, the most voted first; the rest wait for
+#: the next pass, which the fused pairings have made more certain
+LOOP_LEVELS = 40
 #: ``Entity.info`` key of a feature that may duplicate one of its own map's: it takes
 #: part in the next join's search on the other map's side
 PENDING = "join_pending"
@@ -89,11 +92,25 @@ def stack(a: State, b: State) -> tuple[State, list[int], list[int]]:
     Returns the joined state (robot, ``a``'s features, ``b``'s features in ``a``'s base)
     and the feature ids from ``a`` and from ``b``.
     """
+    joined, ids_a, ids_b, _ = _stack(a, b)
+    return joined, ids_a, ids_b
+
+
+def _stack(a: State, b: State, keep_base: bool = False,
+           prior: tuple[Array, Array] | None = None
+           ) -> tuple[State, list[int], list[int], int | None]:
+    """:func:`stack`, optionally keeping ``b``'s base (``a``'s robot) as a pose entity
+    after the features (its id returned; the joined function is then invertible), and
+    with ``prior``, the means ``(x_a, x_b)`` of the maps as they were estimated: the
+    joined mean is then ``f(z) + J (z_0 - z)``, the prior's mean linearized at the means
+    ``z`` of ``a`` and ``b`` (Gauss-Newton's linearization point), the covariance
+    ``J P_0 J^T`` with ``J`` at ``z``."""
     _check_map(a, "the first map")
     _check_map(b, "the second map")
     nA, nB = a.n, b.n
     mB = nB - 3
-    n = nA + mB
+    n = nA + mB + (3 if keep_base else 0)
+    nF = nA + mB  # the features' end
     ra = a.robot.copy()
     r, ja, jb = geo.compose(ra, b.robot, jacobians=True)
     x = np.empty(n)
@@ -122,7 +139,7 @@ def stack(a: State, b: State) -> tuple[State, list[int], list[int]]:
         extents.append(get_feature_type(e.ftype or "").extent_to_parent(ra, e.extent))
     P = np.empty((n, n))
     PA, PB = a.cov, b.cov
-    FA, FB = slice(3, nA), slice(nA, n)
+    FA, FB = slice(3, nA), slice(nA, nF)
     Par = PA[:3, :3]
     # A's part: J_A = [ja 0; 0 I; Jp 0] over (robot, A features)
     P[FA, FA] = PA[3:, 3:]
@@ -139,6 +156,29 @@ def stack(a: State, b: State) -> tuple[State, list[int], list[int]]:
     P[FA, FB] = P[FB, FA].T
     P[:3, FB] = P[FB, :3].T
     P[FB, FB] = symmetrized(P[FB, FB])
+    if prior is not None:
+        dA = prior[0] - a.mean
+        dB = prior[1] - b.mean
+        dA[2], dB[2] = geo.wrap_angle(dA[2]), geo.wrap_angle(dB[2])
+        for e in a.features():
+            ang = [e.offset + k for k in e.angle_indices]
+            dA[ang] = geo.wrap_angle(dA[ang])
+        for e in feats_b:
+            ang = [e.offset + k for k in e.angle_indices]
+            dB[ang] = geo.wrap_angle(dB[ang])
+        x[:3] += ja @ dA[:3] + jb @ dB[:3]
+        x[FA] += dA[3:]
+        x[FB] += Jp @ dA[:3] + np.asarray(Jx @ dB[3:])
+    base_id = None
+    if keep_base:
+        # the base is A's robot: J rows [I 0] over A's part
+        B = slice(nF, n)
+        x[B] = ra if prior is None else ra + dA[:3]
+        P[B, B] = Par
+        P[B, :3] = Par @ ja.T
+        P[B, FA] = PA[:3, 3:]
+        P[B, FB] = Par @ Jp.T
+        P[:nF, B] = P[B, :nF].T
     robot = Entity(ROBOT_ID, EntityKind.ROBOT, 3, 0, first_estimate=r.copy())
     ents = [robot]
     for e in a.features():
@@ -153,9 +193,26 @@ def stack(a: State, b: State) -> tuple[State, list[int], list[int]]:
             eid, next_id = next_id, next_id + 1
         ents.append(_moved(e, eid, nA + e.offset - 3, ext))
         ids_b.append(eid)
+    if keep_base:
+        base_id, next_id = next_id, next_id + 1
+        ents.append(Entity(base_id, EntityKind.POSE, 3, nF))
     joined = State.from_arrays(x, P, ents, next_id)
     joined.wrap_angles()
-    return joined, [e.id for e in a.features()], ids_b
+    return joined, [e.id for e in a.features()], ids_b, base_id
+
+
+def marginal_map(s: State, ids: Sequence[int]) -> State:
+    """The map of ``s``'s robot and the features ``ids`` alone, with their marginal
+    covariance (a Gaussian's marginal: the other features dropped, nothing else
+    changed); ids and entity data kept."""
+    ents = [s.entity(ROBOT_ID)] + [s.entity(i) for i in ids]
+    x, P = s.marginal([e.id for e in ents])
+    out = []
+    offset = 0
+    for e in ents:
+        out.append(_moved(e, e.id, offset, e.extent))
+        offset += e.dim
+    return State.from_arrays(x, P, out, s.next_id)
 
 
 def _moved(e: Entity, eid: int, offset: int, extent: object) -> Entity:
@@ -184,6 +241,8 @@ class SharedFeatures:
     #: B features whose only candidates were uncertain (a loop not yet closed) and that
     #: paired with none: they may be shared, and are searched again at the next join
     unresolved: list[int] = field(default_factory=list)
+    #: pairings of uncertain features (a loop closed) among ``pairs``
+    loop: int = 0
 
 
 def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
@@ -195,11 +254,12 @@ def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
     sqrt(tr P_b))`` around its position, a k-d tree query), then the individual Mahalanobis
     test at ``probability``. Pairings that are certain where the maps meet (one candidate
     each way, relative uncertainty under half the features' median spacing) are returned
-    alone, to be fused first; otherwise the search (:func:`_order_levels` gives its order)
-    maximizes the pairings, then the likelihood (joint NIS + ln det S), every node's
-    hypothesis passing the joint test at ``probability``. A loop closure (pairings of
-    uncertain features) of fewer than ``MIN_LOOP_PAIRINGS`` is dropped; the uncertain
-    features left unpaired are reported as ``unresolved``.
+    alone, to be fused first; otherwise the search
+    (:func:`_order_levels` gives its order) maximizes the pairings, then the likelihood
+    (joint NIS + ln det S), every node's hypothesis passing the joint test at
+    ``probability``. A loop closure (pairings of uncertain features) of fewer than
+    ``MIN_LOOP_PAIRINGS`` is dropped; the uncertain features left unpaired are reported
+    as ``unresolved``.
     """
     ents_a = [s.entity(i) for i in ids_a]
     ents_b = [s.entity(i) for i in ids_b]
@@ -217,37 +277,30 @@ def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
         pos = np.stack([ft.position(s.x(e.id), e.extent) for e in group])
         tr = np.array([np.trace(P[e.slice, e.slice]) for e in group])
         tree = cKDTree(pos)
-        trees[ftype] = (tree, group, float(np.sqrt(tr.max())))
+        offsets = np.array([e.offset for e in group], dtype=np.intp)
+        trees[ftype] = (tree, group, float(np.sqrt(tr.max())), pos, offsets)
         if len(group) > 1:
             spacing.append(tree.query(pos, k=2)[0][:, 1])
     for eb in ents_b:
         if eb.ftype not in trees:
             continue
-        tree, group, sa = trees[eb.ftype or ""]
+        tree, group, sa, pos, offsets = trees[eb.ftype or ""]
         ft = get_feature_type(eb.ftype or "")
         g = _gate(eb.dim, probability)
         radius = np.sqrt(g) * (sa + np.sqrt(np.trace(P[eb.slice, eb.slice])))
-        cands = []
-        for k in tree.query_ball_point(ft.position(s.x(eb.id), eb.extent), radius):
-            ea = group[k]
-            d = _difference(s, ea, eb)
-            S = (P[ea.slice, ea.slice] + P[eb.slice, eb.slice] - P[ea.slice, eb.slice]
-                 - P[eb.slice, ea.slice])
-            try:
-                L = cholesky(S, lower=True, check_finite=False)
-            except LinAlgError:
-                continue
-            v = solve_triangular(L, d, lower=True, check_finite=False)
-            d2 = float(v @ v)
-            if d2 <= g:
-                pos_a = ft.position(s.x(ea.id), ea.extent)
-                cands.append((d2, ea, float(np.trace(S)), pos_a,
-                              2.0 * float(np.sum(np.log(np.diag(L))))))
-        if cands:
+        pos_b = ft.position(s.x(eb.id), eb.extent)
+        ks = np.asarray(tree.query_ball_point(pos_b, radius), dtype=np.intp)
+        if ks.size == 0:
+            continue
+        d2, trace, logdet = _individual(s, offsets[ks], eb)
+        ok = np.flatnonzero(d2 <= g)
+        if ok.size:
             # by likelihood, -2 ln p = d2 + ln det S: an uncertain feature is not the
             # better candidate for being Mahalanobis-near
-            cands.sort(key=lambda c: c[0] + c[4])
-            levels.append((eb, cands, ft.position(s.x(eb.id), eb.extent)))
+            ok = ok[np.argsort(d2[ok] + logdet[ok], kind="stable")]
+            cands = [(float(d2[o]), group[ks[o]], float(trace[o]), pos[ks[o]],
+                      float(logdet[o])) for o in ok]
+            levels.append((eb, cands, pos_b))
     radius = 0.5 * float(np.median(np.concatenate(spacing))) if spacing else 0.0
     # where the maps meet, a pairing both of whose features have no other candidate and
     # whose relative uncertainty is under half the spacing is certain: fused first, by
@@ -258,34 +311,76 @@ def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
               if len(cs) == 1 and uses[cs[0][1].id] == 1 and cs[0][2] <= radius * radius]
     if direct:
         return SharedFeatures(direct, 0.0, 0, False)
+    loose = {eb.id for eb, cs, _ in levels if min(c[2] for c in cs) > radius * radius}
     levels = _order_levels(levels, radius)
     hyp = _search(s, [(eb, [(c[0], c[1]) for c in cs]) for eb, cs, _ in levels],
                   probability, node_budget)
     # a loop closure of one or two pairings is not verified by the joint test: those wait
     # for a later join that shares more of the loop
-    loose = {eb.id for eb, cs, _ in levels if min(c[2] for c in cs) > radius * radius}
     n_loose = sum(1 for _, b in hyp.pairs if b in loose)
     if 0 < n_loose < MIN_LOOP_PAIRINGS:
         hyp.pairs = [(a, b) for a, b in hyp.pairs if b not in loose]
+        n_loose = 0
+    hyp.loop = n_loose
     paired = {b for _, b in hyp.pairs}
     hyp.unresolved = [b for b in loose if b not in paired]
     return hyp
 
 
+def _individual(s: State, offsets: NDArray[np.intp],
+                eb: Entity) -> tuple[Array, Array, Array]:
+    """The individual test of ``eb`` against the features (of its type) at ``offsets``,
+    batched: each pairing's squared Mahalanobis distance of ``x_a - x_b`` (angles
+    wrapped) under ``S = P_aa + P_bb - P_ab - P_ba``, ``tr S`` and ``ln det S``, by
+    Cholesky factors; a pairing whose ``S`` is not positive definite gets an infinite
+    distance."""
+    P, x = s.cov, s.mean
+    dim = eb.dim
+    ia = offsets[:, None] + np.arange(dim)  # (k, dim)
+    ib = np.arange(eb.offset, eb.offset + dim)
+    d = x[ia] - x[ib]
+    ang = list(eb.angle_indices)
+    if ang:
+        d[:, ang] = geo.wrap_angle(d[:, ang])
+    Sab = P[ia[:, :, None], ib[None, None, :]]
+    S = P[ia[:, :, None], ia[:, None, :]] + P[np.ix_(ib, ib)] - Sab - Sab.transpose(0, 2, 1)
+    k = offsets.size
+    d2 = np.full(k, np.inf)
+    logdet = np.zeros(k)
+    trace = np.trace(S, axis1=1, axis2=2)
+    try:
+        good = np.arange(k)
+        L = np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:  # some not positive definite: those left out
+        good = np.array([i for i in range(k) if np.all(np.linalg.eigvalsh(S[i]) > 0)],
+                        dtype=np.intp)
+        if good.size == 0:
+            return d2, trace, logdet
+        L = np.linalg.cholesky(S[good])
+    v = np.linalg.solve(L, d[good][..., None])[..., 0]  # L v = d, L lower triangular
+    d2[good] = np.einsum("ki,ki->k", v, v)
+    logdet[good] = 2.0 * np.sum(np.log(np.diagonal(L, axis1=1, axis2=2)), axis=1)
+    return d2, trace, logdet
+
+
 def _order_levels(levels: list[tuple[Entity, list[Any], Array]], radius: float,
-                  samples: int = CONSENSUS_SAMPLES) -> list[tuple[Entity, list[Any], Array]]:
-    """The search order: levels, and the candidates within each level.
+                  reach: float | None = None) -> list[tuple[Entity, list[Any], Array]]:
+    """The levels to search and their order, and the candidates' order within each level.
 
     Where the two maps meet, a feature's pairing is certain (the relative uncertainty
     ``sqrt(tr S)`` under ``radius``, half the median spacing of the features): those
-    levels come first. Elsewhere a loop closes with one rigid drift: the true pairings'
-    positions agree with one rotation and translation of B's estimates onto A's, while
-    wrong ones scatter. A consensus transform is sampled (two uncertain levels and one
-    candidate each give a rigid transform; the one under which most levels have a
-    candidate within ``radius`` wins, ``samples`` draws from a fixed seed), each
-    uncertain level's candidates are ordered by their residual under it, and the levels
-    it explains come next. The first dive of the search then follows the consensus,
-    which pins the drift before the other uncertain levels are tried; nearest neighbours
+    levels come first, their candidates by likelihood. Elsewhere a loop closes with one
+    drift that is locally a translation: each uncertain candidate proposes the shift
+    ``p_A - p_B`` of its pairing, and a true pairing's shift is proposed again by the
+    true candidates of the levels around it (within ``reach`` in B, ten ``radius`` by
+    default), while a wrong one's is met only by chance. Each candidate's vote is the
+    number of other levels within ``reach`` holding a candidate of the same shift (within
+    ``radius``; one k-d tree over all shifts). The levels whose best candidate has at
+    least ``MIN_LOOP_PAIRINGS`` votes, more than any other candidate of the level, are
+    searched, the most voted first (at most ``LOOP_LEVELS`` of them, with their candidates
+    of at least half the best's votes, the most voted first): the first dive then
+    follows the consensus and pins the drift; the other uncertain levels are left to the
+    next pass, by when the fused pairings have made them certain. Nearest neighbours
     alone would pair features that a drift of one spacing has swapped.
     """
     levels.sort(key=lambda lv: lv[1][0][2])
@@ -295,36 +390,34 @@ def _order_levels(levels: list[tuple[Entity, list[Any], Array]], radius: float,
     loose = [lv for lv in levels if lv[1][0][2] > radius * radius]
     if len(loose) < MIN_LOOP_PAIRINGS:
         return levels
+    reach = 10.0 * radius if reach is None else reach
+    counts = np.array([len(cs) for _, cs, _ in loose])
+    owner = np.repeat(np.arange(len(loose)), counts)
     pa = np.concatenate([np.stack([c[3] for c in cs]) for _, cs, _ in loose])  # (C, 2)
-    owner = np.concatenate([np.full(len(cs), k) for k, (_, cs, _) in enumerate(loose)])
-    pb = np.stack([p for _, _, p in loose])[owner]  # (C, 2), each candidate's B position
-    rng = np.random.default_rng(0)
-    best_votes, best = 0, (np.eye(2), np.zeros(2))
-    for _ in range(samples):
-        i, j = rng.integers(0, owner.size, 2)
-        if owner[i] == owner[j]:
+    pb = np.stack([p for _, _, p in loose])  # (levels, 2)
+    shift = pa - pb[owner]
+    pairs = cKDTree(shift).query_pairs(radius, output_type="ndarray")
+    i, j = pairs[:, 0], pairs[:, 1]
+    keep = (owner[i] != owner[j]) & (np.hypot(*(pb[owner[i]] - pb[owner[j]]).T) <= reach)
+    i, j = i[keep], j[keep]
+    nl = len(loose)
+    # distinct other levels agreeing with each candidate
+    keys = np.unique(np.concatenate([i * nl + owner[j], j * nl + owner[i]]))
+    votes = np.bincount(keys // nl, minlength=owner.size)
+    start = np.concatenate([[0], np.cumsum(counts)])
+    voted: list[tuple[int, tuple[Entity, list[Any], Array]]] = []
+    for k, (eb, cs, p) in enumerate(loose):
+        v = votes[start[k] : start[k + 1]]
+        order = np.argsort(-v, kind="stable")
+        top = int(v[order[0]])
+        if top < MIN_LOOP_PAIRINGS or (len(order) > 1 and v[order[1]] >= top):
             continue
-        db, da = pb[j] - pb[i], pa[j] - pa[i]
-        if np.hypot(*db) < 2 * radius:
-            continue
-        ang = np.arctan2(da[1], da[0]) - np.arctan2(db[1], db[0])
-        R = geo.rotation(ang)
-        t = pa[i] - R @ pb[i]
-        hit = np.hypot(*(pb @ R.T + t - pa).T) <= radius
-        votes = np.unique(owner[hit]).size
-        if votes > best_votes:
-            best_votes, best = votes, (R, t)
-    if best_votes < MIN_LOOP_PAIRINGS:
-        return levels
-    R, t = best
-    agree: list[tuple[Entity, list[Any], Array]] = []
-    rest: list[tuple[Entity, list[Any], Array]] = []
-    for lv in loose:
-        eb, cs, p = lv
-        moved = R @ p + t
-        cs.sort(key=lambda c: float(np.hypot(*(c[3] - moved))))
-        (agree if np.hypot(*(cs[0][3] - moved)) <= radius else rest).append(lv)
-    return sure + agree + rest
+        keep_c = [cs[o] for o in order if v[o] >= max(MIN_LOOP_PAIRINGS, top / 2)]
+        voted.append((top, (eb, keep_c, p)))
+    if len(voted) < MIN_LOOP_PAIRINGS:
+        return sure
+    voted.sort(key=lambda tv: -tv[0])
+    return sure + [lv for _, lv in voted[:LOOP_LEVELS]]
 
 
 def _search(s: State, levels: list[tuple[Entity, list[tuple[float, Entity]]]],
@@ -407,7 +500,13 @@ def _search(s: State, levels: list[tuple[Entity, list[tuple[float, Entity]]]],
                 stack[-1][1] += 1
                 nodes += 1
                 if nodes > node_budget:
+                    # every node's hypothesis passed the joint test: the path so far is
+                    # one too, kept if it pairs more than the best leaf reached
                     budget_hit = True
+                    path = [(a.id, b.id) for a, b in zip(hyp_a, hyp_b, strict=True)
+                            if a is not None]
+                    if len(path) > len(best):
+                        best, best_nis = path, nis
                     break
                 if choice == len(cands):  # star branch: this level unpaired
                     stack.append([level + 1, 0])
@@ -446,10 +545,10 @@ def _search(s: State, levels: list[tuple[Entity, list[tuple[float, Entity]]]],
     return SharedFeatures(best, float(best_nis) if best else 0.0, nodes, budget_hit)
 
 
-def fuse(s: State, pairs: Sequence[tuple[int, int]]) -> None:
+def fuse(s: State, pairs: Sequence[tuple[int, int]], remove: bool = True) -> None:
     """Impose ``x_a = x_b`` for each pair ``(a, b)`` (one joint EKF update with zero
-    noise), then marginalize the ``b`` copies out; ``a`` keeps its id, and its label when
-    it has one."""
+    noise), then (with ``remove``) marginalize the ``b`` copies out; ``a`` keeps its id,
+    and its label when it has one."""
     if not pairs:
         return
     order: dict[int, int] = {}
@@ -481,7 +580,8 @@ def fuse(s: State, pairs: Sequence[tuple[int, int]]) -> None:
         if ea.label is None:
             ea.label = eb.label
         ea.info["observations"] = ea.info.get("observations", 0) + eb.info.get("observations", 0)
-    s.remove(*(b for _, b in pairs))
+    if remove:
+        s.remove(*(b for _, b in pairs))
 
 
 def join(a: State, b: State, probability: float = 0.99,
@@ -489,19 +589,37 @@ def join(a: State, b: State, probability: float = 0.99,
     """Join map ``b`` (base: ``a``'s robot pose) into map ``a``: stack both with their
     cross-covariances, find the shared features by JCBB between the maps, fuse them.
 
-    Features of ``a`` that an earlier join left unresolved (uncertain candidates, too few
-    to close a loop; ``Entity.info[PENDING]``) are then searched against the rest of
-    ``a``; whatever stays unresolved is marked for the next join.
+    Features of either map that an earlier join left unresolved (uncertain candidates, too
+    few to close a loop; ``Entity.info[PENDING]``) are then searched against the rest of
+    the joined map; whatever stays unresolved is marked for the next join.
+
+    A loop closed between the maps moves ``b``'s base far from the estimate that ``b``'s
+    features were brought to ``a``'s frame with (the joined function's Jacobians), an
+    error that grows with the heading correction and the lever arm: the fusion is then
+    relinearized (:func:`_relinearized`), and the features left are searched again.
     """
     t0, c0 = time.perf_counter(), time.process_time()
-    s, ids_a, ids_b = stack(a, b)
-    pending = [i for i in ids_a if s.entity(i).info.pop(PENDING, False)]
+    s, ids_a, ids_b, base = _stack(a, b, keep_base=True)
+    assert base is not None
+    pending = [i for i in (*ids_a, *ids_b) if s.entity(i).info.pop(PENDING, False)]
     stats = JoinStats(0, 0, False, 0.0)
-    unresolved = _resolve(s, ids_a, ids_b, probability, node_budget, stats)
-    pending = [i for i in pending if i in s]
+    fused: list[tuple[int, int]] = []
+    unresolved, loop = _resolve(s, ids_a, ids_b, probability, node_budget, stats, fused)
+    if loop:
+        s = _relinearized(a, b, s, ids_b, base, fused)
+        gone = {y for _, y in fused}
+        kept = {x for x, _ in fused}
+        unresolved, _ = _resolve(s, [i for i in ids_a if i not in kept],
+                                 [i for i in ids_b if i not in gone], probability,
+                                 node_budget, stats, fused)
+    gone = {y for _, y in fused}
+    pending = [i for i in pending if i not in gone]
     if pending:
-        rest = [i for i in ids_a if i in s and i not in set(pending)]
-        unresolved += _resolve(s, rest, pending, probability, node_budget, stats)
+        waiting = set(pending)
+        rest = [e.id for e in s.features() if e.id not in waiting and e.id not in gone]
+        more, _ = _resolve(s, rest, pending, probability, node_budget, stats, fused)
+        unresolved += more
+    s.remove(*{y for _, y in fused}, base)
     for i in unresolved:
         if i in s:
             s.entity(i).info[PENDING] = True
@@ -510,12 +628,57 @@ def join(a: State, b: State, probability: float = 0.99,
     return s, stats
 
 
+def _relinearized(a: State, b: State, s: State, ids_b: list[int], base: int,
+                  pairs: list[tuple[int, int]], iterations: int = RELINEARIZE) -> State:
+    """The fusion of ``pairs`` in the joined map of ``a`` and ``b``, relinearized.
+
+    ``s`` is the joined map (its base kept as the pose ``base``) after an EKF fusion of
+    ``pairs`` linearized at the maps' estimates ``z_0``. The joined function ``f`` is
+    invertible with the base kept: ``z = f^-1(s)`` gives both maps' means at the fused
+    estimate (``a``: the base and its features; ``b``: its robot and features brought back
+    into its own base). Each iteration (iterated EKF, a Gauss-Newton step on the prior
+    ``N(z_0, P_0)`` under the exact constraints) re-stacks the maps at ``z`` with the
+    prior's mean ``f(z) + J (z_0 - z)`` and covariance ``J P_0 J^T`` and fuses every pair
+    again. Without a loop, or in a linear-Gaussian world, ``z`` is ``z_0`` and nothing
+    changes."""
+    feats_b = b.features()
+    za, zb = a.mean.copy(), b.mean.copy()
+    for _ in range(iterations):
+        # z = f^-1(s): the means of both maps at the fused estimate
+        pose = s.x(base).copy()
+        inv = geo.inverse(pose)
+        xa = za.copy()
+        xa[:3] = pose
+        xa[3:] = s.mean[3 : a.n]
+        xb = zb.copy()
+        xb[:3] = geo.compose(inv, s.robot)
+        by_type: dict[str, list[int]] = {}
+        for k, e in enumerate(feats_b):
+            by_type.setdefault(e.ftype or "", []).append(k)
+        for ftype, ks in by_type.items():
+            X = np.stack([s.x(ids_b[k]) for k in ks])
+            Xc, _, _ = get_feature_type(ftype).to_parent(inv, X)
+            for k, xc in zip(ks, Xc, strict=True):
+                e = feats_b[k]
+                xb[e.slice] = xc
+        ak = State.from_arrays(xa, a.cov, [_moved(e, e.id, e.offset, e.extent) for e in a],
+                               a.next_id)
+        bk = State.from_arrays(xb, b.cov, [_moved(e, e.id, e.offset, e.extent) for e in b],
+                               b.next_id)
+        s, _, _, _ = _stack(ak, bk, keep_base=True, prior=(za, zb))
+        fuse(s, pairs, remove=False)
+    return s
+
+
 def _resolve(s: State, ids_a: list[int], ids_b: list[int], probability: float,
-             node_budget: int, stats: JoinStats) -> list[int]:
+             node_budget: int, stats: JoinStats,
+             fused: list[tuple[int, int]]) -> tuple[list[int], bool]:
     """Find and fuse the features ``ids_b`` share with ``ids_a``, searching again after
-    each fusion (which re-linearizes the rest) until nothing more pairs; returns the
-    ``ids_b`` left unresolved."""
+    each fusion (which re-linearizes the rest) until nothing more pairs; the ``b`` copies
+    stay in ``s`` (the pairs are appended to ``fused``). Returns the ``ids_b`` left
+    unresolved and whether a loop closed (pairings of uncertain features)."""
     unresolved: list[int] = []
+    loop = False
     for _ in range(PASSES):
         hyp = shared_features(s, ids_a, ids_b, probability, node_budget)
         stats.nodes += hyp.nodes
@@ -523,10 +686,12 @@ def _resolve(s: State, ids_a: list[int], ids_b: list[int], probability: float,
         unresolved = hyp.unresolved
         if not hyp.pairs:
             break
-        fuse(s, hyp.pairs)
+        fuse(s, hyp.pairs, remove=False)
+        fused.extend(hyp.pairs)
+        loop |= hyp.loop > 0
         stats.shared += len(hyp.pairs)
         done_a = {a_ for a_, _ in hyp.pairs}
         done_b = {b_ for _, b_ in hyp.pairs}
         ids_a = [i for i in ids_a if i not in done_a]
         ids_b = [i for i in ids_b if i not in done_b]
-    return unresolved
+    return unresolved, loop
