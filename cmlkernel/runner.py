@@ -32,7 +32,7 @@ import math
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, cast, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -41,17 +41,13 @@ from cmlkernel import geometry as geo
 from cmlkernel.checkpoint import Checkpointer
 from cmlkernel.consistency import mahalanobis2, pose_nees_many
 from cmlkernel.ekf import motion_increment
-from cmlkernel.errors import ConfigError, CovarianceError, NoEventsError
+from cmlkernel.errors import ConfigError, CovarianceError, DataFormatError, NoEventsError
 from cmlkernel.linalg import symmetrized
 from cmlkernel.pipeline import Cml, StepReport, StepTruth
 from cmlkernel.state import EntityKind, State
 from cmlkernel.types import Detections, GroundTruth, Measurement, Odometry, Velocity
 
 Array = NDArray[np.float64]
-
-_NO_TRUTH = np.full(3, np.nan)
-_NO_TRUTH.setflags(write=False)
-
 
 # ----------------------------------------------------------------------------- events
 
@@ -195,21 +191,63 @@ class ParameterSpec:
 # ----------------------------------------------------------------------------- the record
 
 
+class Rows:
+    """Rows of one shape appended one at a time, in storage that grows geometrically
+    (amortized O(1) per row, no per-row objects: a long run's trace stays compact)."""
+
+    def __init__(self, shape: tuple[int, ...] = (), dtype: Any = np.float64,
+                 capacity: int = 64):
+        self._a = np.zeros((max(1, capacity),) + shape, dtype=dtype)
+        self._n = 0
+
+    def append(self, row: Any) -> None:
+        if self._n == self._a.shape[0]:
+            grown = np.zeros((2 * self._n,) + self._a.shape[1:], dtype=self._a.dtype)
+            grown[: self._n] = self._a
+            self._a = grown
+        self._a[self._n] = row
+        self._n += 1
+
+    def reserve(self, rows: int) -> None:
+        """Make room for ``rows`` rows in all (one allocation when the count is known)."""
+        if rows > self._a.shape[0]:
+            grown = np.zeros((rows,) + self._a.shape[1:], dtype=self._a.dtype)
+            grown[: self._n] = self._a[: self._n]
+            self._a = grown
+
+    def __len__(self) -> int:
+        return self._n
+
+    def floats(self) -> Array:
+        """A copy of the rows as floats."""
+        return cast(Array, np.array(self._a[: self._n], dtype=np.float64))
+
+    @property
+    def values(self) -> NDArray[Any]:
+        """The rows ``(N,) + shape`` (a view; copy to keep)."""
+        return self._a[: self._n]
+
+
+#: a missing label in the compact pairing storage
+_NO_LABEL = -(2**62)
+
+
 @dataclass
 class RunTrace:
-    """What a run produced, step by step (lists while it runs; see :meth:`arrays`).
+    """What a run produced, step by step (each per-step array has one row per step).
 
     Attributes:
-        times: time of each filter step (s).
-        poses: the robot estimate ``(3,)`` after each step.
-        covs: its covariance ``(3, 3)``.
-        truths: the true robot pose ``(3,)`` after each step (NaN without truth).
-        nees: the robot NEES (3 dof) after each step against the step's truth (NaN
-            without truth, or while the covariance is singular; computed when the run
-            ends).
-        step_ms, step_cpu_ms: wall and CPU time of each ``Cml.step`` (ms).
+        times: time of each filter step ``(N,)`` (s).
+        poses: the robot estimate after each step ``(N, 3)``.
+        covs: its covariance ``(N, 3, 3)``.
+        truths: the true robot pose after each step ``(N, 3)`` (NaN without truth).
+        nees: the robot NEES (3 dof) after each step against the step's truth ``(N,)``
+            (NaN without truth, or while the covariance is singular; computed when the
+            run ends).
+        step_ms, step_cpu_ms: wall and CPU time of each ``Cml.step`` ``(N,)`` (ms).
         nis: ``(step, nis, dof)`` of every update.
-        pairings: ``(measurement label, feature label)`` of every association pairing.
+        pairings: ``(measurement label, feature label)`` of every association pairing
+            (``None``: no label).
         ref_times, ref_est, ref_poses, ref_nees: reference poses (``GroundTruth`` events)
             with the estimate predicted to their times and its NEES.
         fix_times, fix_est, fix_xy, fix_jump: position fixes with the estimate.
@@ -219,15 +257,15 @@ class RunTrace:
             (scoring), the step hook and the trace (s).
     """
 
-    times: list[float] = field(default_factory=list)
-    poses: list[Array] = field(default_factory=list)
-    covs: list[Array] = field(default_factory=list)
-    nees: list[float] = field(default_factory=list)
-    truths: list[Array] = field(default_factory=list)
-    step_ms: list[float] = field(default_factory=list)
-    step_cpu_ms: list[float] = field(default_factory=list)
+    _times: Rows = field(default_factory=Rows)
+    _poses: Rows = field(default_factory=lambda: Rows((3,)))
+    _covs: Rows = field(default_factory=lambda: Rows((3, 3)))
+    _truths: Rows = field(default_factory=lambda: Rows((3,)))
+    _step_ms: Rows = field(default_factory=Rows)
+    _step_cpu_ms: Rows = field(default_factory=Rows)
+    _pairings: Rows = field(default_factory=lambda: Rows((2,), np.int64))
+    _nees: Array | None = None
     nis: list[tuple[int, float, int]] = field(default_factory=list)
-    pairings: list[tuple[int | None, int | None]] = field(default_factory=list)
     ref_times: list[float] = field(default_factory=list)
     ref_est: list[Array] = field(default_factory=list)
     ref_poses: list[Array] = field(default_factory=list)
@@ -242,9 +280,51 @@ class RunTrace:
     cpu: float = 0.0
     score_cpu_s: float = 0.0
 
+    def reserve(self, steps: int) -> None:
+        """Room for ``steps`` steps (when the run's length is known)."""
+        for rows in (self._times, self._poses, self._covs, self._truths, self._step_ms,
+                     self._step_cpu_ms):
+            rows.reserve(steps)
+
     @property
     def steps(self) -> int:
-        return len(self.times)
+        return len(self._times)
+
+    @property
+    def times(self) -> Array:
+        return self._times.floats()
+
+    @property
+    def poses(self) -> Array:
+        return self._poses.floats()
+
+    @property
+    def covs(self) -> Array:
+        return self._covs.floats()
+
+    @property
+    def truths(self) -> Array:
+        return self._truths.floats()
+
+    @property
+    def step_ms(self) -> Array:
+        return self._step_ms.floats()
+
+    @property
+    def step_cpu_ms(self) -> Array:
+        return self._step_cpu_ms.floats()
+
+    @property
+    def nees(self) -> Array:
+        if self._nees is None or self._nees.size != self.steps:
+            self._nees = pose_nees_many(self._poses.values, self._covs.values,
+                                        self._truths.values)
+        return cast(Array, self._nees.copy())
+
+    @property
+    def pairings(self) -> list[tuple[int | None, int | None]]:
+        return [(None if a == _NO_LABEL else int(a), None if b == _NO_LABEL else int(b))
+                for a, b in self._pairings.values.tolist()]
 
     @property
     def duration(self) -> float:
@@ -252,7 +332,8 @@ class RunTrace:
         return self.t_end - (self.t_first or 0.0)
 
     def array(self, name: str, shape: tuple[int, ...] = ()) -> Array:
-        """The list ``name`` as a float array ``(N,) + shape``."""
+        """``name`` (a per-step array or a reference list) as a float array
+        ``(N,) + shape``."""
         return np.array(getattr(self, name), dtype=float).reshape((-1,) + shape)
 
 
@@ -333,6 +414,8 @@ class Runner:
             uninterrupted one would have.
         progress: a progress bar, ``"time"`` (seconds of events) or ``"steps"``
             (``progress_total`` steps); ``None``: none.
+        keep_pairings: record the labels of every pairing in the trace (off where an
+            observer scores the association itself, e.g. against simulation truth).
     """
 
     def __init__(
@@ -348,6 +431,7 @@ class Runner:
         progress: str | None = None,
         progress_total: float | None = None,
         progress_label: str = "",
+        keep_pairings: bool = True,
     ):
         self.make_cml = make_cml
         self.measurements_of = measurements_of
@@ -359,6 +443,7 @@ class Runner:
         self.progress = progress
         self.progress_total = progress_total
         self.progress_label = progress_label
+        self.keep_pairings = keep_pairings
         self._loop = _Loop(observers=self.observers)
 
     # ---- results ---------------------------------------------------------------------
@@ -390,12 +475,18 @@ class Runner:
         stream: Iterator[Any] = iter(events)
         resumed = self.checkpoint.restore() if self.checkpoint is not None else None
         if resumed is not None:
+            if not isinstance(resumed.state, _Loop):
+                raise DataFormatError("not a checkpoint of this run loop (made by another "
+                                      "version); rerun without --resume",
+                                      str(self.checkpoint.path) if self.checkpoint else None)
             self._loop = resumed.state
             self.observers = self._loop.observers
             consumed = resumed.events
             stream = itertools.islice(stream, consumed, None)
         loop = self._loop
         tr = loop.trace
+        if resumed is None and opts.max_steps is not None:
+            tr.reserve(opts.max_steps + 1)
         bar = _ProgressBar.make(self.progress, self.progress_total, self.progress_label)
         wall0, cpu0 = time.perf_counter(), time.process_time()
         for ev in stream:
@@ -462,8 +553,7 @@ class Runner:
         if tail is not None:
             self._step(loop.cml, tail, (), None, tail.time, None)
         s0 = time.process_time()
-        # the NEES of every step against its truth, in one batch (NaN without truth)
-        tr.nees = pose_nees_many(tr.poses, tr.covs, tr.truths).tolist() if tr.truths else []
+        tr.nees  # noqa: B018 - the NEES of every step against its truth, in one batch
         tr.score_cpu_s += time.process_time() - s0
         tr.wall += time.perf_counter() - wall0
         tr.cpu += time.process_time() - cpu0
@@ -498,15 +588,16 @@ class Runner:
         tr.score_cpu_s += time.process_time() - s0
         w0, c0 = time.perf_counter(), time.process_time()
         rep = cml.step(motion, ms, truth, time_s=t)
-        tr.step_ms.append((time.perf_counter() - w0) * 1e3)
-        tr.step_cpu_ms.append((time.process_time() - c0) * 1e3)
+        cpu_ms = (time.process_time() - c0) * 1e3
+        tr._step_ms.append((time.perf_counter() - w0) * 1e3)
+        tr._step_cpu_ms.append(cpu_ms)
         loop.last_step = t
         for ob in loop.observers:
             ob.after_step(cml, rep, ms)
         if self.on_step is not None:
             self.on_step(cml, rep, event)
         self._score(cml, rep, truth, t)
-        tr.score_cpu_s += time.process_time() - c0 - tr.step_cpu_ms[-1] / 1e3
+        tr.score_cpu_s += time.process_time() - c0 - cpu_ms / 1e3
 
     def _score(self, cml: Cml, rep: StepReport, truth: StepTruth | None, t: float) -> None:
         """The one scoring path of every step: labels of the pairings, NIS, the
@@ -517,17 +608,19 @@ class Runner:
         for fid in rep.new_features:
             if fid in s:
                 labels[fid] = s.entity(fid).label
-        for pr in rep.pairings:
+        for pr in rep.pairings if self.keep_pairings else ():
             fid = pr.feature_id
             lab = labels[fid] if fid in labels else (s.entity(fid).label if fid in s else None)
-            tr.pairings.append((pr.measurement.label, lab))
+            ml = pr.measurement.label
+            tr._pairings.append((_NO_LABEL if ml is None else ml,
+                                 _NO_LABEL if lab is None else lab))
         if rep.update is not None:
             tr.nis.append((rep.step, rep.update.nis, rep.update.dof))
         pose, cov = cml.robot_pose()
-        tr.times.append(t)
-        tr.poses.append(pose)
-        tr.covs.append(cov)
-        tr.truths.append(_NO_TRUTH if truth is None else np.asarray(truth.pose, dtype=float))
+        tr._times.append(t)
+        tr._poses.append(pose)
+        tr._covs.append(cov)
+        tr._truths.append(np.nan if truth is None else truth.pose)
 
 
 def run(

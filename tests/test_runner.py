@@ -13,7 +13,7 @@ import features  # noqa: F401  - registers the built-in feature types
 from cmlkernel import geometry as geo
 from cmlkernel.checkpoint import Checkpointer
 from cmlkernel.consistency import mahalanobis2, pose_nees
-from cmlkernel.errors import ConfigError, NoEventsError
+from cmlkernel.errors import ConfigError, DataFormatError, NoEventsError
 from cmlkernel.pipeline import Cml, FilterConfig, StepTruth
 from cmlkernel.runner import (
     MotionAccumulator,
@@ -158,7 +158,7 @@ def test_motion_after_the_last_observation_is_a_last_step():
     late = Odometry(np.array([1.0, 0.0, 0.0]), np.eye(3) * 1e-4, time=2.0)
     cml = Cml(FilterConfig())
     _, tr = run([odo, Detections(1.0, ()), late, late], cml)
-    assert tr.times == [1.0, 2.0]
+    assert tr.times.tolist() == [1.0, 2.0]
     np.testing.assert_allclose(tr.poses[-1], [3.0, 0.0, 0.0], atol=1e-12)
     assert cml.record is not None and len(cml.record.steps) == 2
     np.testing.assert_allclose(cml.record.steps[-1].delta, [2.0, 0.0, 0.0], atol=1e-12)
@@ -198,9 +198,16 @@ def test_resumed_run_equals_the_uninterrupted_run(tmp_path):
     resumed = Runner(lambda p: Cml(_config(), p, record=False),
                      checkpoint=Checkpointer(tmp_path / "ck.pkl", 7, ident, resume=True))
     tr = resumed.run(_stream(4))
-    assert tr.times == tr_full.times and tr.pairings == tr_full.pairings
+    np.testing.assert_array_equal(tr.times, tr_full.times)
+    assert tr.pairings == tr_full.pairings
     np.testing.assert_array_equal(np.array(tr.poses), np.array(tr_full.poses))
     np.testing.assert_array_equal(resumed.cml.state.cov, full.cml.state.cov)
+    old = Checkpointer(tmp_path / "old.pkl", 7, ident)
+    old.save(10, 3, ("a", "tuple", "layout"))  # the state of another loop
+    with pytest.raises(DataFormatError, match="old.pkl"):
+        Runner(lambda p: Cml(_config(), p),
+               checkpoint=Checkpointer(tmp_path / "old.pkl", 7, ident, resume=True)
+               ).run(_stream(4))
     with pytest.raises(ConfigError, match="other inputs"):
         Runner(lambda p: Cml(_config(), p),
                checkpoint=Checkpointer(tmp_path / "ck.pkl", 7, {"run": "other"},

@@ -372,7 +372,7 @@ def simulate(
     runner = Runner(make_cml, options=RunnerOptions(max_steps=K), observers=[counts],
                     on_step=None if on_step is None else hook,
                     progress="steps" if progress else None, progress_total=K,
-                    progress_label=scenario.name or "simulate")
+                    progress_label=scenario.name or "simulate", keep_pairings=False)
     events = simulation_events(scenario, world, traj, sensors, sensor_rngs, motion_rng, K)
     if K == 0:
         cml = make_cml(None)
