@@ -354,13 +354,12 @@ class _Hypothesis:
 
     def __init__(self, state: State, init: Initialization,
                  pose_ids: Sequence[int], measurements: Sequence[Measurement]):
-        P = state.cov
         d = init.x.size
         self.x = np.asarray(init.x, dtype=float)
         cross = np.zeros((d, state.n))
         slices = [state.slice(pid) for pid in pose_ids]
         for sl, G in zip(slices, init.G_poses, strict=True):
-            cross += G @ P[sl]
+            cross += G @ state.cov_rows(np.arange(sl.start, sl.stop))
         Sff = init.noise_covariance(measurements)
         for sl, G in zip(slices, init.G_poses, strict=True):
             Sff = Sff + cross[:, sl] @ G.T
@@ -433,7 +432,6 @@ class _Support:
         self.Hp: list[Array] = [np.zeros((0, 3))] * n
         self.Hf: list[Array] = [np.zeros((0, d))] * n
         self.d2 = np.full(n, np.inf)
-        P = state.cov
         shift = ft.wrap_state(hyp.x - x_lin)
         for ks in _groups(self.members):
             bs = [self.members[k] for k in ks]
@@ -446,7 +444,7 @@ class _Support:
             Hp = np.broadcast_to(pred.H_pose, (g, m, 3))
             Hf = np.broadcast_to(pred.H_feature, (g, m, d))
             nu = ft.innovation(Z, pred.z, kind) - Hf @ shift  # (g, m)
-            Pee = P[idx[:, :, None], idx[:, None, :]]  # (g, 3, 3)
+            Pee = state.cov_at(idx[:, :, None], idx[:, None, :])  # (g, 3, 3)
             Sfe = np.moveaxis(hyp.cross[:, idx], 1, 0)  # (g, d, 3)
             HPe = Hp @ Pee + Hf @ Sfe  # (g, m, 3)
             HPf = Hp @ np.swapaxes(Sfe, 1, 2) + Hf @ hyp.Sff  # (g, m, d)
@@ -477,9 +475,8 @@ class _Support:
             col.setdefault(self.members[k].pose_id, 3 * len(col))
         idx = state.indices(list(col))
         w = idx.size
-        P = state.cov
         C = np.empty((w + d, w + d))
-        C[:w, :w] = P[np.ix_(idx, idx)]
+        C[:w, :w] = state.cov_block(idx)
         C[w:, :w] = hyp.cross[:, idx]
         C[:w, w:] = C[w:, :w].T
         C[w:, w:] = hyp.Sff
@@ -1288,12 +1285,11 @@ class DelayedInitializer:
         feats = [e for e in state.features() if e.ftype == ft.name]
         if not feats:
             return False
-        P = state.cov
         d = hyp.x.size
         idx = np.array([np.arange(e.offset, e.offset + d) for e in feats])  # (F, d)
         X = state.mean[idx]
         D = ft.wrap_state(hyp.x[None, :] - X)
-        Pjj = P[idx[:, :, None], idx[:, None, :]]
+        Pjj = state.cov_at(idx[:, :, None], idx[:, None, :])
         Cfj = np.moveaxis(hyp.cross[:, idx], 1, 0)  # (F, d, d)
         C = hyp.Sff[None] + Pjj - Cfj - np.swapaxes(Cfj, 1, 2)
         try:
