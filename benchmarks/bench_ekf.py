@@ -152,7 +152,7 @@ def step_table(steps: int, rng: np.random.Generator) -> None:
     fl = timed(lambda: blas.dsyrk(-1.0, W, beta=1.0, c=C, lower=1, overwrite_c=1), None, 21)
     med = {k: statistics.median(v) * 1e3 for k, v in cpu.items()}
     print(f"1000-landmark step, n = {n}, {steps} steps, median {np.median(seen):.0f} pairings "
-          f"(mirrors of the covariance: {s.mirrors})")
+          f"(mirrors of the covariance: {getattr(s, 'mirrors', '-')})")
     print(f"  predict {med['predict']:.3f} ms  associate {med['associate']:.3f} ms  "
           f"update {med['update']:.3f} ms  step {med['step']:.3f} ms  "
           f"(p90 {np.percentile(cpu['step'], 90) * 1e3:.3f} ms)  dsyrk {fl[0] * 1e3:.3f} ms")

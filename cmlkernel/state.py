@@ -253,17 +253,22 @@ class State:
     def cov_rows(self, idx: Any) -> Array:
         """Whole rows ``P[idx, :n]`` ``(k, n)`` (a copy) for state indices ``idx`` ``(k,)``:
         the entries right of the diagonal from the rows, those left of it from the
-        columns above the largest index (O(k n))."""
+        columns above each run of consecutive indices (O(k n); an entity's block is one
+        run, read as one strided column block)."""
         i = np.asarray(idx, dtype=np.intp).ravel()
         n = self._n
-        out = self._P[i, :n]
+        P = self._P
+        out = P[i, :n]
         if self._sym or i.size == 0:
             return out
-        hi = int(i.max())
-        if hi > 0:
-            left = self._P[:hi, i].T  # (k, hi): P[j, i] for j < hi, upper where j < i
-            mask = np.arange(hi)[None, :] < i[:, None]
-            np.copyto(out[:, :hi], left, where=mask)
+        breaks = (np.flatnonzero(np.diff(i) != 1) + 1).tolist()
+        for p0, p1 in zip([0, *breaks], [*breaks, i.size], strict=True):
+            a = int(i[p0])
+            b = a + p1 - p0
+            if a > 0:
+                out[p0:p1, :a] = P[:a, a:b].T
+            D = P[a:b, a:b]
+            out[p0:p1, a:b] = np.triu(D) + np.triu(D, 1).T
         return out
 
     @property
