@@ -197,10 +197,11 @@ class LocalMaps:
         which the full join applies only when their turn comes. The base is instead the
         robot of the sequential join of their *marginal* maps (:func:`marginal_map`): each
         holds its robot and the features that may be shared with another finished map
-        (within the individual gate of any of that map's features in the global frame).
+        (within the individual gate of any of that map's features, through the chain of
+        robots between the two).
         The features left out enter no pairing, so (for the same pairings) the robot's
         joined estimate is the full join's, at a cost that follows the overlap instead of
-        the map."""
+        the map (:func:`shared_candidates`)."""
         if self._base is None:
             self._base = self._online_base()
         return self._base
@@ -250,39 +251,43 @@ class LocalMaps:
 
 def shared_candidates(maps: list[State], probability: float) -> list[list[int]]:
     """Per map of a chain (each map's base the robot of the one before), the ids of its
-    features that may be shared with another map of the chain: within the individual
-    gate's radius ``sqrt(chi2) (s_f + s_max)`` of another map's feature in the global
-    frame, where ``s_f`` bounds the feature's global uncertainty (its own, plus its base's
-    position and heading through the lever arm) and ``s_max`` the other map's largest."""
-    pose, cov = np.zeros(3), np.zeros((3, 3))
-    pts: list[Array] = []
-    sig: list[Array] = []
+    features that may be shared with another map of the chain.
+
+    For maps ``i < j``, ``j``'s features are brought into ``i``'s base through the chain
+    of robots between them (the relative transform ``T_ij`` with covariance ``C_ij``); a
+    feature of ``j`` bounds its uncertainty there by ``s_j = sqrt(tr P_f) + sqrt(tr
+    C_ij[:2, :2]) + sqrt(C_ij[2, 2]) |p_f|`` (its own, the transform's position and its
+    heading through the lever arm), one of ``i`` by its own ``s_i``; a pair can pass the
+    individual gate only within ``sqrt(chi2) (s_i + s_j)``, and each feature within that
+    radius of the other map's (bounded by its largest ``s``) is kept."""
+    g = float(np.sqrt(chi2_bound(2, probability)))
+    loc: list[Array] = []
+    own: list[Array] = []
     ids: list[list[int]] = []
     for m in maps:
         feats = m.features()
         ids.append([e.id for e in feats])
-        if feats:
-            loc = np.stack([get_feature_type(e.ftype or "").position(m.x(e.id), e.extent)
-                            for e in feats])
-            own = np.sqrt([np.trace(m.cov[e.slice, e.slice]) for e in feats])
-            pts.append(geo.transform_point(pose, loc))
-            sig.append(own + np.sqrt(np.trace(cov[:2, :2]))
-                       + np.sqrt(cov[2, 2]) * np.hypot(loc[:, 0], loc[:, 1]))
-        else:
-            pts.append(np.zeros((0, 2)))
-            sig.append(np.zeros(0))
-        pose, cov = compound(pose, cov, m.robot, m.cov[:3, :3])
-    g = float(np.sqrt(chi2_bound(2, probability)))
-    keep: list[list[int]] = []
+        loc.append(np.stack([get_feature_type(e.ftype or "").position(m.x(e.id), e.extent)
+                             for e in feats]) if feats else np.zeros((0, 2)))
+        own.append(np.sqrt([np.trace(m.cov[e.slice, e.slice]) for e in feats]))
+    near = [np.zeros(len(i), dtype=bool) for i in ids]
     for i in range(len(maps)):
-        near = np.zeros(len(ids[i]), dtype=bool)
-        for j in range(len(maps)):
-            if j == i or not len(ids[i]) or not len(ids[j]):
+        pose, cov = np.zeros(3), np.zeros((3, 3))
+        for j in range(i + 1, len(maps)):
+            prev = maps[j - 1]
+            pose, cov = compound(pose, cov, prev.robot, prev.cov[:3, :3])
+            if not ids[i] or not ids[j]:
                 continue
-            r = g * (sig[i] + sig[j].max())
-            near |= cKDTree(pts[j]).query_ball_point(pts[i], r, return_length=True) > 0
-        keep.append([e for e, k in zip(ids[i], near, strict=True) if k])
-    return keep
+            pj = geo.transform_point(pose, loc[j])
+            sj = (own[j] + np.sqrt(np.trace(cov[:2, :2]))
+                  + np.sqrt(cov[2, 2]) * np.hypot(loc[j][:, 0], loc[j][:, 1]))
+            si = own[i]
+            tree_i, tree_j = cKDTree(loc[i]), cKDTree(pj)
+            near[i] |= tree_j.query_ball_point(loc[i], g * (si + sj.max()),
+                                               return_length=True) > 0
+            near[j] |= tree_i.query_ball_point(pj, g * (sj + si.max()),
+                                               return_length=True) > 0
+    return [[e for e, k in zip(ids[i], near[i], strict=True) if k] for i in range(len(maps))]
 
 
 def compound(a: Array, Pa: Array, b: Array, Pb: Array) -> tuple[Array, Array]:
