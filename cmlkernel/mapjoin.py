@@ -253,8 +253,8 @@ def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
     Euclidean radius that bounds the individual gate (``sqrt(chi2) (sqrt(tr P_a) +
     sqrt(tr P_b))`` around its position, a k-d tree query), then the individual Mahalanobis
     test at ``probability``. Pairings that are certain where the maps meet (one candidate
-    each way, relative uncertainty under half the features' median spacing) are returned
-    alone, to be fused first; otherwise the search
+    each way, the whole gate ``sqrt(chi2 tr S)`` within half the features' median
+    spacing) are returned alone, to be fused first; otherwise the search
     (:func:`_order_levels` gives its order) maximizes the pairings, then the likelihood
     (joint NIS + ln det S), every node's hypothesis passing the joint test at
     ``probability``. A loop closure (pairings of uncertain features) of fewer than
@@ -303,12 +303,16 @@ def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
             levels.append((eb, cands, pos_b))
     radius = 0.5 * float(np.median(np.concatenate(spacing))) if spacing else 0.0
     # where the maps meet, a pairing both of whose features have no other candidate and
-    # whose relative uncertainty is under half the spacing is certain: fused first, by
-    # the individual test alone (a joint test over many such pairings of slightly
-    # overconfident maps refuses true ones), and the rest searched once re-linearized
+    # whose whole gate (sqrt(g tr S)) lies within half the spacing is certain: no other
+    # feature can be the one (a looser bound pairs a feature that only one map holds with
+    # a neighbour of the other map's, in later passes once the true pairings are fused).
+    # Certain pairings are fused first, by the individual test alone (a joint test over
+    # many such pairings of slightly overconfident maps refuses true ones), and the rest
+    # searched once re-linearized
     uses = Counter(c[1].id for _, cs, _ in levels for c in cs)
     direct = [(cs[0][1].id, eb.id) for eb, cs, _ in levels
-              if len(cs) == 1 and uses[cs[0][1].id] == 1 and cs[0][2] <= radius * radius]
+              if len(cs) == 1 and uses[cs[0][1].id] == 1
+              and _gate(eb.dim, probability) * cs[0][2] <= radius * radius]
     if direct:
         return SharedFeatures(direct, 0.0, 0, False)
     loose = {eb.id for eb, cs, _ in levels if min(c[2] for c in cs) > radius * radius}
@@ -367,7 +371,7 @@ def _order_levels(levels: list[tuple[Entity, list[Any], Array]], radius: float,
                   reach: float | None = None) -> list[tuple[Entity, list[Any], Array]]:
     """The levels to search and their order, and the candidates' order within each level.
 
-    Where the two maps meet, a feature's pairing is certain (the relative uncertainty
+    Where the two maps meet, a feature's pairing is nearly certain (the relative uncertainty
     ``sqrt(tr S)`` under ``radius``, half the median spacing of the features): those
     levels come first, their candidates by likelihood. Elsewhere a loop closes with one
     drift that is locally a translation: each uncertain candidate proposes the shift

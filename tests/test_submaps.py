@@ -222,8 +222,10 @@ def test_between_maps_search_finds_the_shared_features():
         b.add(EntityKind.FEATURE, local[i] + rng.normal(0, 0.05, 2), {},
               np.eye(2) * 0.05**2, ftype=pf.name, label=i)
     s, ids_a, ids_b = stack(a, b)
+    # the first search returns the certain pairings (their whole gate within half the
+    # features' spacing), the join searches again for the rest
     hyp = shared_features(s, ids_a, ids_b, 0.999)
-    assert len(hyp.pairs) == 10
+    assert 0 < len(hyp.pairs) <= 10
     assert all(s.entity(i).label == s.entity(j).label for i, j in hyp.pairs)
     joined, stats = join(a, b)
     assert stats.shared == 10
