@@ -178,6 +178,14 @@ class DelayedConfig:
             ``batch_gate_probability`` (26.5 with the defaults); the candidate is deferred
             (ambiguous) until then, and then the better solution must win by a likelihood
             ratio of that quantile. Default 4.
+        max_travel: a buffered measurement is dropped (counted as ``aged``) once the
+            robot has travelled this far (m, along its estimated path) since it was taken;
+            None keeps it until the window evicts it. Views of one feature from one pass
+            lie within a few sensor ranges of travel; older ones come from an earlier pass,
+            and combining them rests on the relative pose of the two passes, which after a
+            long loop the filter knows less well than it claims: a feature seen only from
+            one straight line (never separable from its mirror image) then looks separable
+            and is initialized at the mirror. Default 50 m.
     """
 
     window: int = 40
@@ -197,6 +205,7 @@ class DelayedConfig:
     refine_iterations: int = 3
     retry_spacing: float = 1.0
     min_separation: float = 4.0
+    max_travel: float | None = 50.0
 
     def __post_init__(self) -> None:
         require(_int(self.window) and self.window >= 0, "window",
@@ -230,6 +239,10 @@ class DelayedConfig:
                 f"must be >= 0 m, got {self.retry_spacing!r}")
         require(self.min_separation >= 0.0, "min_separation",
                 f"must be >= 0, got {self.min_separation!r}")
+        require(self.max_travel is None or (isinstance(self.max_travel, (int, float))
+                                             and not isinstance(self.max_travel, bool)
+                                             and self.max_travel > 0.0), "max_travel",
+                f"must be a distance > 0 m or null, got {self.max_travel!r}")
         for key, enum_t in (("keep", KeepPolicy), ("grouping", Grouping)):
             value = getattr(self, key)
             try:
@@ -744,6 +757,9 @@ class DelayedInitializer:
         self._separations: dict[frozenset[int], tuple[dict[int, float], bool, bool]] = {}
         self._next = 0
         self._chi2 = ChiSquareTable(cfg.batch_gate_probability)
+        self._travel = 0.0  # robot path length (estimate), for max_travel
+        self._last_xy: Array | None = None
+        self._pose_travel: dict[int, float] = {}  # trajectory state -> travel when added
 
     # ---- pipeline stages ---------------------------------------------------------------
     def initialize(self, cml: Cml, measurements: Sequence[Measurement],
@@ -776,6 +792,7 @@ class DelayedInitializer:
         for pid in idle:
             del self._by_pose[pid]
             del self._pose_step[pid]
+            self._pose_travel.pop(pid, None)
         self.stats.trajectory_states_released += len(idle)
 
     # ---- buffering ---------------------------------------------------------------------
@@ -789,8 +806,10 @@ class DelayedInitializer:
 
         A trajectory state (a copy of the robot pose) is added for them, unless one was
         added at this step already (then it is shared) or the robot is closer than
-        ``min_spacing`` to the newest one (then nothing is buffered).
+        ``min_spacing`` to the newest one (then nothing is buffered). Measurements older
+        than ``max_travel`` of robot travel are dropped first.
         """
+        self._age(cml)
         keep: list[tuple[Measurement, str]] = []
         for m in measurements:
             try:
@@ -823,6 +842,20 @@ class DelayedInitializer:
         self.stats.measurements_buffered += len(out)
         return [i for i in out if i in self.buffer]
 
+    def _age(self, cml: Cml) -> None:
+        """Advance the odometer and drop the measurements older than ``max_travel``."""
+        xy = cml.state.robot[:2]
+        if self._last_xy is not None:
+            self._travel += float(np.hypot(*(xy - self._last_xy)))
+        self._last_xy = xy.copy()
+        limit = self.config.max_travel
+        if limit is None:
+            return
+        for pid, ids in self._by_pose.items():
+            if ids and self._travel - self._pose_travel.get(pid, self._travel) > limit:
+                for bid in list(ids):
+                    self._drop(bid, Refusal.AGED)
+
     def _trajectory_state(self, cml: Cml) -> int | None:
         state = cml.state
         if self._by_pose:
@@ -840,6 +873,7 @@ class DelayedInitializer:
             state.entity(pid).info["truth"] = np.asarray(truth.pose, dtype=float).copy()
         self._by_pose[pid] = []
         self._pose_step[pid] = cml.step_index
+        self._pose_travel[pid] = self._travel
         self.stats.trajectory_states_added += 1
         self.stats.trajectory_states_max = max(self.stats.trajectory_states_max,
                                                len(self._by_pose))
@@ -855,6 +889,7 @@ class DelayedInitializer:
         cml.state.remove(victim)
         del self._by_pose[victim]
         del self._pose_step[victim]
+        self._pose_travel.pop(victim, None)
         self.stats.trajectory_states_evicted += 1
 
     def _drop(self, bid: int, reason: Refusal | None) -> None:

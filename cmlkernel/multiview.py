@@ -68,6 +68,7 @@ class Refusal(str, Enum):
     BATCH_REJECTED = "batch_rejected"  #: a buffered measurement failed the batch gate
     EVICTED = "evicted"  #: dropped with its trajectory state (window full)
     CAPPED = "capped"  #: dropped: too many buffered measurements for one candidate
+    AGED = "aged"  #: dropped: taken longer ago than the buffer's travel limit
     THINNED = "thinned"  #: not buffered: the robot had not moved the minimum spacing
     UNLABELED = "unlabeled"  #: not buffered: label grouping needs a label
     NO_FEATURE_TYPE = "no_feature_type"  #: not buffered: no registered type explains it
