@@ -510,6 +510,27 @@ def _nanmean0(a: Array) -> Array:
         return np.where(n > 0, s / np.maximum(n, 1), np.nan)
 
 
+def _run_means(N: Array) -> tuple[float, float]:
+    """The mean over runs of each run's time-averaged NEES ``N`` ``(runs, steps)`` and its
+    standard error from the spread of those per-run means.
+
+    A consistent filter's grand mean is the dof to within about two standard errors,
+    however strongly a run's errors persist over time. The per-step shares inside the
+    bounds are not: an unobservable error (the global heading of a map built from an
+    exactly known start) is set in the first steps and kept, so the ANEES of a few runs
+    moves as one over the whole run and its share inside the bounds is nearly all or
+    nothing for one set of seeds.
+    """
+    finite = np.isfinite(N)
+    per_run = np.array([float(np.mean(r[f])) for r, f in zip(N, finite, strict=True)
+                        if f.any()])
+    if per_run.size == 0:
+        return math.nan, math.nan
+    se = float(np.std(per_run, ddof=1) / math.sqrt(per_run.size)) if per_run.size > 1 \
+        else math.nan
+    return float(np.mean(per_run)), se
+
+
 def _share(values: Array, lo: Array, hi: Array) -> dict[str, float]:
     ok = np.isfinite(values) & np.isfinite(lo)
     if not ok.any():
@@ -536,7 +557,9 @@ def variant_statistics(runs: Sequence[Mapping[str, np.ndarray]],
         ``rms_position`` (m), ``rms_heading`` (rad) across runs and the filter's
         ``sigma2_position`` = 2 sqrt(mean trace P_xy), ``sigma2_heading`` = 2 sqrt(mean
         P_theta); and ``summary`` (shares of steps inside / above / below the bounds, mean
-        ANEES, association totals, step time and memory figures, run count).
+        ANEES, the mean over runs of each run's time-averaged NEES ``<q>_run_mean`` with
+        its standard error ``<q>_run_mean_se`` (:func:`_run_means`), association totals,
+        step time and memory figures, run count).
     """
     if not runs:
         raise CmlError("no finished runs to summarize")
@@ -560,6 +583,8 @@ def variant_statistics(runs: Sequence[Mapping[str, np.ndarray]],
         summary[f"{q}_anees_mean"] = float(np.nanmean(a)) if np.isfinite(a).any() else math.nan
         summary[f"{q}_dof"] = dof
         summary[f"{q}_bounds"] = list(anees_bounds(len(runs), dof, probability))
+        run_mean, run_se = _run_means(N)
+        summary[f"{q}_run_mean"], summary[f"{q}_run_mean_se"] = run_mean, run_se
     # NIS of every update: per step, sum(NIS) ~ chi2(sum dof) over the runs that updated
     nis_sum = np.zeros(width)
     dof_sum = np.zeros(width)
