@@ -21,7 +21,7 @@ from cmlkernel import association
 from cmlkernel import geometry as geo
 from cmlkernel.association import AssociationConfig
 from cmlkernel.config import require
-from cmlkernel.delayed import DelayedConfig
+from cmlkernel.delayed import DelayedConfig, multi_view_solutions
 from cmlkernel.deletion import DeletionConfig, FeatureDeletion
 from cmlkernel.ekf import Ekf, Linearization, UpdateResult, motion_increment
 from cmlkernel.feature import FeatureType, Initialization, feature_type_for, get_feature_type
@@ -325,15 +325,20 @@ class Cml:
         The ideal EKF of Huang, Mourikis & Roumeliotis (2010, section 3) evaluates every
         Jacobian at the true state; initialization Jacobians at the estimate would give
         the new feature a cross-covariance with the robot that is linearized elsewhere than
-        all its later updates, and the ideal filter drifts optimistic. Unchanged when a
-        true pose is unknown.
+        all its later updates, and the ideal filter drifts optimistic. Of several
+        multi-view solutions at the true poses (two range circles meet twice) the one
+        nearest the estimate, on its branch. Unchanged when a true pose is unknown.
         """
         truths = [self._true_block(self.state.entity(pid)) for pid in pose_ids]
         if any(t is None for t in truths):
             return init
         poses = np.asarray(truths, dtype=float).reshape(-1, 3)
-        at_truth = (ftype.initialize(poses[0], measurements[0]) if len(measurements) == 1
-                    else ftype.initialize_multi(poses, measurements))
+        if len(measurements) == 1:
+            at_truth = ftype.initialize(poses[0], measurements[0])
+        else:  # of several solutions (two circles meet twice), the estimate's branch
+            sols = multi_view_solutions(ftype, poses, measurements)
+            at_truth = min(sols, key=lambda a: float(np.sum(ftype.wrap_state(
+                np.asarray(a.x, dtype=float) - init.x) ** 2))) if sols else None
         if at_truth is None or len(at_truth.G_poses) != len(init.G_poses):
             return init
         return Initialization(init.x, at_truth.G_poses, at_truth.G_measurements)
