@@ -95,6 +95,12 @@ class AssociationConfig:
             ``S`` (``det(S)^(1/2k)``, k = measurement size) is more than this many times
             that of ``R`` -- a feature re-observed after a long absence, a loop closure.
             Default 4; 0 disables the relocation rule.
+        known_gate_probability: probability in (0, 1) of the individual chi-square gate that
+            known association applies to every pairing it makes by label: a pairing whose
+            NIS (against the prior of the step) is beyond it is an outlier -- a misread
+            label -- left unpaired and held back from becoming a feature, and counted in
+            ``Hypothesis.outliers``. Default 0: off, every label is taken as true
+            (simulation truth).
         min_relocation_pairings: JCBB keeps relocating pairings only when its hypothesis
             holds at least this many of them (distinct features): one return inside a wide
             gate is as easily clutter or a neighbour as the feature, and it would move
@@ -115,6 +121,7 @@ class AssociationConfig:
     ambiguity_odds: float = 9.0
     relocation_ratio: float = 4.0
     min_relocation_pairings: int = 2
+    known_gate_probability: float = 0.0
 
     def __post_init__(self) -> None:
         p = self.gate_probability
@@ -158,6 +165,11 @@ class AssociationConfig:
         if not isinstance(n, int) or isinstance(n, bool) or n < 1:
             raise ConfigError(f"must be an integer >= 1, got {n!r}",
                               key="min_relocation_pairings")
+        k = self.known_gate_probability
+        if (not isinstance(k, (int, float)) or isinstance(k, bool)
+                or not (k == 0.0 or 0.0 < float(k) < 1.0)):
+            raise ConfigError(f"must be 0 (off) or a probability in (0, 1), got {k!r}",
+                              key="known_gate_probability")
 
     @classmethod
     def from_mapping(
@@ -207,6 +219,9 @@ class Hypothesis:
             (``AssociationConfig.ambiguity_odds``); they are in ``unpaired`` and ``gated``.
         relocation_refused: measurements whose relocating pairings were too few to keep
             (``AssociationConfig.min_relocation_pairings``); in ``unpaired`` and ``gated``.
+        outliers: measurements that known association paired by label but whose NIS was
+            beyond ``AssociationConfig.known_gate_probability``; in ``unpaired`` and
+            ``gated``.
     """
 
     pairings: tuple[Pairing, ...] = ()
@@ -219,6 +234,7 @@ class Hypothesis:
     fallback: str | None = None
     ambiguous: tuple[int, ...] = ()
     relocation_refused: tuple[int, ...] = ()
+    outliers: tuple[int, ...] = ()
 
     @property
     def n_pairings(self) -> int:

@@ -144,12 +144,25 @@ class KnownAssociation:
     true feature: they are left unpaired and reported in ``gated`` so that they do not
     become features. Labels not in the map are unpaired (new features).
 
+    A real sensor misreads labels now and then (a barcode read off a landmark behind the
+    robot); one such pairing, taken as true, moves the robot by the whole error. With
+    ``config.known_gate_probability`` set, every pairing by label must also pass the
+    individual chi-square gate of that probability (its NIS against the step's prior,
+    dof = measurement size); those that do not are outliers: unpaired, ``gated`` (the
+    label's feature exists, so no second feature is made) and reported in
+    ``Hypothesis.outliers``. :attr:`counts` totals ``paired`` and ``outliers`` over the
+    calls.
+
     Args:
-        config: association parameters (only kept for the record).
+        config: association parameters (``known_gate_probability``; the rest is only
+            kept for the record).
     """
 
     def __init__(self, config: AssociationConfig | None = None):
         self.config = config or AssociationConfig()
+        p = self.config.known_gate_probability
+        self.chi2 = ChiSquareTable(p) if p > 0 else None
+        self.counts = {"paired": 0, "outliers": 0}
 
     def associate(
         self,
@@ -163,15 +176,26 @@ class KnownAssociation:
         by_label = {e.label: e.id for e in ents if e.label is not None}
         pairings: list[Pairing] = []
         unpaired: list[int] = []
+        outliers: list[int] = []
         for i, m in enumerate(measurements):
             fid = by_label.get(m.label) if m.label is not None else None
             if fid is None:
                 unpaired.append(i)
-            else:
-                pairings.append(Pairing(m, fid))
+                continue
+            pairing = Pairing(m, fid)
+            if self.chi2 is not None:
+                d2, dof = joint_nis(ekf, [pairing])
+                if not d2 <= self.chi2(dof):
+                    outliers.append(i)
+                    unpaired.append(i)
+                    continue
+            pairings.append(pairing)
         nis, dof = joint_nis(ekf, pairings)
-        gated = frozenset(i for i in unpaired if measurements[i].label is None)
-        return Hypothesis(tuple(pairings), tuple(unpaired), gated, nis, dof, len(measurements))
+        gated = frozenset(i for i in unpaired if measurements[i].label is None) | set(outliers)
+        self.counts["paired"] += len(pairings)
+        self.counts["outliers"] += len(outliers)
+        return Hypothesis(tuple(pairings), tuple(unpaired), gated, nis, dof, len(measurements),
+                          outliers=tuple(outliers))
 
     def __repr__(self) -> str:
         return f"KnownAssociation({self.config})"

@@ -99,7 +99,8 @@ class ProvisionalConfig:
     one still provisional ``window`` seconds after its creation is removed from the state.
 
     Attributes:
-        min_observations: pairings that confirm a feature (0 disables pruning).
+        min_observations: pairings that confirm a feature (0 disables pruning; no pruning
+            with known association, where a feature is its label's landmark).
         window: seconds a provisional feature has to collect them.
     """
 
@@ -538,7 +539,11 @@ def run_events(
     """
     from cmlkernel.pipeline import make_initializer
 
-    init = ProvisionalInitializer(options.provisional, make_initializer(filter_config))
+    # known association: a feature is its label's landmark, and pruning it unconfirmed
+    # would only throw its information away (the label's next reading maps it anew)
+    provisional = (ProvisionalConfig(0, options.provisional.window)
+                   if filter_config.association == "known" else options.provisional)
+    init = ProvisionalInitializer(provisional, make_initializer(filter_config))
     cml: Cml | None = None
     acc = MotionAccumulator()
     times: list[float] = []
@@ -723,6 +728,9 @@ def base_summary(dataset: Dataset, res: RunResult) -> dict[str, Any]:
         "processing_cpu_s": res.cpu,
         "realtime_factor_cpu": res.duration / res.cpu if res.cpu > 0 else None,
         "reader": res.reader_stats,
+        # known association: pairings by label and those its gate refused as outliers
+        **({"known_association": dict(cml.associator.counts)}
+           if isinstance(getattr(cml.associator, "counts", None), dict) else {}),
     }
 
 

@@ -39,6 +39,10 @@ filter:
     # that runs do not depend on the machine's load (the 0.04 s default was hit on a
     # loaded machine and changed the association, and with it the figures)
     time_budget: 1.0
+    # with `association: known` (the barcodes): 13 readings of dataset 6 carry a barcode
+    # read off another landmark (2.6-3 rad of bearing error); a pairing by barcode beyond
+    # this chi-square gate is an outlier (counted in summary.json, `known_association`)
+    known_gate_probability: 0.999
   initialization: immediate
   initial_sigma_xy: 0.01
   initial_sigma_theta_deg: 1.0
