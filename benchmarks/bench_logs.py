@@ -5,6 +5,7 @@ Usage::
     .venv/bin/python benchmarks/bench_logs.py [--only victoria-park utias carmen urg]
         [--out out/bench_logs] [--max-time S] [--carmen-frontend clusters]
     .venv/bin/python benchmarks/bench_logs.py --carmen-dir DIR [--defects]
+    .venv/bin/python benchmarks/bench_logs.py --utias-known [--robots 1 2 3 4 5]
 
 ``--carmen-dir DIR`` runs every ``*.log.gz`` (and ``*.log``) in ``DIR`` as a CARMEN log
 and tabulates, per log, the ATE and heading RMSE against its corrected poses, the median
@@ -13,6 +14,12 @@ to the wheels or had none), the odometry sources chosen and the health warnings 
 kinds). ``--defects`` adds, for every log, the variants of :mod:`sensors.logs.defects`
 (zeroed stamps, zeroed odometry stamps, a clock jump that sticks at 4.29e9, six-digit
 stamps, no odometry around the largest turn), written to ``--out``.
+
+``--utias-known`` runs each UTIAS robot with the barcodes as the association (the packaged
+configuration with ``filter: {association: known}``) and the smoother's cross-check over
+the same run (``--smoothing-check --no-isam2 --robust cauchy``), and tabulates the
+filter's and the smoother's ATE against Vicon, their ratio, the pairings and the outliers
+the known-association gate refused.
 
 Each run goes through the same code as the ``cml run`` command with the packaged default
 configuration (``sensors/logs/configs/*.yaml``) and writes its outputs to ``--out``; the
@@ -164,6 +171,35 @@ def carmen_suite(folder: Path, out: Path, defects: bool) -> int:
     return 0
 
 
+def utias_known(robots: list[int], out: Path, config: Path | None) -> int:
+    """The filter against the smoother on the UTIAS robots, the barcodes as association."""
+    from cmlkernel.cli import main as cml
+
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = out / "known.yaml"
+    cfg.write_text("filter:\n  association: known\n")
+    print("| robot | filter ATE m | smoother ATE m | ratio | filter landmark err m | "
+          "pairings | outliers | robot NEES median |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in robots:
+        d = out / f"utias-known-robot{r}"
+        argv = ["run", "--dataset", "utias", "--robot", str(r), "--config", str(config or cfg),
+                "--smoothing-check", "--no-isam2", "--robust", "cauchy", "--out", str(d),
+                "--no-progress", "--no-plot"]
+        with threadpool_limits(1):
+            code = cml(argv)
+        if code != 0:
+            print(f"| {r} | failed (exit {code}) |", flush=True)
+            continue
+        s = json.loads((d / "summary.json").read_text())
+        f, m = s["ate_rmse_m"], s["smoothing"]["ate_rmse_m"]
+        ka = s.get("known_association", {})
+        print(f"| {r} | {f:.3f} | {m:.3f} | {f / m:.2f} | {s['landmark_error_median_m']:.3f} | "
+              f"{ka.get('paired', '-')} | {ka.get('outliers', '-')} | "
+              f"{s['robot_nees_median']:.1f} |", flush=True)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--only", nargs="*", default=[d.value for d in Dataset])
@@ -176,7 +212,13 @@ def main(argv: list[str] | None = None) -> int:
                    help="run every *.log.gz in this folder as a CARMEN log and stop")
     p.add_argument("--defects", action="store_true",
                    help="with --carmen-dir: also each log's defect variants")
+    p.add_argument("--utias-known", action="store_true",
+                   help="UTIAS robots with the barcodes as association: filter vs smoother")
+    p.add_argument("--utias-config", type=Path, default=None,
+                   help="with --utias-known: a --config file instead of association: known")
     a = p.parse_args(argv)
+    if a.utias_known:
+        return utias_known(a.robots, a.out, a.utias_config)
     if a.carmen_dir is not None:
         return carmen_suite(a.carmen_dir, a.out, a.defects)
     from sensors.logs.common import resolve_data_dir
