@@ -15,7 +15,7 @@ from cmlkernel.types import GroundTruth, Odometry
 from sensors.laser import Scan
 from sensors.logs import defects as D
 from sensors.logs.carmen import CarmenReader
-from sensors.logs.common import resolve_data_dir
+from sensors.logs.common import Reason, resolve_data_dir
 from sensors.logs.health import HealthConfig, repair_clock, stamp_resolution
 
 FIX = Path(__file__).parent / "fixtures" / "logs" / "carmen"
@@ -206,3 +206,114 @@ def test_a_turn_without_odometry_is_matched_from_the_scans(tmp_path, aces):
         assert good is search, (search, err, so.counts)
         if search:
             assert so.counts["global_search"] >= j - i
+
+
+# ----------------------------------------------------------------------------- more defect kinds
+def _chain(events, cfg=None):
+    """The scan odometry chain over a stream: the composed pose at each scan and the
+    counts of the increments' sources."""
+    from cmlkernel import geometry as geo
+    from sensors.logs.command import Dataset, load_run_config
+    from sensors.logs.scan_odometry import ScanOdometry
+
+    so = ScanOdometry(cfg or load_run_config(Dataset.CARMEN).odometry)
+    pose, at_scan, ref = np.zeros(3), [], []
+    for e in so.events(iter(events)):
+        if isinstance(e, Odometry):
+            pose = geo.compose(pose, e.delta)
+        elif isinstance(e, GroundTruth):
+            ref.append(e.pose)
+        elif isinstance(e, Scan):
+            at_scan.append(pose.copy())
+    return np.array(at_scan), np.array(ref), so.counts
+
+
+def test_truncated_log_names_the_cut_line_or_runs_without_it(tmp_path, capsys):
+    lines = D.read_lines(FIX / "small.log")
+    cut = D.truncate(lines, 0.6)
+    assert len(cut) < len(lines) and cut[-1] and cut[-1] not in lines
+    log = D.write_defect(cut, tmp_path / "cut.log")
+    out = tmp_path / "run"
+    code = main(["run", "--dataset", "carmen", str(log), "--out", str(out), "--no-progress",
+                 "--no-plot"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1
+    assert f"cut.log:{len(cut)}" in err[0] and "Traceback" not in err[0]
+    assert not (out / "summary.json").exists()  # nothing left looking complete
+    r = CarmenReader(log, skip_bad_lines=True)
+    ev = list(r.events())
+    whole = [ln for ln in cut[:-1] if ln.startswith(("FLASER", "ROBOTLASER1"))]
+    assert sum(isinstance(e, Scan) for e in ev) == len(whole)
+    assert r.stats[Reason.BAD_LINE] == 1
+
+
+def test_duplicated_block_is_reported_and_the_chain_does_not_move_on_copies(tmp_path, aces):
+    _, lines, _, ev0 = aces
+    dup = D.duplicate_lines(lines, 0.3, 60)
+    copies = len(dup) - len(lines)
+    assert copies == 60
+    n_laser = sum(1 for a, b in zip(dup, dup[1:]) if a == b and a.startswith("FLASER"))
+    assert n_laser >= 1
+    r, ev = _stream(D.write_defect(dup, tmp_path / "dup.log"))
+    t = np.array([e.time for e in ev])
+    assert np.all(np.diff(t) >= 0)
+    assert np.all(np.diff([e.time for e in ev if isinstance(e, Scan)]) > 0)
+    laser = r.health.clocks["laser"]
+    assert laser.duplicates == n_laser and "laser:duplicates" in r.health.kinds()
+    assert r.health.clocks["odometry"].duplicates >= 1 and "odometry:duplicates" in r.health.kinds()
+    assert r.health.trusted
+    # the chain: the end pose over the whole log equals the sound log's chain within
+    # a few centimetres (a copy of a scan matches its original at no motion)
+    p0, g0, _ = _chain(ev0)
+    p1, g1, _ = _chain(ev)
+    assert len(p1) == len(p0) + n_laser
+    np.testing.assert_allclose(p1[-1, :2], p0[-1, :2], atol=0.05)
+    assert abs(np.angle(np.exp(1j * (p1[-1, 2] - p0[-1, 2])))) < np.deg2rad(1.0)
+
+
+def test_dropped_scans_leave_a_reported_gap_bridged_by_the_chain(tmp_path, aces):
+    from cmlkernel import geometry as geo
+
+    _, lines, _, ev0 = aces
+    gone = D.drop_scans(lines, 0.4, 20)
+    assert len(lines) - len(gone) == 20
+    r, ev = _stream(D.write_defect(gone, tmp_path / "gone.log"))
+    n0 = sum(isinstance(e, Scan) for e in ev0)
+    assert sum(isinstance(e, Scan) for e in ev) == n0 - 20
+    laser = r.health.clocks["laser"]
+    assert laser.gaps >= 1 and laser.max_gap_s > 10 * laser.period_s
+    assert "laser:gaps" in r.health.kinds() and r.health.trusted
+    # across the gap (about 77 s, 19 m and 50 deg on ACES): the chain's increment into the
+    # first scan after it is as good as the wheels' (which are all there is to bridge it)
+    p, g, counts = _chain(ev)
+    wheel, w = np.zeros(3), []
+    for e in ev:
+        if isinstance(e, Odometry):
+            wheel = geo.compose(wheel, e.delta)
+        elif isinstance(e, Scan):
+            w.append(wheel.copy())
+    t = np.array([e.time for e in ev if isinstance(e, Scan)])
+    k = int(np.argmax(np.diff(t))) + 1  # first scan after the gap
+    ref = geo.relative(g[k - 1], g[k])
+    assert np.hypot(ref[0], ref[1]) > 5.0  # the robot moved across the gap
+    err = geo.pose_difference(geo.relative(p[k - 1], p[k]), ref)
+    err_w = geo.pose_difference(geo.relative(w[k - 1], w[k]), ref)
+    assert np.hypot(err[0], err[1]) <= np.hypot(err_w[0], err_w[1]) + 0.05, (err, err_w)
+    assert abs(err[2]) <= abs(err_w[2]) + np.deg2rad(1.0), (err, err_w)
+    assert counts["source:icp"] > 400  # the rest of the log is matched as before
+
+
+def test_blind_scans_fall_back_to_the_wheels(tmp_path, aces):
+    _, lines, _, ev0 = aces
+    blind = D.max_range_scans(lines, 0.5, 5)
+    r, ev = _stream(D.write_defect(blind, tmp_path / "blind.log"))
+    scans = [e for e in ev if isinstance(e, Scan)]
+    assert len(scans) == sum(isinstance(e, Scan) for e in ev0)
+    cfg = r.config.max_range
+    n_blind = sum(1 for s in scans if not np.any(np.asarray(s.ranges) < cfg))
+    assert n_blind == 5
+    _, _, c0 = _chain(ev0)
+    p, g, c1 = _chain(ev)
+    extra = c1["source:wheel"] - c0["source:wheel"]
+    assert 5 <= extra <= 7, (c0, c1)  # into each blind scan and into the one after them
+    assert np.all(np.isfinite(p))

@@ -10,7 +10,15 @@ defect that real logs show (see :mod:`sensors.logs.health`):
 * :func:`coarse_times` -- the stamps as epoch seconds printed with six significant digits
   (``1.13486e+09``);
 * :func:`drop_odometry` -- no odometry for the scan intervals around the largest turn of
-  the reference poses, ``seconds`` long at least.
+  the reference poses, ``seconds`` long at least;
+* :func:`truncate` -- the log cut off in the middle of a line (a logger killed, a copy
+  interrupted);
+* :func:`duplicate_lines` -- a block of data lines written twice (a logger's buffer
+  flushed again);
+* :func:`drop_scans` -- the laser lines of a span of the log missing, the odometry kept (a
+  scanner that stopped for a while);
+* :func:`max_range_scans` -- scans whose every beam reads the scanner's maximum range (a
+  blinded or disconnected scanner that still reports).
 
 :func:`write_defect` writes one to a file. Stamps are the third token from the end (ipc)
 and the last (logger) of every data line.
@@ -147,6 +155,58 @@ def drop_odometry(lines: Sequence[str], seconds: float = 3.0) -> tuple[Lines, fl
             prev_laser = False
         out.append(ln)
     return out, turn
+
+
+def _laser_indices(lines: Sequence[str]) -> list[int]:
+    return [k for k, ln in enumerate(lines) if ln.split()[:1] and ln.split()[0] in LASER_MESSAGES]
+
+
+def truncate(lines: Sequence[str], fraction: float = 0.5) -> Lines:
+    """The first ``fraction`` of the lines, the last of them a laser line cut after half
+    of its characters (no line end)."""
+    lasers = [k for k in _laser_indices(lines) if k >= fraction * len(lines)]
+    k = lasers[0] if lasers else len(lines) - 1
+    return [*lines[:k], lines[k][: len(lines[k]) // 2]]
+
+
+def duplicate_lines(lines: Sequence[str], start: float = 0.3, count: int = 60) -> Lines:
+    """Every data line of a block of ``count`` data lines from ``start`` (fraction of the
+    lines) written twice, each copy right after its original."""
+    out: Lines = []
+    first = int(start * len(lines))
+    done = 0
+    for k, ln in enumerate(lines):
+        out.append(ln)
+        if k >= first and done < count and _stamped(ln):
+            out.append(ln)
+            done += 1
+    return out
+
+
+def drop_scans(lines: Sequence[str], start: float = 0.4, scans: int = 20) -> Lines:
+    """Remove ``scans`` successive laser lines from the first one at ``start`` (fraction of
+    the lines) on; the odometry lines stay."""
+    lasers = [k for k in _laser_indices(lines) if k >= start * len(lines)][:scans]
+    gone = set(lasers)
+    return [ln for k, ln in enumerate(lines) if k not in gone]
+
+
+def max_range_scans(lines: Sequence[str], start: float = 0.5, scans: int = 5,
+                    max_range: float = 81.91) -> Lines:
+    """Set every beam of ``scans`` successive ``FLASER`` / ``RLASER`` lines from ``start``
+    (fraction of the lines) on to ``max_range`` (m; the SICK LMS's no-return reading is
+    81.91 m, beyond the reader's default 50 m limit)."""
+    chosen = set([k for k in _laser_indices(lines)
+                  if k >= start * len(lines) and lines[k].split()[0] != "ROBOTLASER1"][:scans])
+    out: Lines = []
+    for k, ln in enumerate(lines):
+        if k in chosen:
+            tk = ln.split()
+            n = int(tk[1])
+            tk[2:2 + n] = [f"{max_range:g}"] * n
+            ln = " ".join(tk)
+        out.append(ln)
+    return out
 
 
 def write_defect(lines: Sequence[str], path: str | os.PathLike[str]) -> Path:
