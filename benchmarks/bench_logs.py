@@ -13,7 +13,9 @@ robot NEES, the relative pose errors, the scan-match refusals (increments that f
 to the wheels or had none), the odometry sources chosen and the health warnings (their
 kinds). ``--defects`` adds, for every log, the variants of :mod:`sensors.logs.defects`
 (zeroed stamps, zeroed odometry stamps, a clock jump that sticks at 4.29e9, six-digit
-stamps, no odometry around the largest turn), written to ``--out``.
+stamps, no odometry around the largest turn, the log cut off mid-line, a block of
+lines written twice, 20 scans missing, 5 scans reading the maximum range everywhere),
+written to ``--out``.
 
 ``--utias-known`` runs each UTIAS robot with the barcodes as the association (the packaged
 configuration with ``filter: {association: known}``) and the smoother's cross-check over
@@ -156,7 +158,11 @@ def carmen_suite(folder: Path, out: Path, defects: bool) -> int:
                                  ("zero-odometry-times", D.zero_odometry_times(lines)),
                                  ("clock-jump", D.clock_jump(lines)),
                                  ("six-digit-times", D.coarse_times(lines)),
-                                 (f"no-odometry-{math.degrees(turn):.0f}deg-turn", gap)):
+                                 (f"no-odometry-{math.degrees(turn):.0f}deg-turn", gap),
+                                 ("cut-mid-line", D.truncate(lines)),
+                                 ("60-lines-twice", D.duplicate_lines(lines)),
+                                 ("20-scans-missing", D.drop_scans(lines)),
+                                 ("5-blind-scans", D.max_range_scans(lines))):
                 runs.append((f"{name} {tag}", D.write_defect(mutated, d / f"{name}-{tag}.log")))
     print("| log | ATE m | heading deg | NEES median | RPE m | RPE deg | refused | "
           "odometry sources | clock | warning kinds |")
