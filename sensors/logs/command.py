@@ -112,7 +112,8 @@ class ProvisionalConfig:
     one still provisional ``window`` seconds after its creation is removed from the state.
 
     Attributes:
-        min_observations: pairings that confirm a feature (0 disables pruning).
+        min_observations: pairings that confirm a feature (0 disables pruning; no pruning
+            with known association, where a feature is its label's landmark).
         window: seconds a provisional feature has to collect them.
     """
 
@@ -420,9 +421,13 @@ def run_events(
     """
     from cmlkernel.pipeline import make_initializer
 
+    # known association: a feature is its label's landmark, and pruning it unconfirmed
+    # would only throw its information away (the label's next reading maps it anew)
+    provisional = (ProvisionalConfig(0, options.provisional.window)
+                   if filter_config.association == "known" else options.provisional)
     init: Any = make_initializer(filter_config)
-    if options.provisional.min_observations > 0:
-        init = ProvisionalInitializer(options.provisional, init)
+    if provisional.min_observations > 0:
+        init = ProvisionalInitializer(provisional, init)
 
     def make(pose: Array | None) -> Cml:
         cml = Cml(filter_config, pose if pose is not None else initial_pose,
@@ -484,6 +489,9 @@ def base_summary(dataset: str | DatasetSpec, res: RunResult) -> dict[str, Any]:
         "processing_cpu_s": res.cpu,
         "realtime_factor_cpu": res.duration / res.cpu if res.cpu > 0 else None,
         "reader": res.reader_stats,
+        # known association: pairings by label and those its gate refused as outliers
+        **({"known_association": dict(cml.associator.counts)}
+           if isinstance(getattr(cml.associator, "counts", None), dict) else {}),
     }
 
 
