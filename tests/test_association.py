@@ -363,8 +363,9 @@ def test_simulation_records_each_pairing_and_whether_it_was_true(tmp_path):
     outcomes = [p.true for s in record.steps for p in s.pairings]
     counts = res.association
     assert len(outcomes) == counts.true_pairings + counts.false_pairings > 50
-    assert outcomes.count(True) == counts.true_pairings
-    assert outcomes.count(False) + outcomes.count(None) == counts.false_pairings
+    # the record marks each pairing against the label its feature was created with
+    assert outcomes.count(True) == counts.label_true_pairings
+    assert outcomes.count(False) + outcomes.count(None) == counts.label_false_pairings
     assert counts.false_pairings > 0  # nearest neighbour with clutter and close pairs
     state = res.cml.state
     for s in record.steps:

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable
+from collections import Counter
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, cast
 
@@ -68,31 +69,52 @@ def initializer_summary(cml: Cml) -> dict[str, Any]:
 class AssociationCounts:
     """Association outcomes scored against simulation labels.
 
-    A pairing is true when the measurement's label and the feature's denote the same true
-    feature: the same label, or labels whose true states (:func:`true_feature_state`) of
-    the feature's type coincide -- collinear wall edges are one infinite line, so a line
-    feature made from one door recess's back wall is rightly paired with the returns from
-    the next. ``world`` None compares labels only.
+    Measurement labels name true features: the same label, or labels whose true states
+    (:func:`true_feature_state`) of the feature's type coincide -- collinear wall edges
+    are one infinite line, so a line feature made from one door recess's back wall is
+    rightly paired with the returns from the next. ``world`` None compares labels only.
 
-    The association's pairings are counted in ``true_pairings`` / ``false_pairings``; the
-    buffered measurements a delayed initializer pairs with each new feature, in
-    ``batch_true_pairings`` / ``batch_false_pairings``. Returns JCBB left unpaired because
-    a rival hypothesis explained them nearly as well are counted in ``ambiguous_refused``,
-    lone relocating pairings it refused in ``relocation_refused``.
+    A mapped feature *represents* the true feature most of its support comes from: the
+    label it was created with counts once, every measurement paired with it (by the
+    association or a delayed initializer's batch) once; clutter (no label) counts as
+    support for no true feature. Ties go to the label it was created with. A feature
+    created from one landmark's return that every later scan pairs with its cluster mate
+    represents the mate: the pairings that moved it there are the false ones, not the
+    many that keep it there. When several features that existed at the same time
+    represent one true feature, the one with most support for it is the true feature's,
+    the others are *duplicates* (a doubled map).
+
+    A pairing is true when its measurement's label names the true feature its feature
+    represents and that feature is not a duplicate; pairings with a duplicate are false
+    and also counted in ``duplicate_pairings``; pairings with a feature that represents
+    nothing (born from clutter and confirmed by clutter) are false. The association's
+    pairings are scored in ``true_pairings`` / ``false_pairings``, the buffered
+    measurements a delayed initializer pairs with each new feature in
+    ``batch_true_pairings`` / ``batch_false_pairings``; all four are scored at the end of
+    the run, over its whole support. ``label_false_pairings`` counts the association's
+    pairings whose measurement label differs from the label the feature was created with
+    (what a run's record marks per pairing). Returns JCBB left unpaired because a rival
+    hypothesis explained them nearly as well are counted in ``ambiguous_refused``, lone
+    relocating pairings it refused in ``relocation_refused``.
     """
 
-    true_pairings: int = 0
-    false_pairings: int = 0
+    label_true_pairings: int = 0
+    label_false_pairings: int = 0
     missed_pairings: int = 0
     spurious_as_features: int = 0
     budget_hits: int = 0
-    batch_true_pairings: int = 0
-    batch_false_pairings: int = 0
     ambiguous_refused: int = 0
     relocation_refused: int = 0
     world: World | None = field(default=None, repr=False, compare=False)
     _keys: dict[tuple[str, int], object] = field(default_factory=dict, repr=False,
                                                  compare=False)
+    #: (feature id, key of the measurement's true feature or None, from a batch)
+    _support: list[tuple[int, object, bool]] = field(default_factory=list, repr=False,
+                                                     compare=False)
+    #: feature id -> (key of the label it was created with or None, first step, last step)
+    _life: dict[int, list[Any]] = field(default_factory=dict, repr=False, compare=False)
+    _scored: tuple[int, dict[str, Any]] | None = field(default=None, repr=False,
+                                                        compare=False)
 
     def feature_key(self, ftype: str, label: int) -> object:
         """What identifies the true feature of type ``ftype`` labelled ``label``: its true
@@ -115,20 +137,39 @@ class AssociationCounts:
         remove a feature it paired, e.g. a sonar front end's free-space rule)."""
         return {e.id: (e.ftype or "", e.label) for e in cml.state.features()}
 
+    def _key(self, ftype: str, label: int | None) -> object:
+        return None if label is None else self.feature_key(ftype, label)
+
+    def _seen(self, fid: int, ftype: str, label: int | None, step: int) -> None:
+        life = self._life.get(fid)
+        if life is None:
+            self._life[fid] = [self._key(ftype, label), step, step]
+        else:
+            life[2] = max(life[2], step)
+
     def add(self, cml: Cml, report: StepReport, measurements: list[Measurement],
             mapped_before: dict[int, tuple[str, int | None]]) -> None:
+        step = int(report.step)
+        for fid, (ft, lab) in mapped_before.items():
+            self._seen(fid, ft, lab, step)
+        for fid in report.new_features:
+            ent = cml.state.entity(fid)
+            self._seen(fid, ent.ftype or "", ent.label, step)
         paired = set()
         for p in report.pairings:
-            ok = self._true(cml, p, mapped_before)
-            self.true_pairings += ok
-            self.false_pairings += not ok
+            ft, lab = self._feature(cml, p, mapped_before)
+            self._seen(p.feature_id, ft, lab, step)
+            mkey = self._key(ft, p.measurement.label)
+            self._support.append((p.feature_id, mkey, False))
+            ok = mkey is not None and mkey == self._key(ft, lab)
+            self.label_true_pairings += ok
+            self.label_false_pairings += not ok
             paired.add(id(p.measurement))
         for p in report.batch_pairings:
             if p.feature_id not in cml.state:  # a new feature removed in the same step
                 continue
-            ok = self._true(cml, p, mapped_before)
-            self.batch_true_pairings += ok
-            self.batch_false_pairings += not ok
+            ft, _ = self._feature(cml, p, mapped_before)
+            self._support.append((p.feature_id, self._key(ft, p.measurement.label), True))
         keys = {(ft, self.feature_key(ft, lab)) for ft, lab in mapped_before.values()
                 if lab is not None}
         types = {ft for ft, _ in keys}
@@ -144,19 +185,100 @@ class AssociationCounts:
         self.ambiguous_refused += len(getattr(report.hypothesis, "ambiguous", ()))
         self.relocation_refused += len(getattr(report.hypothesis, "relocation_refused", ()))
 
-    def _true(self, cml: Cml, p: Pairing, mapped_before: dict[int, tuple[str, int | None]]
-              ) -> bool:
+    def _feature(self, cml: Cml, p: Pairing, mapped_before: dict[int, tuple[str, int | None]]
+                 ) -> tuple[str, int | None]:
         if p.feature_id in cml.state:
             ent = cml.state.entity(p.feature_id)
-            ft, lab = ent.ftype or "", ent.label
-        else:
-            ft, lab = mapped_before[p.feature_id]
-        return (p.measurement.label is not None and lab is not None
-                and self.feature_key(ft, p.measurement.label) == self.feature_key(ft, lab))
+            return ent.ftype or "", ent.label
+        return mapped_before[p.feature_id]
+
+    # ---- scoring over the whole run ----------------------------------------------------
+    def _score(self) -> dict[str, Any]:
+        if self._scored is not None and self._scored[0] == len(self._support):
+            return self._scored[1]
+        votes: dict[int, Counter[object]] = {}
+        for fid, life in self._life.items():
+            votes[fid] = Counter({life[0]: 1})  # first: wins ties
+        for fid, mkey, _ in self._support:
+            votes.setdefault(fid, Counter())[mkey] += 1
+        identity = {fid: c.most_common(1)[0][0] for fid, c in votes.items()}
+        by_key: dict[object, list[int]] = {}
+        for fid, key in identity.items():
+            if key is not None:
+                by_key.setdefault(key, []).append(fid)
+        duplicate: set[int] = set()
+        for key, fids in by_key.items():
+            if len(fids) < 2:
+                continue
+            fids.sort(key=lambda f: (-votes[f][key], self._life.get(f, [None, 0])[1]))
+            kept: list[int] = []
+            for f in fids:  # a later feature of a true feature already mapped then
+                if any(self._overlap(f, g) for g in kept):
+                    duplicate.add(f)
+                else:
+                    kept.append(f)
+        counts = Counter()
+        for fid, mkey, batch in self._support:
+            ok = mkey is not None and mkey == identity.get(fid) and fid not in duplicate
+            counts[("batch_" if batch else "") + ("true" if ok else "false")] += 1
+            if not batch and mkey is not None and mkey == identity.get(fid) and not ok:
+                counts["duplicate"] += 1
+        out = {"identity": identity, "duplicate": duplicate, "counts": counts}
+        self._scored = (len(self._support), out)
+        return out
+
+    def _overlap(self, a: int, b: int) -> bool:
+        la, lb = self._life.get(a), self._life.get(b)
+        if la is None or lb is None:
+            return True
+        return bool(la[1] <= lb[2] and lb[1] <= la[2])
+
+    @property
+    def true_pairings(self) -> int:
+        return int(self._score()["counts"]["true"])
+
+    @property
+    def false_pairings(self) -> int:
+        return int(self._score()["counts"]["false"])
+
+    @property
+    def duplicate_pairings(self) -> int:
+        return int(self._score()["counts"]["duplicate"])
+
+    @property
+    def batch_true_pairings(self) -> int:
+        return int(self._score()["counts"]["batch_true"])
+
+    @property
+    def batch_false_pairings(self) -> int:
+        return int(self._score()["counts"]["batch_false"])
+
+    def represents(self, feature_id: int) -> object:
+        """The key (:meth:`feature_key`) of the true feature the mapped feature
+        ``feature_id`` represents over the run, or None (clutter, or never scored)."""
+        return self._score()["identity"].get(feature_id)
+
+    def is_duplicate(self, feature_id: int) -> bool:
+        """Whether the feature ``feature_id`` duplicates another that represents the same
+        true feature at the same time."""
+        return feature_id in self._score()["duplicate"]
+
+    def map_counts(self, features: Sequence[MappedFeature]) -> dict[str, int]:
+        """Of the map ``features``: the true features represented (``mapped_true``), the
+        features that represent none (``spurious``) and the duplicates (``duplicate``); a
+        feature the run never scored (a joined map's own) by the label it carries."""
+        ident = self._score()["identity"]
+        keys = [ident[f.id] if f.id in ident else self._key(f.ftype, f.label)
+                for f in features]
+        return {"mapped_true": len({k for k in keys if k is not None}),
+                "spurious": sum(k is None for k in keys),
+                "duplicate": sum(self.is_duplicate(f.id) for f in features)}
 
     def as_dict(self) -> dict[str, int]:
         """The counts, as ``summary.json``'s ``association`` object."""
         return {"true_pairings": self.true_pairings, "false_pairings": self.false_pairings,
+                "duplicate_pairings": self.duplicate_pairings,
+                "label_false_pairings": self.label_false_pairings,
                 "missed_pairings": self.missed_pairings,
                 "spurious_as_features": self.spurious_as_features,
                 "budget_hits": self.budget_hits,
@@ -205,14 +327,16 @@ class SimulationResult:
         bound = chi2_bound(3, 0.95)
         lm_nees = self.landmark_nees()
         labels_true = {int(l) for l in self.world.landmark_labels()}
-        mapped_true = {f.label for f in self.features if f.label is not None}
+        mapped = self.association.map_counts(self.features)
         out: dict[str, Any] = {
             "scenario": self.scenario.name,
             "seed": self.scenario.seed,
             "steps": int(self.step_ms.size),
             "n_features_true": len(labels_true) + int(self.world.walls.shape[0]),
             "n_features_mapped": len(self.features),
-            "n_features_mapped_true": len(mapped_true),
+            "n_features_mapped_true": mapped["mapped_true"],
+            "n_features_spurious": mapped["spurious"],
+            "n_features_duplicate": mapped["duplicate"],
             "ate_rmse_m": ate_rmse(self.estimate, truth),
             "final_position_error_m": float(np.hypot(*(self.estimate[-1, :2] - truth[-1, :2]))),
             "heading_rmse_rad": heading_rmse(self.estimate, truth),

@@ -131,20 +131,22 @@ def observed_landmarks(world: World, trajectory: Trajectory, scenario: Scenario,
 @dataclass
 class StressRun(ScenarioRun):
     """The run function of the suite: :class:`ScenarioRun`'s arrays plus the map counts
-    (``features_mapped``, ``features_mapped_true``, ``features_spurious``,
-    ``landmarks_observed``) and ``robot_nees_share`` (share of steps whose robot NEES is
-    inside its 95 % bound)."""
+    (``features_mapped``; ``features_mapped_true``, ``features_spurious`` and
+    ``features_duplicate`` by the true feature each represents over the run,
+    :class:`sensors.sim.run.AssociationCounts`; ``landmarks_observed``) and
+    ``robot_nees_share`` (share of steps whose robot NEES is inside its 95 % bound)."""
 
     def __call__(self, task: Task) -> dict[str, Any]:
         res, hook = self.simulate(task)
         out = self.arrays(res, hook)
-        labels = [f.label for f in res.features]
+        mapped = res.association.map_counts(res.features)
         nees = res.robot_nees[1:]
         fin = nees[np.isfinite(nees)]
         out.update(
-            features_mapped=len(labels),
-            features_mapped_true=len({lab for lab in labels if lab is not None}),
-            features_spurious=sum(lab is None for lab in labels),
+            features_mapped=len(res.features),
+            features_mapped_true=mapped["mapped_true"],
+            features_spurious=mapped["spurious"],
+            features_duplicate=mapped["duplicate"],
             landmarks_observed=observed_landmarks(res.world, res.trajectory, res.scenario,
                                                   int(res.step_ms.size)),
             robot_nees_share=float(np.mean(fin <= chi2_bound(3, 0.95))) if fin.size
@@ -197,10 +199,12 @@ def family_scores(family: Family, result: SweepResult) -> dict[str, Any]:
             "features_mapped": int(_f(r["features_mapped"])),
             "features_mapped_true": int(_f(r["features_mapped_true"])),
             "features_spurious": int(_f(r["features_spurious"])),
+            "features_duplicate": int(_f(r.get("features_duplicate", 0))),
             "landmarks_observed": int(observed),
             "mapped_ratio": _f(r["features_mapped"]) / observed if observed else math.nan,
             "true_pairings": int(assoc.get("true_pairings", 0)),
             "false_pairings": int(assoc.get("false_pairings", 0)),
+            "duplicate_pairings": int(assoc.get("duplicate_pairings", 0)),
             "diverged": bool(ate > DIVERGED_ATE_M or not share >= DIVERGED_NEES_SHARE),
         })
     divergences = []
@@ -240,6 +244,8 @@ def family_scores(family: Family, result: SweepResult) -> dict[str, Any]:
         "pairings": tp + fp, "false_pairings": fp,
         "false_pairing_rate": fp / (tp + fp) if tp + fp else 0.0,
         "runs_with_false_pairings": int(sum(p["false_pairings"] > 0 for p in per_seed)),
+        "duplicate_pairings": sum(p["duplicate_pairings"] for p in per_seed),
+        "runs_with_duplicates": int(sum(p["features_duplicate"] > 0 for p in per_seed)),
         "mapped_ratio_min": _nanstat(np.nanmin, ratio),
         "mapped_ratio_median": _nanstat(np.nanmedian, ratio),
         "mapped_ratio_max": _nanstat(np.nanmax, ratio),
