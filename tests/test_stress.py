@@ -71,13 +71,15 @@ def test_observed_landmarks_counts_what_a_sensor_had_in_view():
     assert observed_landmarks(world, traj, sc, 1) < n / 3  # the first scan sees a few
 
 
-def _outcome(variant, index, seed, ate, share, false=0):
+def _outcome(variant, index, seed, ate, share, false=0, duplicate=0, batch_false=0):
     values = {"robot_nees": np.full(5, 3.0), "ate_rmse_m": np.array(ate),
               "robot_nees_share": np.array(share), "features_mapped": np.array(20),
               "features_mapped_true": np.array(19), "features_spurious": np.array(1),
-              "landmarks_observed": np.array(20),
-              "association": np.array([100.0 - false, float(false)]),
-              "association_names": np.array(["true_pairings", "false_pairings"])}
+              "features_duplicate": np.array(duplicate), "landmarks_observed": np.array(20),
+              "association": np.array([100.0 - false, float(false), 10.0 - batch_false,
+                                       float(batch_false)]),
+              "association_names": np.array(["true_pairings", "false_pairings",
+                                             "batch_true_pairings", "batch_false_pairings"])}
     return RunOutcome(Task(variant, index, seed), values)
 
 
@@ -85,13 +87,14 @@ def test_scores_flag_each_divergence_with_its_seed():
     fam = next(f for f in load_families(SHIPPED, ["close_pairs"]))
     outs = [_outcome("standard+jcbb", 0, 11, 0.2, 0.9), _outcome("standard+known", 0, 11, 0.1, 0.9),
             _outcome("ideal+known", 0, 11, 0.1, 0.95),
-            _outcome("standard+jcbb", 1, 12, 1.6, 0.9, false=5),
+            _outcome("standard+jcbb", 1, 12, 1.6, 0.9, false=5, duplicate=2, batch_false=3),
             _outcome("standard+known", 1, 12, 0.2, 0.3), _outcome("ideal+known", 1, 12, 0.1, 0.9)]
     res = SweepResult([o.task for o in outs], outs, len(outs), 0, 1.0, "test")
     s = family_scores(fam, res)
     assert s["false_pairings"] == 5 and s["pairings"] == 200
     assert s["false_pairing_rate"] == pytest.approx(0.025)
-    assert s["runs_with_false_pairings"] == 1
+    assert s["runs_with_false_pairings"] == 1 and s["runs_with_duplicates"] == 1
+    assert s["batch_false_pairings"] == 3 and s["batch_pairings"] == 20
     assert s["mapped_ratio_median"] == pytest.approx(1.0)
     assert s["ate_ratio_median"] == pytest.approx((2.0 + 8.0) / 2)
     assert s["runs_ate_within_1.2x"] == 0.0

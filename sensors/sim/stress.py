@@ -205,6 +205,9 @@ def family_scores(family: Family, result: SweepResult) -> dict[str, Any]:
             "true_pairings": int(assoc.get("true_pairings", 0)),
             "false_pairings": int(assoc.get("false_pairings", 0)),
             "duplicate_pairings": int(assoc.get("duplicate_pairings", 0)),
+            "batch_pairings": int(assoc.get("batch_true_pairings", 0)
+                                  + assoc.get("batch_false_pairings", 0)),
+            "batch_false_pairings": int(assoc.get("batch_false_pairings", 0)),
             "diverged": bool(ate > DIVERGED_ATE_M or not share >= DIVERGED_NEES_SHARE),
         })
     divergences = []
@@ -246,6 +249,8 @@ def family_scores(family: Family, result: SweepResult) -> dict[str, Any]:
         "runs_with_false_pairings": int(sum(p["false_pairings"] > 0 for p in per_seed)),
         "duplicate_pairings": sum(p["duplicate_pairings"] for p in per_seed),
         "runs_with_duplicates": int(sum(p["features_duplicate"] > 0 for p in per_seed)),
+        "batch_pairings": sum(p["batch_pairings"] for p in per_seed),
+        "batch_false_pairings": sum(p["batch_false_pairings"] for p in per_seed),
         "mapped_ratio_min": _nanstat(np.nanmin, ratio),
         "mapped_ratio_median": _nanstat(np.nanmedian, ratio),
         "mapped_ratio_max": _nanstat(np.nanmax, ratio),

@@ -109,7 +109,8 @@ def _g(x: Any, fmt: str = ".3f") -> str:
     return "-" if x is None or not np.isfinite(x) else format(x, fmt)
 
 
-HEADER = ("family", "seeds", "variant", "false pairings (rate)", "mapped / seen (min-max)",
+HEADER = ("family", "seeds", "variant", "false pairings (rate), runs with any",
+          "delayed batch false", "runs with a duplicate", "mapped / seen (min-max)",
           "mapped within 5%", "ATE median (m)", "ATE / known: median, in 1.2x",
           "NEES share median", "diverged", "standard EKF ANEES in (mean)",
           "ideal EKF ANEES in (mean)")
@@ -118,7 +119,10 @@ HEADER = ("family", "seeds", "variant", "false pairings (rate)", "mapped / seen 
 def _cells(r: dict[str, Any]) -> list[str]:
     k, i = r["known"], r["ideal"]
     return [r["family"], str(r["seeds"]), r["variant"],
-            f"{r['false_pairings']} of {r['pairings']} ({_p(r['false_pairing_rate'])})",
+            f"{r['false_pairings']} of {r['pairings']} ({_p(r['false_pairing_rate'])}), "
+            f"{r['runs_with_false_pairings']}",
+            f"{r.get('batch_false_pairings', 0)} of {r.get('batch_pairings', 0)}",
+            str(r.get("runs_with_duplicates", 0)),
             f"{_g(r['mapped_ratio_median'], '.2f')} ({_g(r['mapped_ratio_min'], '.2f')}-"
             f"{_g(r['mapped_ratio_max'], '.2f')})",
             _p(r["runs_mapped_within_5pct"]), _g(r["ate_median_m"]),
@@ -137,7 +141,10 @@ def stress_markdown(meta: dict[str, Any], rows: list[dict[str, Any]]) -> str:
         f"# Stress suite, {meta['date']}", "",
         f"`{meta['command']}`: {meta['seeds']} seeds per family"
         + (f", at most {meta['max_steps']} steps" if meta["max_steps"] else "") + ".",
-        "False pairings: of the family's own association, against the simulation labels. "
+        "False pairings: of the family's own association, against the true feature each "
+        "mapped feature represents over the run (most of its support; a duplicate's "
+        "pairings and a clutter-born feature's are false); delayed batch: the buffered "
+        "measurements a delayed initializer paired with its new features, scored alike. "
         "Mapped / seen: features in the final map per landmark some sensor had in range and "
         "view. ATE / known: the run's ATE over the known-association ATE of the same seed. "
         "NEES share: per run, the share of steps whose robot NEES is inside its 95% bound. "
