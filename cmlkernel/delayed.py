@@ -60,9 +60,11 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
-from collections.abc import Callable, Hashable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Hashable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
 from enum import Enum, unique
+from types import MappingProxyType
 from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
@@ -74,7 +76,7 @@ from cmlkernel.association.base import ChiSquareTable
 from cmlkernel.config import require
 from cmlkernel.ekf import Ekf, Linearization, Linearized, UpdateResult, linearize_pairings
 from cmlkernel.errors import UnknownFeatureTypeError
-from cmlkernel.feature import FeatureType, Initialization, get_feature_type
+from cmlkernel.feature import FeatureType, Initialization
 from cmlkernel.linalg import symmetrized
 from cmlkernel.multiview import (
     Refusal,
@@ -82,11 +84,19 @@ from cmlkernel.multiview import (
     conditioning,
     least_squares_initialization,
 )
-from cmlkernel.state import State
+from cmlkernel.stages import (
+    BatchPairing,
+    Decisions,
+    NewFeature,
+    NewTrajectoryState,
+    Removal,
+    StateReader,
+    StepView,
+)
 from cmlkernel.types import Measurement, Pairing
 
 if TYPE_CHECKING:
-    from cmlkernel.pipeline import Cml, FilterConfig
+    from cmlkernel.pipeline import FilterConfig
 
 Array = NDArray[np.float64]
 
@@ -279,9 +289,23 @@ class Candidate:
     strict: bool = False
 
 
-#: ``source(initializer, cml, fresh_ids) -> candidates``: called each step after the new
-#: measurements were buffered (``fresh_ids``), before the built-in grouping.
-CandidateSource = Callable[["DelayedInitializer", "Cml", Sequence[int]], Iterable[Candidate]]
+@dataclass(frozen=True)
+class BufferView:
+    """The delayed initializer's buffer as a candidate source reads it.
+
+    Attributes:
+        buffer: buffered ids -> :class:`BufferedMeasurement` (read-only mapping).
+        trajectory_states: ids of the trajectory states held for them, oldest first.
+    """
+
+    buffer: Mapping[int, BufferedMeasurement]
+    trajectory_states: tuple[int, ...]
+
+
+#: ``source(view, buffer, fresh_ids) -> candidates``: called each step after the new
+#: measurements were buffered (``fresh_ids``), before the built-in grouping
+#: (:meth:`cmlkernel.stages.FrontEnd.candidates`).
+CandidateSource = Callable[[StepView, BufferView, Sequence[int]], Iterable[Candidate]]
 
 
 @dataclass(frozen=True)
@@ -352,7 +376,7 @@ class _Hypothesis:
     """A feature as it would be added by ``State.add`` (equations 5-6), without adding it:
     its mean, its cross-covariance with the whole state ``(d, n)`` and its covariance."""
 
-    def __init__(self, state: State, init: Initialization,
+    def __init__(self, state: StateReader, init: Initialization,
                  pose_ids: Sequence[int], measurements: Sequence[Measurement]):
         P = state.cov
         d = init.x.size
@@ -401,7 +425,7 @@ class _Support:
         refine: Gauss-Newton steps of the refinement (0: linearize at the first estimate).
     """
 
-    def __init__(self, state: State, ft: FeatureType, hyp: _Hypothesis,
+    def __init__(self, state: StateReader, ft: FeatureType, hyp: _Hypothesis,
                  members: Sequence[BufferedMeasurement], chi2: ChiSquareTable,
                  subset: Sequence[BufferedMeasurement] = (), refine: int = 0):
         self.state = state
@@ -568,7 +592,7 @@ class _Support:
         return acc
 
 
-def _local_eigvals(A: Array, ft: FeatureType, x: Array, state: State,
+def _local_eigvals(A: Array, ft: FeatureType, x: Array, state: StateReader,
                    bs: Sequence[BufferedMeasurement]) -> Array:
     """Eigenvalues (ascending) of a feature's normal matrix ``A`` ``(dim, dim)`` in the
     frame local to the views of ``bs`` (:meth:`FeatureType.conditioning_frame` ``T``:
@@ -580,7 +604,7 @@ def _local_eigvals(A: Array, ft: FeatureType, x: Array, state: State,
     return cast(Array, np.linalg.eigvalsh(symmetrized(A)))
 
 
-def pose_marginal_cost(state: State, ft: FeatureType, bs: Sequence[BufferedMeasurement],
+def pose_marginal_cost(state: StateReader, ft: FeatureType, bs: Sequence[BufferedMeasurement],
                        x: Array, x_ref: Array | None = None) -> float | None:
     """``-2 ln`` likelihood (up to a constant) of the buffered measurements ``bs`` given a
     feature state ``x`` ``(dim,)``, with the uncertainty of the poses they were taken from:
@@ -621,7 +645,7 @@ def pose_marginal_cost(state: State, ft: FeatureType, bs: Sequence[BufferedMeasu
     return _nis(symmetrized(C), r)
 
 
-def robust_fit(state: State, ft: FeatureType, bs: Sequence[BufferedMeasurement], x0: Array,
+def robust_fit(state: StateReader, ft: FeatureType, bs: Sequence[BufferedMeasurement], x0: Array,
                steps: int, huber: float = 2.0, tol: float = 1e-6) -> tuple[Array, float, Array]:
     """Robust (Huber, threshold ``huber`` in whitened units) Gauss-Newton estimate of a
     feature of type ``ft`` from the buffered measurements ``bs``, the poses fixed at their
@@ -696,17 +720,21 @@ class DelayedInitializer:
     Args:
         config: the filter config (its ``delayed`` and ``association`` keys) or a
             :class:`DelayedConfig`.
-        candidate_source: optional :data:`CandidateSource` (e.g. sonar Hough grouping)
-            whose candidates are tried every step before the built-in grouping.
+        candidate_sources: :data:`CandidateSource` objects (e.g. a sonar front end's
+            Hough grouping) whose candidates are tried every step, in order, before the
+            built-in grouping; with ``grouping: auto`` they replace it.
         association: the association method, to resolve ``grouping: auto`` when
             ``config`` is a bare :class:`DelayedConfig` (default ``known``).
 
-    Extension point for other front ends: buffer measurements with
-    :meth:`buffer_measurements` (or let :meth:`initialize` do it), then pass any subset of
-    :attr:`buffer` ids that a perceptual grouping (Hough votes) believes to come from one
-    feature to :meth:`initialize_from_candidates`; it runs the conditioning rule, the
-    disambiguation, the initialization and the batch update, and returns an
-    :class:`InitOutcome`. :meth:`prune` releases the trajectory states nobody needs.
+    Every method that would change the filter state is a generator of decisions
+    (:mod:`cmlkernel.stages`) that the pipeline applies (:meth:`cmlkernel.pipeline.Cml.apply`):
+    :meth:`decide` (the step's stage), :meth:`buffer_measurements` (a trajectory state,
+    evictions) and :meth:`initialize_from_candidates` (the new feature with its batch
+    update). Extension point for other front ends: buffer measurements, then pass any
+    subset of :attr:`buffer` ids that a perceptual grouping (Hough votes) believes to come
+    from one feature to :meth:`initialize_from_candidates`; it runs the conditioning rule,
+    the disambiguation, the initialization and the batch update, and returns an
+    :class:`InitOutcome`. :meth:`prune` names the trajectory states nobody needs.
     """
 
     #: the pipeline passes also the measurements that gate with a feature but were left
@@ -716,7 +744,7 @@ class DelayedInitializer:
     def __init__(
         self,
         config: FilterConfig | DelayedConfig | None = None,
-        candidate_source: CandidateSource | None = None,
+        candidate_sources: Sequence[CandidateSource] = (),
         association: str = "known",
     ):
         if isinstance(config, DelayedConfig) or config is None:
@@ -728,10 +756,12 @@ class DelayedInitializer:
         if cfg.window < 1:
             require(False, "delayed.window", "must be >= 1 with initialization: delayed")
         grouping = cfg.grouping
-        if grouping is Grouping.AUTO:
+        self.candidate_sources = tuple(candidate_sources)
+        if grouping is Grouping.AUTO and self.candidate_sources:
+            grouping = Grouping.EXTERNAL  # the sources group
+        elif grouping is Grouping.AUTO:
             grouping = Grouping.LABEL if association == "known" else Grouping.GEOMETRIC
         self.grouping = grouping
-        self.candidate_source = candidate_source
         self.buffer: dict[int, BufferedMeasurement] = {}
         self.stats = DelayedStats()
         #: buffered ids of the candidates deferred as ambiguous and not initialized yet
@@ -746,37 +776,40 @@ class DelayedInitializer:
         self._chi2 = ChiSquareTable(cfg.batch_gate_probability)
 
     # ---- pipeline stages ---------------------------------------------------------------
-    def initialize(self, cml: Cml, measurements: Sequence[Measurement],
-                   indices: Sequence[int]) -> list[int]:
-        """Buffer the measurements ``indices`` of this step, then initialize every candidate
-        feature that has become well conditioned. Returns the new feature ids."""
-        fresh = self.buffer_measurements(cml, [measurements[i] for i in indices])
+    def decide(self, view: StepView, measurements: Sequence[Measurement],
+               unpaired: Sequence[int], gated: AbstractSet[int] = frozenset()
+               ) -> Decisions[list[int]]:
+        """Buffer the measurements ``unpaired`` of this step -- those that gate with a
+        mapped feature (``gated``) too, since they may come from a new feature -- then
+        initialize every candidate feature that has become well conditioned. Returns the
+        new feature ids."""
+        fresh = yield from self.buffer_measurements(view, [measurements[i] for i in unpaired])
         new: list[int] = []
-        for cand, key in self._candidates(cml, fresh):
-            out = self.initialize_from_candidates(cml, cand.feature_type, cand.buffered_ids,
-                                                  cand.x0, subsets=cand.subsets,
-                                                  strict=cand.strict)
+        for cand, key in self._candidates(view, fresh):
+            out = yield from self.initialize_from_candidates(
+                view, cand.feature_type, cand.buffered_ids, cand.x0, subsets=cand.subsets,
+                strict=cand.strict)
             if out.feature_id is not None:
                 new.append(out.feature_id)
                 if key is not None:
                     self._retry.pop(key, None)
             elif key is not None and out.reason is not Refusal.TOO_FEW:
                 # refused for its geometry: retry once the robot has moved on
-                self._retry[key] = cml.state.robot[:2].copy()
+                self._retry[key] = view.state.robot[:2].copy()
         self._track_sizes()
         return new
 
-    def prune(self, cml: Cml) -> None:
+    def prune(self, view: StepView) -> Removal | None:
         """Release (marginalize) every trajectory state no buffered measurement refers to."""
         idle = [pid for pid, ids in self._by_pose.items() if not ids]
         if not idle:
-            return
-        live = [pid for pid in idle if pid in cml.state]
-        cml.state.remove(*live)
+            return None
+        live = tuple(pid for pid in idle if pid in view.state)
         for pid in idle:
             del self._by_pose[pid]
             del self._pose_step[pid]
         self.stats.trajectory_states_released += len(idle)
+        return Removal(live, "trajectory states released")
 
     # ---- buffering ---------------------------------------------------------------------
     @property
@@ -784,7 +817,12 @@ class DelayedInitializer:
         """Ids of the trajectory states held for buffered measurements, oldest first."""
         return list(self._by_pose)
 
-    def buffer_measurements(self, cml: Cml, measurements: Sequence[Measurement]) -> list[int]:
+    def buffer_view(self) -> BufferView:
+        """The buffer and trajectory states, read-only (what a candidate source reads)."""
+        return BufferView(MappingProxyType(self.buffer), tuple(self._by_pose))
+
+    def buffer_measurements(self, view: StepView, measurements: Sequence[Measurement]
+                            ) -> Decisions[list[int]]:
         """Buffer measurements taken at the robot's current pose; returns their buffered ids.
 
         A trajectory state (a copy of the robot pose) is added for them, unless one was
@@ -794,7 +832,7 @@ class DelayedInitializer:
         keep: list[tuple[Measurement, str]] = []
         for m in measurements:
             try:
-                ft = cml.feature_type_for(m.kind)
+                ft = view.feature_type_for(m.kind)
             except UnknownFeatureTypeError:
                 self.stats.refusals[Refusal.NO_FEATURE_TYPE.value] += 1
                 continue
@@ -804,13 +842,13 @@ class DelayedInitializer:
             keep.append((m, ft.name))
         if not keep:
             return []
-        pid = self._trajectory_state(cml)
+        pid = yield from self._trajectory_state(view)
         if pid is None:
             self.stats.refusals[Refusal.THINNED.value] += len(keep)
             return []
         out = []
         for m, name in keep:
-            b = BufferedMeasurement(self._next, m, pid, cml.step_index, name)
+            b = BufferedMeasurement(self._next, m, pid, view.step, name)
             self._next += 1
             self.buffer[b.id] = b
             self._by_pose[pid].append(b.id)
@@ -823,39 +861,37 @@ class DelayedInitializer:
         self.stats.measurements_buffered += len(out)
         return [i for i in out if i in self.buffer]
 
-    def _trajectory_state(self, cml: Cml) -> int | None:
-        state = cml.state
+    def _trajectory_state(self, view: StepView) -> Decisions[int | None]:
+        state = view.state
         if self._by_pose:
             newest = next(reversed(self._by_pose))
-            if self._pose_step[newest] == cml.step_index:
+            if self._pose_step[newest] == view.step:
                 return newest
             gap = state.robot[:2] - state.x(newest)[:2]
             if float(np.hypot(gap[0], gap[1])) < self.config.min_spacing:
                 return None
         while len(self._by_pose) >= self.config.window:
-            self._evict(cml)
-        pid = state.add_pose_copy(step=cml.step_index, time=cml.time)
-        truth = getattr(cml, "_truth", None)
-        if truth is not None:  # for ideal linearization in simulations
-            state.entity(pid).info["truth"] = np.asarray(truth.pose, dtype=float).copy()
+            yield self._evict()
+        pid = yield NewTrajectoryState()
+        assert pid is not None
         self._by_pose[pid] = []
-        self._pose_step[pid] = cml.step_index
+        self._pose_step[pid] = view.step
         self.stats.trajectory_states_added += 1
         self.stats.trajectory_states_max = max(self.stats.trajectory_states_max,
                                                len(self._by_pose))
         return pid
 
-    def _evict(self, cml: Cml) -> None:
+    def _evict(self) -> Removal:
         if self.config.keep is KeepPolicy.OLDEST:
             victim = next(iter(self._by_pose))
         else:
             victim = min(self._by_pose, key=lambda p: (len(self._by_pose[p]), self._pose_step[p]))
         for bid in list(self._by_pose[victim]):
             self._drop(bid, Refusal.EVICTED)
-        cml.state.remove(victim)
         del self._by_pose[victim]
         del self._pose_step[victim]
         self.stats.trajectory_states_evicted += 1
+        return Removal((victim,), "trajectory state evicted")
 
     def _drop(self, bid: int, reason: Refusal | None) -> None:
         b = self.buffer.pop(bid, None)
@@ -877,15 +913,15 @@ class DelayedInitializer:
         self.stats.buffered_max = max(self.stats.buffered_max, len(self.buffer))
 
     # ---- grouping ----------------------------------------------------------------------
-    def _candidates(self, cml: Cml, fresh: Sequence[int]
-                    ) -> Iterable[tuple[Candidate, tuple[str, Hashable] | None]]:
+    def _candidates(self, view: StepView, fresh: Sequence[int]
+                    ) -> Iterator[tuple[Candidate, tuple[str, Hashable] | None]]:
         """This step's candidates, each with its label-group key (None otherwise)."""
-        if self.candidate_source is not None:
-            for cand in self.candidate_source(self, cml, fresh):
+        for source in self.candidate_sources:
+            for cand in source(view, self.buffer_view(), fresh):
                 yield cand, None
         if self.grouping is Grouping.LABEL:
             seen: set[tuple[str, Hashable]] = set()
-            here = cml.state.robot[:2]
+            here = view.state.robot[:2]
             for bid in fresh:
                 b = self.buffer.get(bid)
                 if b is None:
@@ -900,11 +936,11 @@ class DelayedInitializer:
                 yield Candidate(b.ftype, tuple(self._by_label[key])), key
         elif self.grouping is Grouping.GEOMETRIC:
             for bid in fresh:
-                geo_cand = self._geometric_candidate(cml, bid)
+                geo_cand = self._geometric_candidate(view, bid)
                 if geo_cand is not None:
                     yield geo_cand, None
 
-    def _geometric_candidate(self, cml: Cml, bid: int) -> Candidate | None:
+    def _geometric_candidate(self, view: StepView, bid: int) -> Candidate | None:
         """The buffer of ``bid``'s feature type, with ``bid`` paired with the measurements
         of the ``partner_states`` trajectory states of largest baseline as seeds."""
         a = self.buffer.get(bid)
@@ -914,8 +950,8 @@ class DelayedInitializer:
         if not same:
             return None
         ids = tuple(b.id for b in same) + (a.id,)
-        ft = get_feature_type(a.ftype)
-        state = cml.state
+        ft = view.feature_type(a.ftype)
+        state = view.state
         if ft.initialize(state.x(a.pose_id), a.measurement) is not None:
             return Candidate(ft, ids, subsets=((a.id,),), strict=True)
         here = state.x(a.pose_id)[:2]
@@ -935,14 +971,14 @@ class DelayedInitializer:
     # ---- one candidate -----------------------------------------------------------------
     def initialize_from_candidates(
         self,
-        cml: Cml,
+        view: StepView,
         feature_type: FeatureType | str,
         buffered_ids: Sequence[int],
         x0: Array | None = None,
         *,
         subsets: Sequence[Sequence[int]] | None = None,
         strict: bool = False,
-    ) -> InitOutcome:
+    ) -> Decisions[InitOutcome]:
         """Initialize one feature from a candidate set of buffered measurements.
 
         This is the entry point for perceptual grouping (a sonar Hough hypothesis carries
@@ -954,7 +990,7 @@ class DelayedInitializer:
         grouping the members that failed the test are dropped too, otherwise they stay.
 
         Args:
-            cml: the pipeline (state, EKF, update and add_feature).
+            view: the step's view of the filter.
             feature_type: the type of the new feature (instance or registered name).
             buffered_ids: ids in :attr:`buffer` (unknown ids are ignored).
             x0: optional starting state for least squares (types without a closed form).
@@ -968,16 +1004,17 @@ class DelayedInitializer:
                 the initialization to survive dropping either seed (see :meth:`_choose`).
 
         Returns:
-            the :class:`InitOutcome`.
+            the :class:`InitOutcome` (the generator's value; a feature is added, and
+            batch-updated with, by the :class:`~cmlkernel.stages.NewFeature` it yields).
         """
-        ft = get_feature_type(feature_type) if isinstance(feature_type, str) else feature_type
+        ft = view.feature_type(feature_type) if isinstance(feature_type, str) else feature_type
         cfg = self.config
         members = [self.buffer[i] for i in dict.fromkeys(buffered_ids) if i in self.buffer]
         members.sort(key=lambda b: b.id)
         if len(members) < cfg.min_measurements:
             return InitOutcome(None, Refusal.TOO_FEW)
-        options, reasons = self._options(cml, ft, members, x0, subsets)
-        chosen, reason = self._choose(cml, ft, members, options, reasons, strict)
+        options, reasons = self._options(view, ft, members, x0, subsets)
+        chosen, reason = self._choose(view, ft, members, options, reasons, strict)
         tested = sum(o.sup is not None for o in options)
         ids = {b.id for b in members}
         if chosen is None:
@@ -991,11 +1028,11 @@ class DelayedInitializer:
         if ids & self._deferred:
             self.stats.ambiguities_resolved += 1
             self._deferred -= ids
-        return self._commit(cml, ft, chosen)
+        return (yield from self._commit(view, ft, chosen))
 
     # ---- options: initializing subsets and their solutions ------------------------------
     def _options(
-        self, cml: Cml, ft: FeatureType, members: list[BufferedMeasurement],
+        self, cml: StepView, ft: FeatureType, members: list[BufferedMeasurement],
         x0: Array | None, subsets: Sequence[Sequence[int]] | None,
     ) -> tuple[list[_Option], Counter[Refusal]]:
         cfg = self.config
@@ -1058,7 +1095,7 @@ class DelayedInitializer:
         return options, reasons
 
     def _solve(
-        self, cml: Cml, ft: FeatureType, sub: tuple[BufferedMeasurement, ...],
+        self, cml: StepView, ft: FeatureType, sub: tuple[BufferedMeasurement, ...],
         x0: Array | None, least_squares: bool = False,
     ) -> tuple[Sequence[Initialization], InitMethod]:
         """Solutions of one subset and the :class:`InitMethod` (``NONE``: no closed form;
@@ -1086,7 +1123,7 @@ class DelayedInitializer:
                 break
         return last, InitMethod.LEAST_SQUARES
 
-    def _guesses(self, cml: Cml, ft: FeatureType,
+    def _guesses(self, cml: StepView, ft: FeatureType,
                  sub: tuple[BufferedMeasurement, ...]) -> list[Array]:
         """Starting states for least squares: one-measurement inversions of members, else
         the closed-form solutions of the first pair of members from two poses."""
@@ -1105,7 +1142,7 @@ class DelayedInitializer:
         return []
 
     @staticmethod
-    def _sensor_xys(state: State, members: Sequence[BufferedMeasurement]) -> Array:
+    def _sensor_xys(state: StateReader, members: Sequence[BufferedMeasurement]) -> Array:
         """World sensor positions ``(k, 2)`` of buffered measurements (current estimates)."""
         off = np.array([state.entity(b.pose_id).offset for b in members])
         poses = state.mean[off[:, None] + np.arange(3)]
@@ -1116,7 +1153,7 @@ class DelayedInitializer:
 
     # ---- choice: support by the other members, disambiguation, conditioning -------------
     def _choose(
-        self, cml: Cml, ft: FeatureType, members: list[BufferedMeasurement],
+        self, cml: StepView, ft: FeatureType, members: list[BufferedMeasurement],
         options: list[_Option], reasons: Counter[Refusal], strict: bool = False,
     ) -> tuple[_Option | None, Refusal | None]:
         """The option to initialize from, or None and the reason.
@@ -1193,7 +1230,7 @@ class DelayedInitializer:
                 return None, Refusal.DUPLICATE
         return choice, None
 
-    def _beats(self, cml: Cml, ft: FeatureType, o: _Option, alt: _Option,
+    def _beats(self, cml: StepView, ft: FeatureType, o: _Option, alt: _Option,
                members: list[BufferedMeasurement]) -> bool:
         """Whether option ``o`` is clearly more likely than the alternative solution ``alt``
         of the same subset: ``alt`` must not explain more members, and both are fitted
@@ -1225,7 +1262,7 @@ class DelayedInitializer:
         costs, meet = cached
         return meet or costs[id(alt)] - costs[id(o)] >= self._chi2(1)
 
-    def _separates(self, cml: Cml, ft: FeatureType, o: _Option, alt: _Option,
+    def _separates(self, cml: StepView, ft: FeatureType, o: _Option, alt: _Option,
                    members: list[BufferedMeasurement]) -> bool:
         """Label grouping (every member comes from the feature): whether option ``o`` is
         clearly more likely than the alternative solution ``alt`` of its subset -- both
@@ -1264,7 +1301,7 @@ class DelayedInitializer:
             return True
         return distinct and costs[id(alt)] - costs[id(o)] >= self._chi2(1)
 
-    def _evaluate(self, cml: Cml, ft: FeatureType, o: _Option,
+    def _evaluate(self, cml: StepView, ft: FeatureType, o: _Option,
                   members: list[BufferedMeasurement]) -> int:
         """Support of an option (its subset plus the members jointly compatible with it)."""
         if o.sup is None:
@@ -1279,7 +1316,7 @@ class DelayedInitializer:
             o.rejected = [b for k, b in enumerate(others) if k not in acc]
         return o.support
 
-    def _duplicate(self, cml: Cml, ft: FeatureType, o: _Option) -> bool:
+    def _duplicate(self, cml: StepView, ft: FeatureType, o: _Option) -> bool:
         """True when the new feature is compatible with a mapped feature of its type (the
         difference inside the chi-square gate of ``dim`` dof, cross-covariances included)."""
         state = cml.state
@@ -1304,15 +1341,15 @@ class DelayedInitializer:
         return bool(np.any(d2 <= self._chi2(d)))
 
     # ---- commit: add the feature, batch update, release ---------------------------------
-    def _commit(self, cml: Cml, ft: FeatureType, o: _Option) -> InitOutcome:
+    def _commit(self, view: StepView, ft: FeatureType, o: _Option) -> Decisions[InitOutcome]:
         accepted = o.accepted or []
         rejected = o.rejected or []
         used = list(o.subset) + accepted
         poses = {b.pose_id for b in used}
         info: dict[str, Any] = {
             "initialization": "delayed",
-            "initialized_step": cml.step_index,
-            "initialized_time": cml.time,
+            "initialized_step": view.step,
+            "initialized_time": view.time,
             "first_seen_step": min(b.step for b in used),
             "n_measurements": len(used),
             "n_poses": len(poses),
@@ -1322,14 +1359,14 @@ class DelayedInitializer:
             "condition": o.condition,
             "method": o.method.value,
         }
-        fid = cml.add_feature(ft, o.init, [b.measurement for b in o.subset],
-                              [b.pose_id for b in o.subset], info=info)
-        if accepted:
-            pairings = [Pairing(b.measurement, fid, b.pose_id) for b in accepted]
-            iters = self.config.batch_iterations
-            start = {fid: o.sup.x_lin} if o.sup is not None else None
-            cml.update(pairings,
-                       ekf_update=lambda ps: iterated_update(cml.ekf, ps, iters, start=start))
+        # the feature (equations 5-6) and one batch update with the accepted members
+        fid = yield NewFeature(
+            ft, o.init, tuple(b.measurement for b in o.subset),
+            tuple(b.pose_id for b in o.subset), info=info,
+            batch=tuple(BatchPairing(b.measurement, b.pose_id) for b in accepted),
+            iterations=self.config.batch_iterations,
+            start=o.sup.x_lin if o.sup is not None else None)
+        assert fid is not None
         for b in used:
             self._drop(b.id, None)
         if self.grouping is Grouping.LABEL:
@@ -1456,16 +1493,12 @@ def iterated_update(ekf: Ekf, pairings: Sequence[Pairing], iterations: int = 5,
 def _linearize_at(ekf: Ekf, pairings: Sequence[Pairing], x_bar: Array, x_i: Array,
                   angle: NDArray[np.bool_]) -> tuple[Linearized, Array]:
     """The linearization of ``pairings`` at ``x_i`` and the iterated-EKF innovation
-    ``z - h(x_i) - H (x_bar - x_i)``; the state mean is ``x_bar`` again on return."""
+    ``z - h(x_i) - H (x_bar - x_i)`` (predicted at ``x_i``; the state is not written)."""
     s = ekf.state
     if x_i is x_bar:
         lin = linearize_pairings(s, pairings)
         return lin, lin.nu
-    s.mean[:] = x_i
-    try:
-        lin = linearize_pairings(s, pairings)
-    finally:
-        s.mean[:] = x_bar
+    lin = linearize_pairings(s, pairings, mean=x_i)
     diff = x_bar[lin.cols] - x_i[lin.cols]
     a = angle[lin.cols]
     diff[a] = geo.wrap_angle(diff[a])

@@ -27,7 +27,7 @@ import numpy as np
 
 from cmlkernel import geometry as geo
 from cmlkernel.config import require
-from cmlkernel.feature import FeatureType, get_feature_type
+from cmlkernel.feature import FeatureType
 from cmlkernel.types import Measurement
 
 if TYPE_CHECKING:
@@ -95,8 +95,8 @@ class FeatureDeletion:
                 by_type.setdefault(str(e.ftype), []).append(e.id)
         chances: set[int] = set()
         robot = state.robot.copy()
-        for name, ids in by_type.items():
-            ft = get_feature_type(name)
+        for ids in by_type.values():
+            ft = state.entity(ids[0]).feature_type()
             if type(ft).in_view is FeatureType.in_view:
                 continue  # the type cannot say what is in view: never a chance
             ents = [state.entity(i) for i in ids]

@@ -23,7 +23,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from enum import Enum, unique
-from typing import Any, cast
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,10 +31,13 @@ from scipy.linalg import blas, cholesky, solve_triangular
 
 from cmlkernel import geometry as geo
 from cmlkernel.errors import CmlError, CovarianceError, ShapeError
-from cmlkernel.feature import FeatureType, get_feature_type
+from cmlkernel.feature import FeatureType
 from cmlkernel.linalg import symmetrized
 from cmlkernel.state import ROBOT_ID, Entity, EntityKind, State
 from cmlkernel.types import Motion, Odometry, Pairing, Velocity
+
+if TYPE_CHECKING:
+    from cmlkernel.stages import StateReader
 
 Array = NDArray[np.float64]
 
@@ -197,7 +200,9 @@ class Ekf:
             raise CmlError(f"no true state for entity {ent.id} ({ent.kind.value})")
         return np.asarray(val, dtype=float)
 
-    def _lin_point(self, ent: Entity) -> Array:
+    def lin_point(self, ent: Entity) -> Array:
+        """Where Jacobians of ``ent`` are evaluated: the estimate (``standard``), the truth
+        (``ideal``) or the first estimate (``fej``; the robot's prior for the robot)."""
         lin = self.linearization
         if lin is Linearization.STANDARD:
             return self.state.x(ent.id)
@@ -210,14 +215,14 @@ class Ekf:
 
     def feature_type(self, ent: Entity) -> FeatureType:
         assert ent.ftype is not None, f"entity {ent.id} is not a feature"
-        return get_feature_type(ent.ftype)
+        return ent.feature_type()
 
     def linearize(self, pairings: Sequence[Pairing]) -> Linearized:
         """Innovations and the block-sparse Jacobian of ``pairings`` at the configured
         linearization point (innovations always at the current estimate); see
         :func:`linearize_pairings`."""
         standard = self.linearization is Linearization.STANDARD
-        return linearize_pairings(self.state, pairings, None if standard else self._lin_point)
+        return linearize_pairings(self.state, pairings, None if standard else self.lin_point)
 
     def innovation_covariance(self, lin: Linearized) -> tuple[Array, Array]:
         """``P H^T`` ``(n, M)`` and ``S = H P H^T + R`` ``(M, M)`` for a linearization."""
@@ -272,8 +277,9 @@ class Ekf:
 
 
 
-def linearize_pairings(state: State, pairings: Sequence[Pairing],
-                       lin_point: Callable[[Entity], Array] | None = None) -> Linearized:
+def linearize_pairings(state: StateReader, pairings: Sequence[Pairing],
+                       lin_point: Callable[[Entity], Array] | None = None,
+                       mean: Array | None = None) -> Linearized:
     """Innovations (at the current estimate) and the block-sparse Jacobian of ``pairings``.
 
     Columns: each pose and feature entity once, in order of first use. Pairings of one
@@ -286,7 +292,10 @@ def linearize_pairings(state: State, pairings: Sequence[Pairing],
         pairings: the pairings ``(measurement, feature_id, pose_id)``.
         lin_point: where to evaluate the Jacobians, per entity (FEJ, ideal); None: at the
             current estimate.
+        mean: the state mean ``(n,)`` to predict at instead of ``state.mean`` (an iterate
+            of the iterated EKF); the state is not written.
     """
+    x_all = state.mean if mean is None else mean
     order: dict[int, int] = {}
     col_parts: list[NDArray[np.intp]] = []
     width = 0
@@ -310,15 +319,15 @@ def linearize_pairings(state: State, pairings: Sequence[Pairing],
     H = np.zeros((M, width))
     nu = np.zeros(M)
     R = np.zeros((M, M))
-    for (ftype, kind, k, _), idx in groups.items():
-        ft = get_feature_type(ftype)
+    for (_, kind, k, _), idx in groups.items():
         fents = [state.entity(pairings[i].feature_id) for i in idx]
+        ft = fents[0].feature_type()
         pents = [pose_of[i] for i in idx]
         meas = [pairings[i].measurement for i in idx]
         sensor = meas[0].sensor
         d = fents[0].dim
-        X = state.mean[np.array([e.offset for e in fents])[:, None] + np.arange(d)]
-        poses = state.mean[np.array([e.offset for e in pents])[:, None] + np.arange(3)]
+        X = x_all[np.array([e.offset for e in fents])[:, None] + np.arange(d)]
+        poses = x_all[np.array([e.offset for e in pents])[:, None] + np.arange(3)]
         est = ft.predict(poses, X, kind, sensor)
         jac = est if lin_point is None else ft.predict(
             np.stack([lin_point(e) for e in pents]), np.stack([lin_point(e) for e in fents]),

@@ -14,12 +14,17 @@ sensor mounting (:meth:`FeatureType.predict`, :meth:`FeatureType.initialize`) ar
 
 Types living outside this package are found through the ``cmlkernel.features`` entry-point
 group, so the kernel never imports a concrete type by name.
+
+The registry holds classes, never shared instances: each pipeline builds its own
+instances from configuration (:class:`FeatureTypes`, from ``filter.feature_types``:
+type name -> options, passed to :meth:`FeatureType.from_options`), and every mapped
+feature keeps the instance that made it (:meth:`cmlkernel.state.Entity.feature_type`).
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Hashable, Sequence
+from collections.abc import Hashable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from enum import Enum
 from importlib import metadata
@@ -29,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cmlkernel import geometry as geo
-from cmlkernel.errors import UnknownFeatureTypeError
+from cmlkernel.errors import ConfigError, UnknownFeatureTypeError
 from cmlkernel.types import Measurement
 
 Array = NDArray[np.float64]
@@ -90,6 +95,21 @@ class FeatureType(ABC):
     measurement_kinds: ClassVar[frozenset[Hashable]]
     state_angles: ClassVar[tuple[int, ...]] = ()
     new_feature_kinds: ClassVar[frozenset[Hashable] | None] = None
+
+    # ---- configuration -----------------------------------------------------------------
+    @classmethod
+    def from_options(cls, options: Mapping[str, object]) -> FeatureType:
+        """An instance configured by ``options`` (the type's entry of
+        ``filter.feature_types``). The default takes no options; a configurable type
+        overrides it (validating every key, :func:`cmlkernel.config.from_mapping`).
+
+        Raises:
+            ConfigError: an unknown or invalid option (its key).
+        """
+        if options:
+            raise ConfigError(f"feature type {cls.name!r} takes no options "
+                              f"(got {', '.join(sorted(map(str, options)))})")
+        return cls()
 
     # ---- sensor-frame model (implemented by each type) ---------------------------------
     @abstractmethod
@@ -274,9 +294,13 @@ class FeatureType(ABC):
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"
 
+    def __deepcopy__(self, memo: dict[int, object]) -> FeatureType:
+        # an instance is configuration, shared by the features it models: copies of a
+        # state (snapshots, joined maps) keep it
+        return self
+
 
 _REGISTRY: dict[str, type[FeatureType]] = {}
-_INSTANCES: dict[str, FeatureType] = {}
 ENTRY_POINT_GROUP = "cmlkernel.features"
 
 F = TypeVar("F", bound=type[FeatureType])
@@ -291,7 +315,6 @@ def register_feature(cls: F) -> F:
     if existing is not None and existing.__qualname__ != cls.__qualname__:
         raise TypeError(f"feature type name {cls.name!r} is already registered by {existing}")
     _REGISTRY[cls.name] = cls
-    _INSTANCES.pop(cls.name, None)
     return cls
 
 
@@ -315,26 +338,34 @@ def feature_types() -> dict[str, type[FeatureType]]:
     return dict(_REGISTRY)
 
 
-def get_feature_type(name: str) -> FeatureType:
-    """The shared instance of the registered feature type ``name``."""
+def feature_class(name: str) -> type[FeatureType]:
+    """The registered feature type class ``name`` (entry-point plug-ins included).
+
+    Raises:
+        UnknownFeatureTypeError: no type of that name is registered.
+    """
     if name not in _REGISTRY:
         _load_entry_points(force=True)
     if name not in _REGISTRY:
         known = ", ".join(sorted(_REGISTRY)) or "none"
         raise UnknownFeatureTypeError(f"unknown feature type {name!r} (registered: {known})")
-    inst = _INSTANCES.get(name)
-    if inst is None:
-        inst = _INSTANCES[name] = _REGISTRY[name]()
-    return inst
+    return _REGISTRY[name]
 
 
-def feature_type_for(kind: Hashable, initializable: bool = True) -> FeatureType:
-    """The registered feature type that new features of measurement ``kind`` get.
+def get_feature_type(name: str) -> FeatureType:
+    """A new instance of the registered feature type ``name`` with its default options
+    (a pipeline's configured instances come from its :class:`FeatureTypes`)."""
+    return feature_class(name)()
+
+
+def default_feature_type(kind: Hashable) -> str:
+    """The name of the registered feature type that new features of measurement ``kind``
+    get when the configuration names none.
 
     The default is declared, never taken from the order of registration: the one type whose
     :attr:`FeatureType.new_feature_kinds` names ``kind``; else, among the types that leave
     ``new_feature_kinds`` unset, the one type explaining ``kind``. Several candidates are
-    an error asking for a choice (``filter.feature_types: {kind: name}``).
+    an error asking for a choice (``filter.new_features: {kind: name}``).
     """
     types_ = feature_types()
     declared = [n for n, c in types_.items()
@@ -343,12 +374,84 @@ def feature_type_for(kind: Hashable, initializable: bool = True) -> FeatureType:
                if c.new_feature_kinds is None and kind in c.measurement_kinds]
     for names in (declared, implied):
         if len(names) == 1:
-            return get_feature_type(names[0])
+            return names[0]
         if len(names) > 1:
             key = kind.value if isinstance(kind, Enum) else kind
             raise UnknownFeatureTypeError(
                 f"several feature types explain measurements of kind {key!r} "
-                f"({', '.join(sorted(names))}): choose one with filter.feature_types: "
+                f"({', '.join(sorted(names))}): choose one with filter.new_features: "
                 f"{{{key}: NAME}}")
     raise UnknownFeatureTypeError(
         f"no registered feature type makes new features of kind {kind!r}")
+
+
+def feature_type_for(kind: Hashable, initializable: bool = True) -> FeatureType:
+    """A new default-options instance of :func:`default_feature_type` for ``kind``."""
+    return get_feature_type(default_feature_type(kind))
+
+
+def _kind_key(kind: Hashable) -> str:
+    return str(kind.value) if isinstance(kind, Enum) else str(kind)
+
+
+class FeatureTypes:
+    """The feature-type instances of one pipeline, built from configuration.
+
+    Args:
+        options: type name -> options (``filter.feature_types``), given to
+            :meth:`FeatureType.from_options`; types not named get their defaults.
+        new_features: measurement kind -> the type name new features of that kind get
+            (``filter.new_features``; default :func:`default_feature_type`).
+        key: the configuration key the two come from, for error messages.
+
+    Every named type and option is checked at construction; an instance is built once
+    per pipeline, on first use, and shared by every feature it maps.
+
+    Raises:
+        ConfigError: an unknown type name or option (its key path).
+    """
+
+    def __init__(self, options: Mapping[str, Mapping[str, object] | None] | None = None,
+                 new_features: Mapping[str, str] | None = None, key: str = "filter"):
+        self._key = key
+        self._options = {str(n): dict(o or {}) for n, o in (options or {}).items()}
+        self._new = {str(k): str(v) for k, v in (new_features or {}).items()}
+        self._instances: dict[str, FeatureType] = {}
+        for name in self._options:
+            self.get(name)
+        for kind, name in self._new.items():
+            try:
+                feature_class(name)
+            except UnknownFeatureTypeError as e:
+                raise ConfigError(str(e), f"{key}.new_features.{kind}") from None
+
+    def get(self, name: str) -> FeatureType:
+        """This pipeline's instance of the feature type ``name``."""
+        inst = self._instances.get(name)
+        if inst is not None:
+            return inst
+        path = f"{self._key}.feature_types.{name}"
+        try:
+            cls = feature_class(name)
+        except UnknownFeatureTypeError as e:
+            if name not in self._options:
+                raise
+            raise ConfigError(str(e), path) from None
+        try:
+            inst = cls.from_options(self._options.get(name, {}))
+        except ConfigError as e:
+            raise ConfigError(e.message, f"{path}.{e.key}" if e.key else path) from None
+        self._instances[name] = inst
+        return inst
+
+    def for_kind(self, kind: Hashable) -> FeatureType:
+        """The instance new features of measurement ``kind`` get."""
+        name = self._new.get(_kind_key(kind))
+        return self.get(name if name else default_feature_type(kind))
+
+    def __iter__(self) -> Iterator[FeatureType]:
+        """The instances built so far."""
+        return iter(list(self._instances.values()))
+
+    def __repr__(self) -> str:
+        return f"FeatureTypes({sorted(self._instances)})"

@@ -148,7 +148,6 @@ class LiveView:
         ``cov``, ``extent``); ``scan_xy`` ``(n, 2)`` scan points in the robot frame (m);
         ``truth`` the true pose; ``markers`` ``(M, 3)`` marker estimates, ``links`` index
         pairs between them."""
-        from cmlkernel.feature import get_feature_type
 
         rr, rec = self.rr, self.rec
         rec.set_time("step", sequence=int(step))
@@ -173,7 +172,7 @@ class LiveView:
             rec.log("map/scan", rr.Points2D(world, radii=0.02, colors=[[240, 160, 40]]))
         strips, points, ellipses = [], [], []
         for f in features:
-            geom = get_feature_type(f.ftype).geometry(f.x, f.extent)
+            geom = f.feature_type().geometry(f.x, f.extent)
             if geom.geom_type == "Point":
                 points.append(np.asarray(f.x[:2], dtype=float))
                 ellipses.append(ellipse_points(f.x[:2], f.cov[:2, :2]))

@@ -40,7 +40,6 @@ from cmlkernel import geometry as geo
 from cmlkernel.consistency import chi2_bound
 from cmlkernel.ekf import Ekf, Linearized
 from cmlkernel.errors import CmlError
-from cmlkernel.feature import get_feature_type
 from cmlkernel.linalg import symmetrized
 from cmlkernel.state import ROBOT_ID, Entity, EntityKind, State
 
@@ -108,9 +107,9 @@ def stack(a: State, b: State) -> tuple[State, list[int], list[int]]:
     by_type: dict[str, list[int]] = {}
     for k, e in enumerate(feats_b):
         by_type.setdefault(e.ftype or "", []).append(k)
-    for ftype, ks in by_type.items():
-        ft = get_feature_type(ftype)
+    for ks in by_type.values():
         ents = [feats_b[k] for k in ks]
+        ft = ents[0].feature_type()
         X = np.stack([b.x(e.id) for e in ents])
         Xp, Jpose, Jx = ft.to_parent(ra, X)
         for k, e, xp, jp, jx in zip(ks, ents, Xp, Jpose, Jx, strict=True):
@@ -119,7 +118,7 @@ def stack(a: State, b: State) -> tuple[State, list[int], list[int]]:
             Jp[o : o + e.dim] = jp
             blocks[k] = jx
     for e in feats_b:
-        extents.append(get_feature_type(e.ftype or "").extent_to_parent(ra, e.extent))
+        extents.append(e.feature_type().extent_to_parent(ra, e.extent))
     P = np.empty((n, n))
     PA, PB = a.cov, b.cov
     FA, FB = slice(3, nA), slice(nA, n)
@@ -159,7 +158,8 @@ def stack(a: State, b: State) -> tuple[State, list[int], list[int]]:
 
 
 def _moved(e: Entity, eid: int, offset: int, extent: object) -> Entity:
-    return Entity(eid, e.kind, e.dim, offset, ftype=e.ftype, extent=extent, label=e.label,
+    return Entity(eid, e.kind, e.dim, offset, ftype=e.ftype, type_instance=e.type_instance,
+                  extent=extent, label=e.label,
                   created=e.created, first_estimate=e.first_estimate, info=dict(e.info))
 
 
@@ -213,7 +213,7 @@ def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
     trees = {}
     spacing = []
     for ftype, group in by_type.items():
-        ft = get_feature_type(ftype)
+        ft = group[0].feature_type()
         pos = np.stack([ft.position(s.x(e.id), e.extent) for e in group])
         tr = np.array([np.trace(P[e.slice, e.slice]) for e in group])
         tree = cKDTree(pos)
@@ -224,7 +224,7 @@ def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
         if eb.ftype not in trees:
             continue
         tree, group, sa = trees[eb.ftype or ""]
-        ft = get_feature_type(eb.ftype or "")
+        ft = eb.feature_type()
         g = _gate(eb.dim, probability)
         radius = np.sqrt(g) * (sa + np.sqrt(np.trace(P[eb.slice, eb.slice])))
         cands = []

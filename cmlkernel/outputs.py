@@ -290,7 +290,6 @@ def plot_map(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from cmlkernel.feature import get_feature_type
 
     fig, ax = plt.subplots(figsize=(8, 7))
     if true_segments is not None:
@@ -309,7 +308,7 @@ def plot_map(
                 zorder=3)
     shown = False
     for f in features:
-        ft = get_feature_type(f.ftype)
+        ft = f.feature_type()
         geom = ft.geometry(f.x, f.extent)
         if geom.geom_type == "Point":
             e = ellipse_points(f.x[:2], f.cov[:2, :2])

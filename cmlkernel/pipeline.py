@@ -9,10 +9,11 @@ kind comes from the registry.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Hashable, Sequence
+from collections.abc import Hashable, Mapping, Sequence
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
 from enum import Enum, unique
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeVar, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -21,10 +22,11 @@ from cmlkernel import association
 from cmlkernel import geometry as geo
 from cmlkernel.association import AssociationConfig
 from cmlkernel.config import require
-from cmlkernel.delayed import DelayedConfig
+from cmlkernel.delayed import DelayedConfig, iterated_update
 from cmlkernel.deletion import DeletionConfig, FeatureDeletion
 from cmlkernel.ekf import Ekf, Linearization, UpdateResult, motion_increment
-from cmlkernel.feature import FeatureType, Initialization, feature_type_for, get_feature_type
+from cmlkernel.errors import ConfigError
+from cmlkernel.feature import FeatureType, FeatureTypes, Initialization, get_feature_type
 from cmlkernel.health import check_health
 from cmlkernel.record import (
     RecordedFeature,
@@ -34,12 +36,28 @@ from cmlkernel.record import (
     RunRecord,
     StepRecord,
 )
+from cmlkernel.stages import (
+    Associator,
+    Decision,
+    Decisions,
+    FrontEnd,
+    Initializer,
+    NewFeature,
+    NewTrajectoryState,
+    Removal,
+    StepView,
+)
+from cmlkernel.stages import StepTruth as StepTruth  # where it was first defined
 from cmlkernel.state import ROBOT_ID, Entity, EntityKind, State
 from cmlkernel.submaps import LocalMaps, SubmapConfig
 from cmlkernel.transient import TransientConfig, confirming
-from cmlkernel.types import Measurement, MeasurementKind, Motion, Pairing
+from cmlkernel.types import Measurement, Motion, Pairing
+
+if TYPE_CHECKING:
+    from cmlkernel.delayed import CandidateSource
 
 Array = NDArray[np.float64]
+R = TypeVar("R")
 
 
 @unique
@@ -59,8 +77,13 @@ class FilterConfig:
             :class:`~cmlkernel.association.AssociationConfig`).
         initialization: ``immediate`` or ``delayed``.
         joseph: Joseph-form covariance update.
-        feature_types: measurement kind -> feature type name for new features (default:
-            the first registered type that explains the kind).
+        feature_types: feature type name -> its options (``{line: {overlap_tolerance:
+            0.3}, region: {gate: {lambda_th: 0.06}}}``; :meth:`FeatureType.from_options`);
+            every pipeline builds its own instances from them
+            (:class:`~cmlkernel.feature.FeatureTypes`).
+        new_features: measurement kind -> the feature type name new features of that
+            kind get (default: the type declared for the kind,
+            :func:`~cmlkernel.feature.default_feature_type`).
         initial_sigma_xy: std of the initial robot position (m).
         initial_sigma_theta_deg: std of the initial heading (deg).
         delayed: delayed-mapping options (:class:`~cmlkernel.delayed.DelayedConfig`).
@@ -80,7 +103,8 @@ class FilterConfig:
     association_options: AssociationConfig = field(default_factory=AssociationConfig)
     initialization: InitializationMode = InitializationMode.IMMEDIATE
     joseph: bool = False
-    feature_types: dict[str, str] = field(default_factory=dict)
+    feature_types: dict[str, dict[str, Any]] = field(default_factory=dict)
+    new_features: dict[str, str] = field(default_factory=dict)
     initial_sigma_xy: float = 0.0
     initial_sigma_theta_deg: float = 0.0
     delayed: DelayedConfig = field(default_factory=DelayedConfig)
@@ -100,6 +124,11 @@ class FilterConfig:
                 require(False, key, f"must be one of {allowed}; got {value!r}")
         require(self.association in ("known", "nn", "scnn", "jcbb"), "association",
                 f"must be one of known, nn, scnn, jcbb; got {self.association!r}")
+        for name, options in self.feature_types.items():
+            require(options is None or isinstance(options, Mapping), f"feature_types.{name}",
+                    "must be a mapping of the type's options (a measurement kind's type "
+                    f"for new features goes in new_features: {{KIND: NAME}}); got {options!r}")
+        self.feature_type_set()  # every type name and option checked before a run
         require(self.initial_sigma_xy >= 0, "initial_sigma_xy", "must be >= 0")
         require(self.initial_sigma_theta_deg >= 0, "initial_sigma_theta_deg", "must be >= 0")
         require(self.initialization != InitializationMode.DELAYED or self.delayed.window >= 1,
@@ -111,20 +140,14 @@ class FilterConfig:
             require(self.linearization is not Linearization.IDEAL, "submaps",
                     "local maps cannot use linearization: ideal")
 
+    def feature_type_set(self) -> FeatureTypes:
+        """New feature-type instances built from ``feature_types`` and ``new_features``."""
+        return FeatureTypes(self.feature_types, self.new_features, key="")
+
     def initial_cov(self) -> Array:
         s = self.initial_sigma_xy
         t = np.deg2rad(self.initial_sigma_theta_deg)
         return np.diag([s * s, s * s, t * t])
-
-
-@dataclass
-class StepTruth:
-    """What a simulation knows at a step: the true robot pose before and after the motion,
-    and the true state of a mapped feature (by its label) or None."""
-
-    pose_before: Array
-    pose: Array
-    feature: Callable[[Entity], Array | None]
 
 
 @dataclass
@@ -149,15 +172,24 @@ class StepReport:
 class Cml:
     """Concurrent mapping and localization with an EKF on an SPMap state.
 
+    ``Cml`` is the only writer of its state: the stages (:mod:`cmlkernel.stages`) read a
+    :class:`~cmlkernel.stages.StepView` and return decisions, which :meth:`step` applies.
+
     Args:
         config: filter options.
         initial_pose: the robot's starting pose ``(3,)``; the map frame.
         initial_cov: its covariance ``(3, 3)`` (default from the config).
-        associator: an object with ``associate(ekf, measurements) -> hypothesis`` (default
-            from ``config.association``).
-        initializer: an object with ``initialize(cml, measurements, indices)`` returning
-            the new feature ids, and ``prune(cml)`` (default from ``config.initialization``).
+        associator: an :class:`~cmlkernel.stages.Associator` (default from
+            ``config.association``).
+        initializer: an :class:`~cmlkernel.stages.Initializer` (default from
+            ``config.initialization``, with the candidate sources of ``front_ends``).
+        front_ends: the sensors' :class:`~cmlkernel.stages.FrontEnd` stages (a sonar
+            ring's grouping and free-space test), in the order they run.
         record: keep a :class:`RunRecord` of the run.
+
+    Raises:
+        ConfigError: a front end groups measurements and the initialization is not
+            delayed (key ``filter.initialization``).
     """
 
     def __init__(
@@ -166,8 +198,9 @@ class Cml:
         initial_pose: Array | None = None,
         initial_cov: Array | None = None,
         *,
-        associator: Any = None,
-        initializer: Any = None,
+        associator: Associator | None = None,
+        initializer: Initializer | None = None,
+        front_ends: Sequence[FrontEnd] = (),
         record: bool = True,
     ):
         self.config = config or FilterConfig()
@@ -177,16 +210,27 @@ class Cml:
         self._truth: StepTruth | None = None
         self.ekf = Ekf(self.state, self.config.linearization, self.config.joseph,
                        truth=self._true_block)
-        self.associator = associator if associator is not None else make_associator(self.config)
-        self.initializer = (initializer if initializer is not None
-                            else make_initializer(self.config))
+        #: this pipeline's feature-type instances (from ``config.feature_types``)
+        self.types = self.config.feature_type_set()
+        self.front_ends: tuple[FrontEnd, ...] = tuple(front_ends)
+        grouping = [fe for fe in self.front_ends if fe.groups_measurements]
+        if grouping and initializer is None \
+                and self.config.initialization is not InitializationMode.DELAYED:
+            raise ConfigError("a front end that groups measurements over several robot "
+                              "positions needs initialization: delayed",
+                              key="filter.initialization")
+        self.associator: Associator = (associator if associator is not None
+                                       else make_associator(self.config))
+        self.initializer: Initializer = (
+            initializer if initializer is not None
+            else make_initializer(self.config, [fe.candidates for fe in grouping]))
         self.deletion = FeatureDeletion(self.config.deletion)
         self.step_index = 0
         self.time = 0.0
         self.record = RunRecord(pose.tolist(), cov.tolist()) if record else None
         self._step_record: StepRecord | None = None
-        #: pairings the initializer updates with during a step (collected by update())
-        self._batch_pairings: list[Pairing] | None = None
+        #: the pairings of this step's new features (their batch updates)
+        self._batch: list[Pairing] = []
         #: finished local maps and their joining (None: one map for the whole run)
         self.local_maps = (LocalMaps(self.config.submaps) if self.config.submaps is not None
                            else None)
@@ -215,22 +259,24 @@ class Cml:
         else:
             self.ekf.mark_prior()
         t.lap("predict")
-        # 2. associate: pair measurements with map features
-        hyp = self.associator.associate(self.ekf, measurements)
+        view = self.view()
+        # 2. associate: pair measurements with map features (a front end may refuse some)
+        hyp = self.associator.associate(view, measurements)
+        for fe in self.front_ends:
+            hyp = fe.review(view, measurements, hyp)
         t.lap("associate")
         # 3. update: one joint EKF update with every pairing, then the features' extents
         result = self.update(hyp.pairings) if hyp.pairings else None
         t.lap("update")
         # 4. initialize: new features from measurements that paired with nothing
-        unpaired = [i for i in hyp.unpaired if i not in hyp.gated]
-        if getattr(self.initializer, "buffers_ambiguous", False):  # delayed: keep them too
-            unpaired = list(hyp.unpaired)
-        self._batch_pairings = []
-        new = self.initializer.initialize(self, measurements, unpaired)
-        batch, self._batch_pairings = tuple(self._batch_pairings), None
+        for fe in self.front_ends:
+            self._remove(fe.removals(view))
+        self._batch = []
+        new = self.apply(self.initializer.decide(view, measurements, hyp.unpaired, hyp.gated))
+        batch = tuple(self._batch)
         t.lap("initialize")
         # 5. prune: release what nobody needs any more (trajectory states, ...)
-        self.initializer.prune(self)
+        self._remove(self.initializer.prune(view))
         # 6. delete: features predicted in view and missed too many times in a row
         paired = {p.feature_id for p in (*hyp.pairings, *batch)}
         self.state.remove(*self.deletion.decide(self.state, measurements, paired, new))
@@ -241,22 +287,65 @@ class Cml:
         return StepReport(self.step_index, self.time, len(measurements), tuple(hyp.pairings),
                           tuple(new), result, hyp, t.laps, batch)
 
-    # ---- stages ----------------------------------------------------------------------
+    # ---- stages and their decisions ---------------------------------------------------
+    def view(self) -> StepView:
+        """What a stage reads at this step: the state (read-only), the linearization
+        points, the step, the time and the truth of a simulated step."""
+        return StepView(self.ekf, self.step_index, self.time, self._truth, self.types)
+
+    def apply(self, decisions: Decisions[R]) -> R:
+        """Apply a stage's decisions in order, sending back the id of the entity each
+        created (see :mod:`cmlkernel.stages`); returns the stage's result."""
+        try:
+            decision = next(decisions)
+            while True:
+                decision = decisions.send(self.apply_decision(decision))
+        except StopIteration as stop:
+            return cast(R, stop.value)
+
+    def apply_decision(self, d: Decision | None) -> int | None:
+        """Apply one decision: add a feature (and batch-update it) or a trajectory state,
+        or remove entities; returns the id of the entity created (None otherwise)."""
+        if d is None:
+            return None
+        if isinstance(d, NewFeature):
+            fid = self.add_feature(d.feature_type, d.initialization, d.measurements,
+                                   d.pose_ids, info=dict(d.info) if d.info else None)
+            if d.batch:
+                pairings = [Pairing(b.measurement, fid, b.pose_id) for b in d.batch]
+                self.update(pairings, iterations=d.iterations,
+                            start=None if d.start is None else {fid: d.start})
+                self._batch.extend(pairings)
+            return fid
+        if isinstance(d, NewTrajectoryState):
+            pid = self.state.add_pose_copy(step=self.step_index, time=self.time)
+            if self._truth is not None:  # for ideal linearization in simulations
+                self.state.entity(pid).info["truth"] = np.array(self._truth.pose, dtype=float)
+            return pid
+        self._remove(d)
+        return None
+
+    def _remove(self, removal: Removal | None) -> None:
+        if removal is not None and removal.ids:
+            self.state.remove(*removal.ids)
+
     def update(
         self,
         pairings: Sequence[Pairing],
-        ekf_update: Callable[[Sequence[Pairing]], UpdateResult] | None = None,
+        *,
+        iterations: int = 1,
+        start: Mapping[int, Array] | None = None,
     ) -> UpdateResult:
         """Joint EKF update with ``pairings``, then each paired feature's extent.
-        ``ekf_update`` replaces the plain ``Ekf.update`` (the iterated batch update of
-        delayed mapping, :func:`cmlkernel.delayed.iterated_update`)."""
-        result = (ekf_update or self.ekf.update)(pairings)
-        if self._batch_pairings is not None:
-            self._batch_pairings.extend(pairings)
+        ``iterations > 1``: the iterated update of delayed mapping's batch update
+        (:func:`cmlkernel.delayed.iterated_update`, first linearized at ``start`` for the
+        entities it names)."""
+        result = (iterated_update(self.ekf, pairings, iterations, start=start)
+                  if iterations > 1 else self.ekf.update(pairings))
         s = self.state
         for p in pairings:
             ent = s.entity(p.feature_id)
-            ft = get_feature_type(ent.ftype)  # type: ignore[arg-type]
+            ft = ent.feature_type()
             pose = s.x(ROBOT_ID if p.pose_id is None else p.pose_id)
             sensor_pose = geo.compose(pose, p.measurement.sensor)
             ent.extent = ft.update_extent(ent.extent, s.x(ent.id), p.measurement, sensor_pose)
@@ -272,15 +361,14 @@ class Cml:
         return result
 
     def feature_type_for(self, kind: Hashable) -> FeatureType:
-        """The feature type new features of measurement ``kind`` get."""
-        key = kind.value if isinstance(kind, MeasurementKind) else str(kind)
-        name = self.config.feature_types.get(key)
-        return get_feature_type(name) if name else feature_type_for(kind)
+        """The feature type new features of measurement ``kind`` get (this pipeline's
+        instance)."""
+        return self.types.for_kind(kind)
 
     def add_feature(
         self,
         ftype: FeatureType,
-        init: Any,
+        init: Initialization,
         measurements: Sequence[Measurement],
         pose_ids: Sequence[int],
         info: dict[str, Any] | None = None,
@@ -302,7 +390,7 @@ class Cml:
             extent = ftype.update_extent(extent, x, m, geo.compose(s.x(pid), m.sensor))
         label = next((m.label for m in measurements if m.label is not None), None)
         fid = s.add(EntityKind.FEATURE, x, jac, init.noise_covariance(measurements),
-                    ftype=ftype.name, extent=extent, label=label, step=self.step_index,
+                    ftype=ftype, extent=extent, label=label, step=self.step_index,
                     state_angles=ftype.state_angles, info=info)
         if self._step_record is not None:
             steps = [self.step_index if pid == ROBOT_ID else s.entity(pid).created
@@ -408,12 +496,16 @@ class Cml:
         for e in s.features():
             sl = e.slice
             out.append(MappedFeature(e.id, e.ftype or "", s.mean[sl].copy(),
-                                     s.cov[sl, sl].copy(), e.extent, e.label, e.created))
+                                     s.cov[sl, sl].copy(), e.extent, e.label, e.created,
+                                     e.feature_type()))
         return out
 
 
 @dataclass
 class MappedFeature:
+    """A feature of the map: id, type name, mean ``x`` and marginal covariance, extent,
+    label, creation step and the type instance that models it."""
+
     id: int
     ftype: str
     x: Array
@@ -421,44 +513,62 @@ class MappedFeature:
     extent: Any
     label: int | None
     created: int
+    type_instance: FeatureType | None = field(default=None, repr=False, compare=False)
+
+    def feature_type(self) -> FeatureType:
+        """The feature type instance (one with default options when none was kept)."""
+        if self.type_instance is None:
+            self.type_instance = get_feature_type(self.ftype)
+        return self.type_instance
 
     @property
     def position(self) -> Array:
-        return get_feature_type(self.ftype).position(self.x, self.extent)
+        return self.feature_type().position(self.x, self.extent)
 
 
 class ImmediateInitializer:
     """New features from single unpaired measurements whose type can invert one measurement;
-    the others wait for a delayed initializer (paper 001 eq. 4-6)."""
+    the others wait for a delayed initializer (paper 001 eq. 4-6). Measurements that gate
+    with a mapped feature (``gated``) start none."""
 
-    def initialize(self, cml: Cml, measurements: Sequence[Measurement],
-                   indices: Sequence[int]) -> list[int]:
+    buffers_ambiguous = False
+
+    def decide(self, view: StepView, measurements: Sequence[Measurement],
+               unpaired: Sequence[int], gated: AbstractSet[int] = frozenset()
+               ) -> Decisions[list[int]]:
         new = []
-        for i in indices:
+        for i in unpaired:
+            if i in gated:
+                continue
             m = measurements[i]
-            ft = cml.feature_type_for(m.kind)
-            init = ft.initialize(cml.state.robot, m)
+            ft = view.feature_type_for(m.kind)
+            init = ft.initialize(view.state.robot, m)
             if init is None:
                 continue
-            new.append(cml.add_feature(ft, init, [m], [ROBOT_ID],
-                                       info={"initialization": "immediate", "n_measurements": 1}))
+            fid = yield NewFeature(ft, init, (m,), (ROBOT_ID,),
+                                   info={"initialization": "immediate", "n_measurements": 1})
+            assert fid is not None
+            new.append(fid)
         return new
 
-    def prune(self, cml: Cml) -> None:
+    def prune(self, view: StepView) -> Removal | None:
         return None
 
 
-def make_initializer(config: FilterConfig) -> Any:
+def make_initializer(config: FilterConfig,
+                     candidate_sources: Sequence[CandidateSource] = ()) -> Initializer:
     """The initializer for ``config.initialization`` (behind the static-view confirmation
-    of ``config.transient`` when given)."""
+    of ``config.transient`` when given); a delayed one groups also with
+    ``candidate_sources`` (front ends' perceptual grouping)."""
     if config.initialization is InitializationMode.DELAYED:
         from cmlkernel.delayed import DelayedInitializer
 
-        return confirming(DelayedInitializer(config), config.transient)
+        return confirming(DelayedInitializer(config, candidate_sources=candidate_sources),
+                          config.transient)
     return confirming(ImmediateInitializer(), config.transient)
 
 
-def make_associator(config: FilterConfig) -> Any:
+def make_associator(config: FilterConfig) -> Associator:
     """The associator for ``config.association`` (see :mod:`cmlkernel.association`)."""
     return association.make_associator(config.association, config.association_options)
 

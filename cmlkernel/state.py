@@ -25,6 +25,7 @@ from scipy.linalg import blas
 
 from cmlkernel import geometry as geo
 from cmlkernel.errors import CovarianceError, NonFiniteError, ShapeError, UnknownEntityError
+from cmlkernel.feature import FeatureType, get_feature_type
 from cmlkernel.linalg import symmetrized
 
 Array = NDArray[np.float64]
@@ -58,6 +59,9 @@ class Entity:
         created: step at which it was added.
         first_estimate: its mean when added (first-estimate Jacobians).
         info: free-form diagnostics (how it was initialized, times seen, ...).
+        type_instance: the feature-type instance that models it (the pipeline's, built
+            from its configuration; None: :meth:`feature_type` builds one with default
+            options from ``ftype`` when first asked).
     """
 
     id: int
@@ -70,6 +74,15 @@ class Entity:
     created: int = 0
     first_estimate: Array | None = None
     info: dict[str, Any] = field(default_factory=dict)
+    type_instance: FeatureType | None = field(default=None, repr=False, compare=False)
+
+    def feature_type(self) -> FeatureType:
+        """The feature type instance of a feature entity (see ``type_instance``)."""
+        if self.type_instance is None:
+            if self.ftype is None:
+                raise UnknownEntityError(f"entity {self.id} ({self.kind.value}) is not a feature")
+            self.type_instance = get_feature_type(self.ftype)
+        return self.type_instance
 
     @property
     def slice(self) -> slice:
@@ -258,7 +271,7 @@ class State:
         jacobians: Mapping[int, Array],
         noise: Array | None = None,
         *,
-        ftype: str | None = None,
+        ftype: str | FeatureType | None = None,
         extent: Any = None,
         label: int | None = None,
         step: int = 0,
@@ -274,6 +287,8 @@ class State:
                 initialization function w.r.t. the entities it reads (G_x).
             noise: ``G_z R G_z^T`` ``(d, d)``, the measurement part of the new covariance
                 (zero for a trajectory state copied from the robot).
+            ftype: a feature's type: an instance (kept as the entity's
+                ``type_instance``) or a registered name.
 
         The new covariance block is ``sum_ij G_i P_ij G_j^T + noise`` and the new
         cross-covariances ``sum_i G_i P_i,:`` (paper 001, equations 5-6).
@@ -305,8 +320,9 @@ class State:
         self._x[n : n + d] = mean
         eid = self._next_id
         self._next_id += 1
-        ent = Entity(eid, kind, d, n, ftype=ftype, extent=extent, label=label, created=step,
-                     first_estimate=mean.copy(), info=dict(info or {}))
+        inst, name = (ftype, ftype.name) if isinstance(ftype, FeatureType) else (None, ftype)
+        ent = Entity(eid, kind, d, n, ftype=name, extent=extent, label=label, created=step,
+                     first_estimate=mean.copy(), info=dict(info or {}), type_instance=inst)
         if state_angles:
             ent.info["state_angles"] = tuple(state_angles)
         self._entities[eid] = ent

@@ -29,8 +29,9 @@ from __future__ import annotations
 import dataclasses
 from collections import Counter
 from collections.abc import Sequence
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -40,6 +41,10 @@ from cmlkernel.config import require
 from cmlkernel.consistency import chi2_bound, mahalanobis2
 from cmlkernel.errors import CovarianceError
 from cmlkernel.types import Measurement
+
+if TYPE_CHECKING:
+    from cmlkernel.feature import FeatureType
+    from cmlkernel.stages import Decisions, Initializer, Removal, StepView
 
 Array = NDArray[np.float64]
 
@@ -98,15 +103,16 @@ class Candidate:
 
 
 class ConfirmingInitializer:
-    """Wraps an initializer (``initialize(cml, measurements, indices)``, ``prune(cml)``) so
-    that only measurements of confirmed static candidates reach it.
+    """Wraps an :class:`~cmlkernel.stages.Initializer` so that only measurements of
+    confirmed static candidates reach it (the wrapped initializer's decisions pass
+    through unchanged).
 
     Args:
         inner: the wrapped initializer.
         config: :class:`TransientConfig`.
     """
 
-    def __init__(self, inner: Any, config: TransientConfig | None = None):
+    def __init__(self, inner: Initializer, config: TransientConfig | None = None):
         self.inner = inner
         self.config = config or TransientConfig()
         self.candidates: list[Candidate] = []
@@ -118,28 +124,33 @@ class ConfirmingInitializer:
 
     @property
     def buffers_ambiguous(self) -> bool:
-        return bool(getattr(self.inner, "buffers_ambiguous", False))
+        return self.inner.buffers_ambiguous
 
-    def initialize(self, cml: Any, measurements: Sequence[Measurement],
-                   indices: Sequence[int]) -> list[int]:
-        """Match each unpaired measurement to the candidates; pass on the confirmed."""
-        now = float(cml.time)
+    def decide(self, view: StepView, measurements: Sequence[Measurement],
+               unpaired: Sequence[int], gated: AbstractSet[int] = frozenset()
+               ) -> Decisions[list[int]]:
+        """Match each unpaired measurement the wrapped initializer would use (the gated
+        ones only when it buffers ambiguous measurements) to the candidates; pass on the
+        confirmed."""
+        now = float(view.time)
         self._expire(now)
         if self.config.confirm_views <= 1:
-            return list(self.inner.initialize(cml, measurements, indices))
+            return (yield from self.inner.decide(view, measurements, unpaired, gated))
+        indices = (list(unpaired) if self.inner.buffers_ambiguous
+                   else [i for i in unpaired if i not in gated])
         confirmed: list[int] = []
         relabel: dict[int, int] = {}
         used: set[int] = set()
         for i in indices:
             m = measurements[i]
-            ft = cml.feature_type_for(m.kind)
-            init = ft.initialize(cml.state.robot, m)
+            ft = view.feature_type_for(m.kind)
+            init = ft.initialize(view.state.robot, m)
             if init is None:  # one view cannot place it: the wrapped initializer decides
                 confirmed.append(i)
                 continue
             x = ft.wrap_state(np.array(init.x, dtype=float))
             C = init.noise_covariance([m])
-            sensor_pose = geo.compose(cml.state.robot, m.sensor)
+            sensor_pose = geo.compose(view.state.robot, m.sensor)
             pos = np.asarray(ft.position(x, ft.new_extent(x, m, sensor_pose)), dtype=float)
             cand = self._match(ft, x, C, pos, now, used)
             if cand is None:
@@ -161,9 +172,9 @@ class ConfirmingInitializer:
         if relabel:  # a feature carries the label most of its views carried
             measurements = [dataclasses.replace(m, label=relabel[j]) if j in relabel else m
                             for j, m in enumerate(measurements)]
-        return list(self.inner.initialize(cml, measurements, confirmed))
+        return (yield from self.inner.decide(view, measurements, confirmed, gated))
 
-    def _match(self, ft: Any, x: Array, C: Array, pos: Array, now: float,
+    def _match(self, ft: FeatureType, x: Array, C: Array, pos: Array, now: float,
                used: set[int]) -> Candidate | None:
         """The candidate this view belongs to (updated), or None for a new one."""
         c = self.config
@@ -217,8 +228,8 @@ class ConfirmingInitializer:
         """End of the run: every open candidate is dropped (refused or expired)."""
         self._expire(np.inf)
 
-    def prune(self, cml: Any) -> None:
-        self.inner.prune(cml)
+    def prune(self, view: StepView) -> Removal | None:
+        return self.inner.prune(view)
 
     def refused_labels(self) -> list[int | None]:
         """Majority label of each refused candidate, open ones that are moving included."""
@@ -240,7 +251,7 @@ class ConfirmingInitializer:
         return out
 
 
-def confirming(inner: Any, config: TransientConfig | None) -> Any:
+def confirming(inner: Initializer, config: TransientConfig | None) -> Initializer:
     """``inner`` wrapped in a :class:`ConfirmingInitializer` when ``config`` is given."""
     return inner if config is None else ConfirmingInitializer(inner, config)
 

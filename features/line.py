@@ -33,13 +33,14 @@ perpendicular is the point of the wall that answered; it extends the mapped exte
 
 from __future__ import annotations
 
-from collections.abc import Hashable
+from collections.abc import Hashable, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar, cast
 
 import numpy as np
 
 from cmlkernel import geometry as geo
+from cmlkernel.config import from_mapping
 from cmlkernel.errors import ConfigError, ShapeError
 from cmlkernel.feature import Array, FeatureType, Initialization, Prediction, register_feature
 from cmlkernel.types import Measurement, MeasurementKind
@@ -225,6 +226,15 @@ class LineFeature(FeatureType):
 
     def __init__(self, config: LineFeatureConfig | None = None):
         self.config = config or LineFeatureConfig()
+
+    @classmethod
+    def from_options(cls, options: Mapping[str, object]) -> LineFeature:
+        """A line type configured by :class:`LineFeatureConfig` keys
+        (``filter.feature_types.line``)."""
+        return cls(from_mapping(LineFeatureConfig, options))
+
+    def __repr__(self) -> str:
+        return f"LineFeature({self.config})"
 
     # ---- measurement model -------------------------------------------------------------
     def measure(self, sensor_pose: Array, x: Array, kind: Hashable) -> Prediction:

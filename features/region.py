@@ -37,8 +37,8 @@ from __future__ import annotations
 
 import math
 import weakref
-from collections.abc import Hashable, Sequence
-from dataclasses import dataclass
+from collections.abc import Hashable, Mapping, Sequence
+from dataclasses import dataclass, field
 from enum import Enum, IntEnum, unique
 from typing import Any, ClassVar, cast
 
@@ -46,6 +46,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cmlkernel import geometry as geo
+from cmlkernel.config import from_mapping
 from cmlkernel.errors import ConfigError, ShapeError
 from cmlkernel.feature import Array, FeatureType, Initialization, Prediction, register_feature
 from cmlkernel.types import Measurement, MeasurementKind
@@ -143,6 +144,21 @@ class RegionDrawConfig:
         _require(self.circle_below >= 0, "circle_below", f"must be >= 0, got {self.circle_below}")
         _require(self.length_scale > 0, "length_scale", f"must be > 0, got {self.length_scale}")
         _require(self.min_radius > 0, "min_radius", f"must be > 0, got {self.min_radius}")
+
+
+@dataclass(frozen=True)
+class RegionFeatureConfig:
+    """Options of the region feature type (``filter.feature_types.region``).
+
+    Attributes:
+        gate: association thresholds of the pre-gate (conditions (1)-(3)).
+        weighting: how two point sets are weighted when merged.
+        draw: how a region is drawn.
+    """
+
+    gate: RegionGateConfig = field(default_factory=RegionGateConfig)
+    weighting: MergeWeighting = MergeWeighting.EQUAL
+    draw: RegionDrawConfig = field(default_factory=RegionDrawConfig)
 
 
 @dataclass(frozen=True)
@@ -526,6 +542,26 @@ class RegionFeature(FeatureType):
         self._shapes: weakref.WeakKeyDictionary[
             Measurement, tuple[bytes, tuple[Array, Array, float, int]]
         ] = weakref.WeakKeyDictionary()
+
+    @classmethod
+    def from_options(cls, options: Mapping[str, object]) -> RegionFeature:
+        """A region type configured by :class:`RegionFeatureConfig` keys (``gate``,
+        ``weighting``, ``draw``; ``filter.feature_types.region``)."""
+        cfg = from_mapping(RegionFeatureConfig, options)
+        return cls(cfg.gate, cfg.weighting, cfg.draw)
+
+    def __getstate__(self) -> dict[str, object]:
+        # the shape cache holds weak references: a pickled copy starts without it
+        state = dict(self.__dict__)
+        state.pop("_shapes", None)
+        return state
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__dict__.update(state)
+        self._shapes = weakref.WeakKeyDictionary()
+
+    def __repr__(self) -> str:
+        return f"RegionFeature(gate={self.gate}, weighting={self.weighting.value})"
 
     # ---- measurement model -------------------------------------------------------------
     def measure(self, sensor_pose: Array, x: Array, kind: Hashable) -> Prediction:

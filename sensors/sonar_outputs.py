@@ -110,7 +110,6 @@ def plot_sonar_returns(
     import matplotlib.pyplot as plt
     from matplotlib.collections import LineCollection
 
-    from cmlkernel.feature import get_feature_type
     from cmlkernel.outputs import ellipse_points
 
     P = np.asarray(poses, dtype=float)
@@ -137,7 +136,7 @@ def plot_sonar_returns(
                                                  label=label, zorder=1 if name == "" else 2))
         ax.plot(P[:, 0], P[:, 1], color="k", lw=0.8, label="estimated trajectory", zorder=3)
         for f in features:
-            geom = get_feature_type(f.ftype).geometry(f.x, f.extent)
+            geom = f.feature_type().geometry(f.x, f.extent)
             if geom.geom_type == "Point":
                 e = ellipse_points(f.x[:2], f.cov[:2, :2], nsigma=3.0)
                 ax.plot(e[:, 0], e[:, 1], color="tab:red", lw=0.8, zorder=4)

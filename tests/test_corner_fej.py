@@ -133,7 +133,7 @@ def run_corner_world(seed, linearization, laps=2):
     sig_v, sig_w = 0.05, np.radians(2.0)
     pose = np.array([0.0, 0.0, 0.0])
     cfg = FilterConfig(linearization=linearization, association="jcbb",
-                       feature_types={CORNER: "test_corner"})
+                       new_features={CORNER: "test_corner"})
     cml = Cml(cfg, pose.copy(), record=False)
     target, legs, k = 1, 0, 0
     false = true = 0

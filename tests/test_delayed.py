@@ -42,6 +42,12 @@ SIG_R = 0.05
 SIG_B = np.deg2rad(1.0)
 
 
+
+def buffer(cml, measurements):
+    """Buffer ``measurements`` in ``cml``'s delayed initializer (the trajectory state and
+    evictions it decides applied by ``cml``); their buffered ids."""
+    return cml.apply(cml.initializer.buffer_measurements(cml.view(), measurements))
+
 def _range(pose, p, sensor=None, label=0, noise=0.0):
     sensor = np.zeros(3) if sensor is None else sensor
     sp = geo.compose(pose, sensor)
@@ -299,10 +305,10 @@ def test_non_intersecting_circles_give_no_feature_and_a_counted_reason():
     cml = Cml(_delayed(min_measurements=2, min_baseline=0.0, grouping="external"),
               record=False)
     init = cml.initializer
-    ids = init.buffer_measurements(cml, [Measurement(R_, [1.0], [[SIG_R**2]], label=0)])
+    ids = buffer(cml, [Measurement(R_, [1.0], [[SIG_R**2]], label=0)])
     cml.step(_odo(5.0))
-    ids += init.buffer_measurements(cml, [Measurement(R_, [1.5], [[SIG_R**2]], label=0)])
-    out = init.initialize_from_candidates(cml, "point", ids)
+    ids += buffer(cml, [Measurement(R_, [1.5], [[SIG_R**2]], label=0)])
+    out = cml.apply(init.initialize_from_candidates(cml.view(), "point", ids))
     assert out.feature_id is None and out.reason is Refusal.NO_INTERSECTION
     assert init.stats.refusals["no_intersection"] == 1
     assert cml.state.features() == [] and np.all(np.isfinite(cml.state.cov))
@@ -351,14 +357,14 @@ def test_batch_update_matches_a_dense_augment_and_update():
     ids = []
     for _ in range(5):
         cml.step(_odo(0.8, 0.0, 0.15, sig=0.02))
-        ids += init.buffer_measurements(cml, [_range(cml.state.robot, p,
+        ids += buffer(cml, [_range(cml.state.robot, p,
                                                      noise=rng.normal(0, SIG_R))])
     # snapshot of the state before the initialization
     x0, P0 = cml.state.mean.copy(), cml.state.cov.copy()
     slices = {b.id: cml.state.slice(b.pose_id) for b in init.buffer.values()}
     bufs = {b.id: b for b in init.buffer.values()}
-    out = init.initialize_from_candidates(cml, "point", ids)
-    init.prune(cml)
+    out = cml.apply(init.initialize_from_candidates(cml.view(), "point", ids))
+    cml.apply_decision(init.prune(cml.view()))
     assert out.feature_id is not None and len(out.batch) == 3
     a, b = out.initialized_from
     sols = two_circle_intersection(
@@ -464,18 +470,18 @@ def test_candidate_set_entry_point_initializes_and_leaves_outliers_buffered():
     for _ in range(6):
         cml.step(_odo(0.7, 0.0, 0.12))
         r = cml.state.robot
-        got = init.buffer_measurements(cml, [_range(r, pa, label=None, noise=rng.normal(0, SIG_R)),
+        got = buffer(cml, [_range(r, pa, label=None, noise=rng.normal(0, SIG_R)),
                                              _range(r, pb, label=None, noise=rng.normal(0, SIG_R))])
         ids_a.append(got[0])
         ids_b.append(got[1])
     cand = ids_a + [ids_b[2]]
-    out = init.initialize_from_candidates(cml, "point", cand)
+    out = cml.apply(init.initialize_from_candidates(cml.view(), "point", cand))
     assert out.feature_id is not None
     assert np.linalg.norm(cml.state.x(out.feature_id) - pa) < 0.2
     assert ids_b[2] in out.rejected and ids_b[2] in init.buffer
     assert set(out.initialized_from) | set(out.batch) == set(ids_a)
     assert all(i not in init.buffer for i in ids_a)
-    init.prune(cml)
+    cml.apply_decision(init.prune(cml.view()))
     assert len(cml.state.poses()) == 6  # every state still holds a return of pb
 
 
@@ -501,10 +507,11 @@ def test_types_without_closed_form_use_least_squares_from_a_given_start():
     for _ in range(5):
         cml.step(_odo(0.8, 0.0, 0.2))
         d = float(np.hypot(*(p - cml.state.robot[:2])))
-        ids += init.buffer_measurements(cml, [Measurement("test_range", [d], [[SIG_R**2]])])
-    assert init.initialize_from_candidates(cml, "test_range_point", ids).reason \
-        is Refusal.NO_INITIAL_GUESS
-    out = init.initialize_from_candidates(cml, "test_range_point", ids, x0=p + 0.5)
+        ids += buffer(cml, [Measurement("test_range", [d], [[SIG_R**2]])])
+    first = cml.apply(init.initialize_from_candidates(cml.view(), "test_range_point", ids))
+    assert first.reason is Refusal.NO_INITIAL_GUESS
+    out = cml.apply(init.initialize_from_candidates(cml.view(), "test_range_point", ids,
+                                                    x0=p + 0.5))
     assert out.feature_id is not None and len(out.initialized_from) == 5
     assert np.allclose(cml.state.x(out.feature_id), p, atol=1e-6)
     assert cml.state.entity(out.feature_id).info["method"] == "least_squares"

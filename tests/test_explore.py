@@ -116,7 +116,7 @@ def test_static_views_confirm_and_a_walker_is_refused() -> None:
         walker_now = walker + np.array([0.0, 1.0]) * t  # 1 m/s across the view
         ms = [_point(pillar, cml.state.robot, t, 1), _point(walker_now, cml.state.robot, t,
                                                             PERSON_LABEL_BASE)]
-        new = init.initialize(cml, ms, [0, 1])
+        new = cml.apply(init.decide(cml.view(), ms, [0, 1]))
         if k < 4:  # 4 views, but under 1 s apart
             assert new == []
     labels = [e.label for e in cml.state.features()]

@@ -393,13 +393,13 @@ def test_free_space_removes_what_the_robot_drives_through():
     from sensors.extract.sonar_frontend import SonarFrontEnd
     from sensors.sonar import SonarRingModel
 
+    fe = SonarFrontEnd(SonarRingModel())
     cml = Cml(FilterConfig(association="jcbb", initialization="delayed",
                            delayed=DelayedConfig(grouping="external")), np.zeros(3),
-              np.eye(3) * 1e-4)
-    fe = SonarFrontEnd(SonarRingModel())
-    fe.attach(cml)
+              np.eye(3) * 1e-4, front_ends=[fe])
     assert isinstance(cml.initializer, DelayedInitializer)
-    assert cml.initializer.candidate_source is fe
+    assert cml.initializer.candidate_sources == (fe.candidates,)
+    assert cml.front_ends == (fe,)
     st = cml.state
     J = {0: np.hstack([np.eye(2), np.zeros((2, 1))])}
     across = st.add(EntityKind.FEATURE, np.array([1.0, 0.0]), J, np.eye(2) * 1e-4,
@@ -410,10 +410,12 @@ def test_free_space_removes_what_the_robot_drives_through():
                      ftype="point")
     corner = st.add(EntityKind.FEATURE, np.array([1.5, 1.2]), J, np.eye(2) * 1e-4,
                     ftype="point")
-    fe.prune_free_space(cml)  # first call: where the robot is
+    assert fe.removals(cml.view()) is None  # first call: where the robot is
     cml.ekf.predict(Odometry([2.0, 0.0, 0.0], np.eye(3) * 1e-6))
-    gone = fe.prune_free_space(cml)
-    assert sorted(gone) == sorted([across, on_path])
+    removal = fe.removals(cml.view())
+    assert removal is not None and sorted(removal.ids) == sorted([across, on_path])
+    assert len(st.features()) == 4  # the front end decides; the pipeline removes
+    cml.apply_decision(removal)
     assert {e.id for e in st.features()} == {wall, corner}
     assert fe.stats.pruned == {"line": 1, "point": 1}
 

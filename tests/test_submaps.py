@@ -47,7 +47,7 @@ def _linear_run(seed: int, submaps: SubmapConfig | None, steps: int = 120):
     gx, gy = np.meshgrid(np.arange(-2.0, 70.0, 4.0), np.array([-4.0, 0.5, 4.0]))
     marks = np.column_stack([gx.ravel(), gy.ravel()]) + rng.normal(0, 0.3, (gx.size, 2))
     cfg = FilterConfig(association="known", submaps=submaps,
-                       feature_types={"submap_offset": "test_submap_offset"})
+                       new_features={"submap_offset": "test_submap_offset"})
     cml = Cml(cfg, np.zeros(3), np.diag([0.01, 0.01, 0.0]))
     truth = np.zeros(3)
     R = np.diag([0.05**2, 0.08**2])

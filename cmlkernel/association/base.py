@@ -13,16 +13,14 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import Enum, unique
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from typing import Any
 
 import numpy as np
 from scipy.special import chdtri
 
 from cmlkernel.errors import AssociationError, ConfigError
+from cmlkernel.stages import Associator as Associator  # the protocol of every associator
 from cmlkernel.types import Measurement, Pairing
-
-if TYPE_CHECKING:
-    from cmlkernel.ekf import Ekf
 
 
 @unique
@@ -223,24 +221,6 @@ class Hypothesis:
     @property
     def n_pairings(self) -> int:
         return len(self.pairings)
-
-
-@runtime_checkable
-class Associator(Protocol):
-    """Anything that pairs measurements with the features of an EKF's state."""
-
-    config: AssociationConfig
-
-    def associate(
-        self,
-        ekf: Ekf,
-        measurements: Sequence[Measurement],
-        candidates: Sequence[int] | None = None,
-    ) -> Hypothesis:
-        """Pair ``measurements`` (taken from the current robot pose ``ekf.state.robot``)
-        with features of ``ekf.state``; ``candidates`` restricts the feature ids considered
-        (default: every feature, pre-filtered by field of view)."""
-        ...
 
 
 class ChiSquareTable:

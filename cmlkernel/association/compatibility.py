@@ -41,13 +41,14 @@ from scipy.special import chdtri
 from cmlkernel import geometry as geo
 from cmlkernel.association.base import AssociationConfig, ChiSquareTable, Hypothesis
 from cmlkernel.errors import AssociationError, CovarianceError
-from cmlkernel.feature import FeatureType, get_feature_type
+from cmlkernel.feature import FeatureType
 from cmlkernel.linalg import symmetrized
 from cmlkernel.state import ROBOT_ID, Entity, EntityKind
 from cmlkernel.types import Measurement, Pairing
 
 if TYPE_CHECKING:
-    from cmlkernel.ekf import Ekf, Linearized
+    from cmlkernel.ekf import Linearized
+    from cmlkernel.stages import FilterReader
 
 Array = NDArray[np.float64]
 
@@ -121,7 +122,7 @@ class Compatibility:
         return [int(c) for c in cols[np.argsort(self.d2[i, cols], kind="stable")]]
 
 
-def jacobian_points(ekf: Ekf, ents: Sequence[Entity]) -> tuple[Array, Array] | None:
+def jacobian_points(ekf: FilterReader, ents: Sequence[Entity]) -> tuple[Array, Array] | None:
     """Robot pose ``(3,)`` and feature states ``(f, d)`` where association evaluates the
     measurement Jacobians of its gates, or ``None`` for the current estimate.
 
@@ -138,8 +139,8 @@ def jacobian_points(ekf: Ekf, ents: Sequence[Entity]) -> tuple[Array, Array] | N
     if ekf.linearization is not Linearization.IDEAL:
         return None
     robot = ekf.state.entity(ROBOT_ID)
-    pose = np.asarray(ekf._lin_point(robot), dtype=float)  # same package: the EKF's rule
-    X = np.stack([np.asarray(ekf._lin_point(e), dtype=float) for e in ents])
+    pose = np.asarray(ekf.lin_point(robot), dtype=float)
+    X = np.stack([np.asarray(ekf.lin_point(e), dtype=float) for e in ents])
     return pose, X
 
 
@@ -154,7 +155,7 @@ def _overrides_pregate(ft: FeatureType) -> bool:
 
 
 def candidate_features(
-    ekf: Ekf,
+    ekf: FilterReader,
     measurements: Sequence[Measurement],
     candidates: Sequence[int] | None,
     config: AssociationConfig,
@@ -197,8 +198,8 @@ def candidate_features(
     for e in ents:
         by_type.setdefault(str(e.ftype), []).append(e)
     keep: set[int] = set()
-    for name, group in by_type.items():
-        ft = get_feature_type(name)
+    for group in by_type.values():
+        ft = group[0].feature_type()
         idx = np.array([e.offset for e in group])[:, None] + np.arange(group[0].dim)
         X = state.mean[idx]
         margins = _range_margins(state.cov, idx, ft.state_angles, robot_sigma, n_sigma)
@@ -279,7 +280,7 @@ def _merge_mountings(
 
 
 def individual_compatibility(
-    ekf: Ekf,
+    ekf: FilterReader,
     measurements: Sequence[Measurement],
     features: Sequence[Entity],
     chi2: ChiSquareTable,
@@ -322,8 +323,8 @@ def individual_compatibility(
     fgroups: dict[str, list[int]] = {}
     for j, e in enumerate(features):
         fgroups.setdefault(str(e.ftype), []).append(j)
-    for name, cols_l in fgroups.items():
-        ft = get_feature_type(name)
+    for cols_l in fgroups.values():
+        ft = features[cols_l[0]].feature_type()
         cols = np.array(cols_l, dtype=np.intp)
         ents = [features[j] for j in cols_l]
         dim = ents[0].dim
@@ -444,7 +445,7 @@ class JointCompatibility:
 
     def __init__(
         self,
-        ekf: Ekf,
+        ekf: FilterReader,
         compat: Compatibility,
         pairs: Sequence[tuple[int, int]],
         chi2: ChiSquareTable,
@@ -628,7 +629,7 @@ def _forward(L: Array, r: Array) -> Array:
     return out
 
 
-def _association_linearization(ekf: Ekf, pairings: Sequence[Pairing]) -> Linearized:
+def _association_linearization(ekf: FilterReader, pairings: Sequence[Pairing]) -> Linearized:
     """:func:`~cmlkernel.ekf.linearize_pairings` at the points of
     :func:`jacobian_points` (the truth for ``ideal``, else the current estimate)."""
     from cmlkernel.ekf import Linearization, linearize_pairings
@@ -638,7 +639,7 @@ def _association_linearization(ekf: Ekf, pairings: Sequence[Pairing]) -> Lineari
     return linearize_pairings(ekf.state, pairings, None)
 
 
-def joint_nis(ekf: Ekf, pairings: Sequence[Pairing]) -> tuple[float, int]:
+def joint_nis(ekf: FilterReader, pairings: Sequence[Pairing]) -> tuple[float, int]:
     """Joint NIS ``nu^T S^-1 nu`` and its dof for ``pairings``, computed directly through
     the EKF's linearization (at the points of :func:`jacobian_points`) and
     :meth:`Ekf.innovation_covariance` (one Cholesky of the full stacked ``S``). The

@@ -31,7 +31,7 @@ from cmlkernel.association.compatibility import (
 from cmlkernel.types import Measurement, Pairing
 
 if TYPE_CHECKING:
-    from cmlkernel.ekf import Ekf
+    from cmlkernel.stages import FilterReader
 
 
 class GatedAssociator:
@@ -48,20 +48,21 @@ class GatedAssociator:
         self.near_chi2 = ChiSquareTable(self.config.new_feature_probability)
 
     def compatibility(
-        self, ekf: Ekf, measurements: Sequence[Measurement], candidates: Sequence[int] | None
+        self, ekf: FilterReader, measurements: Sequence[Measurement],
+        candidates: Sequence[int] | None,
     ) -> Compatibility:
         """Validated individual compatibility of ``measurements`` with the candidates."""
         validate_measurements(measurements)
         feats = candidate_features(ekf, measurements, candidates, self.config)
         return individual_compatibility(ekf, measurements, feats, self.chi2, self.near_chi2)
 
-    def joint(self, ekf: Ekf, compat: Compatibility) -> JointCompatibility:
+    def joint(self, ekf: FilterReader, compat: Compatibility) -> JointCompatibility:
         """The incremental joint test over every pair inside the new-feature gate."""
         return JointCompatibility(ekf, compat, gated_pairs(compat), self.chi2)
 
     def associate(
         self,
-        ekf: Ekf,
+        ekf: FilterReader,
         measurements: Sequence[Measurement],
         candidates: Sequence[int] | None = None,
     ) -> Hypothesis:
@@ -153,7 +154,7 @@ class KnownAssociation:
 
     def associate(
         self,
-        ekf: Ekf,
+        ekf: FilterReader,
         measurements: Sequence[Measurement],
         candidates: Sequence[int] | None = None,
     ) -> Hypothesis:

@@ -34,9 +34,9 @@ scenarios raise ``delayed.max_condition`` and rely on this screen.)
 First echo: a ring reports the *nearest* echo in each beam. A return that the association
 paired with a point feature while another mapped point lies inside the same beam clearly
 nearer (by three range standard deviations) cannot have come from the farther one (the
-nearer corner would have answered first); :class:`FirstEchoAssociator`, which
-:meth:`SonarFrontEnd.attach` wraps around the pipeline's associator (``first_echo``),
-leaves such a return unpaired. (Lines are not used as occluders: a mapped wall's
+nearer corner would have answered first); the front end's review of the association
+(:meth:`SonarFrontEnd.review`, ``first_echo``; :func:`first_echo`) leaves such a return
+unpaired. (Lines are not used as occluders: a mapped wall's
 extent spans the doors in it.)
 
 Free space: the robot cannot drive through a wall nor over a corner. A line feature whose
@@ -48,16 +48,20 @@ tested against every feature, and a feature that is new or whose extent has grow
 tested against the whole path so far (the positions as estimated when the robot was
 there).
 
-:meth:`SonarFrontEnd.attach` installs the front end in a pipeline whose initialization is
-delayed; it keeps the rings it turned into measurements (:attr:`SonarFrontEnd.rings`) for
-the plots of raw returns over the map (:mod:`sensors.sonar_outputs`).
+The front end is a :class:`cmlkernel.stages.FrontEnd`, given to the pipeline at
+construction (``Cml(..., front_ends=[front_end])``, which needs ``initialization:
+delayed``): it reviews the association (first echo), names the features the path rules
+out (free space) and groups the buffered returns into candidates; the pipeline applies
+what it decides. It keeps the rings it turned into measurements
+(:attr:`SonarFrontEnd.rings`) for the plots of raw returns over the map
+(:mod:`sensors.sonar_outputs`).
 """
 
 from __future__ import annotations
 
 import logging
 from collections import Counter
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any, cast
 
@@ -67,15 +71,14 @@ from numpy.typing import NDArray
 from cmlkernel import geometry as geo
 from cmlkernel.association.compatibility import joint_nis
 from cmlkernel.config import require
-from cmlkernel.errors import ConfigError
-from cmlkernel.feature import get_feature_type
+from cmlkernel.stages import Associator, FilterReader, Removal, StepView
 from cmlkernel.types import Measurement, MeasurementKind
 from sensors.extract.hough import HoughConfig, HoughHypothesis, HypothesisKind, hough_group
 from sensors.sonar import SonarRing, SonarRingModel
 
 if TYPE_CHECKING:
-    from cmlkernel.delayed import Candidate, DelayedInitializer
-    from cmlkernel.pipeline import Cml
+    from cmlkernel.association.base import Hypothesis
+    from cmlkernel.delayed import BufferView, Candidate
 
 Array = NDArray[np.float64]
 
@@ -166,7 +169,8 @@ def _is_sonar(m: Measurement) -> bool:
 
 
 class SonarFrontEnd:
-    """Turns ring firings into range returns and groups unexplained returns (see module).
+    """Turns ring firings into range returns and groups unexplained returns (see module);
+    a :class:`cmlkernel.stages.FrontEnd` of the pipeline.
 
     Args:
         model: the ring (noise, range limits, and the layout of rings that carry none).
@@ -184,7 +188,6 @@ class SonarFrontEnd:
         self.stats = SonarFrontEndStats()
         self._states_seen: set[int] = set()
         self._new_states = 0
-        self._chained: Any = None
         self._path = np.empty((256, 2))  # estimated robot positions, one per step
         self._n_path = 0
         self._checked: dict[int, Array | None] = {}  # extent when last tested on the path
@@ -210,52 +213,42 @@ class SonarFrontEnd:
                 tuple(m.label for m in ms)))
         return ms
 
-    # ---- installation ------------------------------------------------------------------
-    def attach(self, cml: Cml) -> None:
-        """Install this front end as the candidate source of ``cml``'s delayed
-        initializer (chaining any source already there). With ``filter.delayed.grouping:
-        auto`` the initializer's own geometric grouping is turned off: sonar returns are
-        grouped here.
+    # ---- pipeline stage ----------------------------------------------------------------
+    #: groups buffered returns into candidates (the pipeline needs initialization: delayed)
+    groups_measurements = True
 
-        Raises:
-            ConfigError: the pipeline's initialization is not delayed.
-        """
-        from cmlkernel.delayed import DelayedInitializer, Grouping
+    def review(self, view: StepView, measurements: Sequence[Measurement],
+               hypothesis: Hypothesis) -> Hypothesis:
+        """The association's hypothesis without the pairings the first echo rules out
+        (``first_echo``; see the module)."""
+        if not self.config.first_echo:
+            return hypothesis
+        return first_echo(view, measurements, hypothesis, stats=self.stats)
 
-        init = cml.initializer
-        if not isinstance(init, DelayedInitializer):
-            raise ConfigError("sonar CML groups returns over several robot positions: it "
-                              "needs initialization: delayed", key="filter.initialization")
-        if init.candidate_source is not self:
-            self._chained = init.candidate_source
-            init.candidate_source = self
-        if init.config.grouping is Grouping.AUTO:
-            init.grouping = Grouping.EXTERNAL
-        if self.config.first_echo and not isinstance(cml.associator, FirstEchoAssociator):
-            cml.associator = FirstEchoAssociator(cml.associator, self.stats)
+    def removals(self, view: StepView) -> Removal | None:
+        """The features the robot's estimated path runs through (``prune_free_space``)."""
+        if not self.config.prune_free_space:
+            return None
+        gone = self.prune_free_space(view)
+        return Removal(tuple(gone), "free space") if gone else None
 
-    # ---- candidate source --------------------------------------------------------------
-    def __call__(self, initializer: DelayedInitializer, cml: Cml,
-                 fresh: Sequence[int]) -> Iterator[Candidate]:
+    def candidates(self, view: StepView, buffer: BufferView,
+                   fresh: Sequence[int]) -> list[Candidate]:
         """Candidates for this step: the Hough hypotheses of the newest batch, when
         ``every`` new trajectory states have been added since the last grouping."""
-        if self._chained is not None:
-            yield from self._chained(initializer, cml, fresh)
-        if self.config.prune_free_space:
-            self.prune_free_space(cml)
-        states = initializer.trajectory_states
+        states = buffer.trajectory_states
         for pid in states:
             if pid not in self._states_seen:
                 self._states_seen.add(pid)
                 self._new_states += 1
         self._states_seen.intersection_update(states)
         if self._new_states < self.config.every:
-            return
+            return []
         self._new_states = 0
-        yield from self.candidates(initializer, cml, states[-self.config.hough.batch_positions:])
+        return self.group(view, buffer, states[-self.config.hough.batch_positions:])
 
-    def candidates(self, initializer: DelayedInitializer, cml: Cml,
-                   pose_ids: Sequence[int]) -> list[Candidate]:
+    def group(self, view: StepView, buffer: BufferView,
+              pose_ids: Sequence[int]) -> list[Candidate]:
         """Group the buffered sonar returns taken at the trajectory states ``pose_ids``
         and turn the hypotheses that pass the geometric screen into candidates."""
         import time
@@ -264,12 +257,12 @@ class SonarFrontEnd:
 
         t0 = time.perf_counter()
         wanted = set(pose_ids)
-        batch = [b for b in initializer.buffer.values()
+        batch = [b for b in buffer.buffer.values()
                  if b.pose_id in wanted and _is_sonar(b.measurement)
                  and (self.sensor_id is None or b.measurement.sensor_id == self.sensor_id)]
         if len(batch) < min(self.config.hough.line_votes, self.config.hough.point_votes):
             return []
-        state = cml.state
+        state = view.state
         off = np.array([state.entity(b.pose_id).offset for b in batch])
         poses = state.mean[off[:, None] + np.arange(3)]
         mounts = np.stack([b.measurement.sensor for b in batch])
@@ -291,7 +284,7 @@ class SonarFrontEnd:
             subsets: tuple[tuple[int, ...], ...] = (ids,)
             if h.kind is HypothesisKind.LINE and self.config.spread_subsets:
                 subsets = (tuple(batch[i].id for i in self._spread_subset(h, sp)), ids)
-            out.append(Candidate(get_feature_type(FEATURE_OF[h.kind]), ids,
+            out.append(Candidate(view.feature_type(FEATURE_OF[h.kind]), ids,
                                  x0=np.asarray(h.params, dtype=float), subsets=subsets))
             self.stats.grouped_returns += len(ids)
         self.stats.groupings += 1
@@ -301,10 +294,10 @@ class SonarFrontEnd:
         return out
 
     # ---- free space --------------------------------------------------------------------
-    def prune_free_space(self, cml: Cml) -> list[int]:
-        """Remove the features that the robot's estimated path runs through (see the
-        module); returns their ids."""
-        state = cml.state
+    def prune_free_space(self, view: StepView) -> list[int]:
+        """The features that the robot's estimated path runs through (see the module), to
+        remove; the robot's position is added to the path."""
+        state = view.state
         if self._n_path == self._path.shape[0]:  # grow the path buffer by doubling
             self._path = np.concatenate([self._path, np.empty_like(self._path)])
         self._path[self._n_path] = state.robot[:2]
@@ -345,7 +338,6 @@ class SonarFrontEnd:
                 checked[e.id] = ext
         self._checked = checked
         if gone:
-            state.remove(*[fid for fid, _ in gone])
             for _, kind in gone:
                 self.stats.pruned[kind] += 1
             log.debug("free space: removed features %s", [fid for fid, _ in gone])
@@ -394,64 +386,69 @@ class SonarFrontEnd:
         }
 
 
+def first_echo(ekf: FilterReader, measurements: Sequence[Measurement], hyp: Hypothesis,
+               n_sigma: float = 3.0, stats: SonarFrontEndStats | None = None) -> Hypothesis:
+    """``hyp`` with a pairing of a sonar return with a point feature kept only when no
+    other mapped point lies inside the return's beam (the bare beam, no margin) nearer
+    than the paired one by ``n_sigma`` range standard deviations (see the module). The
+    joint NIS is recomputed for the pairings kept; the refused returns are unpaired (and
+    may be buffered for new features); ``stats.hidden`` counts them."""
+    state = ekf.state
+    pts = [e for e in state.features() if e.ftype == "point"]
+    if len(pts) < 2 or not hyp.pairings:
+        return hyp
+    P = state.mean[np.array([e.offset for e in pts])[:, None] + np.arange(2)]
+    row = {e.id: k for k, e in enumerate(pts)}
+    robot = state.robot
+    keep, hidden = [], []
+    for p in hyp.pairings:
+        m = p.measurement
+        k = row.get(p.feature_id)
+        if k is None or p.pose_id is not None or not _is_sonar(m):
+            keep.append(p)
+            continue
+        s = geo.compose(robot, m.sensor)
+        d = P - s[:2]
+        r = np.hypot(d[:, 0], d[:, 1])
+        b = geo.wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - s[2])
+        inside = np.abs(b) <= 0.5 * float(m.attrs["beam_width"])
+        inside[k] = False
+        if np.any(inside & (r < r[k] - n_sigma * float(np.sqrt(m.R[0, 0])))):
+            hidden.append(p)
+        else:
+            keep.append(p)
+    if not hidden:
+        return hyp
+    if stats is not None:
+        stats.hidden += len(hidden)
+    index = {id(m): i for i, m in enumerate(measurements)}
+    gone = {index[id(p.measurement)] for p in hidden}
+    nis, dof = joint_nis(ekf, keep) if keep else (0.0, 0)
+    return replace(
+        hyp, pairings=tuple(keep), unpaired=tuple(sorted(set(hyp.unpaired) | gone)),
+        joint_nis=float(nis), dof=int(dof))
+
+
 class FirstEchoAssociator:
-    """Wraps an associator: its pairings of sonar returns with point features are kept
-    only when no other mapped point lies inside the return's beam (the bare beam, no
-    margin) nearer than the paired one by three range standard deviations (see the
-    module). The joint NIS is recomputed for the pairings kept; the refused returns are
-    unpaired (and may be buffered for new features).
+    """Wraps an associator with the :func:`first_echo` review of its hypotheses (for an
+    associator used on its own; in the pipeline the sonar front end reviews).
 
     Args:
-        inner: the associator (``associate(ekf, measurements, candidates) ->
-            Hypothesis``), e.g. JCBB.
+        inner: the associator, e.g. JCBB.
         stats: counters to add the refused pairings to (``hidden``).
         n_sigma: how much nearer (in range standard deviations) the hiding point must be.
     """
 
-    def __init__(self, inner: Any, stats: SonarFrontEndStats | None = None,
+    def __init__(self, inner: Associator, stats: SonarFrontEndStats | None = None,
                  n_sigma: float = 3.0):
         self.inner = inner
-        self.config = inner.config
         self.stats = stats
         self.n_sigma = n_sigma
 
-    def associate(self, ekf: Any, measurements: Sequence[Measurement],
-                  candidates: Sequence[int] | None = None) -> Any:
+    def associate(self, ekf: FilterReader, measurements: Sequence[Measurement],
+                  candidates: Sequence[int] | None = None) -> Hypothesis:
         hyp = self.inner.associate(ekf, measurements, candidates)
-        state = ekf.state
-        pts = [e for e in state.features() if e.ftype == "point"]
-        if len(pts) < 2 or not hyp.pairings:
-            return hyp
-        P = state.mean[np.array([e.offset for e in pts])[:, None] + np.arange(2)]
-        row = {e.id: k for k, e in enumerate(pts)}
-        robot = state.robot
-        keep, hidden = [], []
-        for p in hyp.pairings:
-            m = p.measurement
-            k = row.get(p.feature_id)
-            if k is None or p.pose_id is not None or not _is_sonar(m):
-                keep.append(p)
-                continue
-            s = geo.compose(robot, m.sensor)
-            d = P - s[:2]
-            r = np.hypot(d[:, 0], d[:, 1])
-            b = geo.wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - s[2])
-            inside = np.abs(b) <= 0.5 * float(m.attrs["beam_width"])
-            inside[k] = False
-            if np.any(inside & (r < r[k] - self.n_sigma * float(np.sqrt(m.R[0, 0])))):
-                hidden.append(p)
-            else:
-                keep.append(p)
-        if not hidden:
-            return hyp
-        if self.stats is not None:
-            self.stats.hidden += len(hidden)
-        index = {id(m): i for i, m in enumerate(measurements)}
-        gone = {index[id(p.measurement)] for p in hidden}
-        nis, dof = joint_nis(ekf, keep) if keep else (0.0, 0)
-        return replace(
-            hyp, pairings=tuple(keep), unpaired=tuple(sorted(set(hyp.unpaired) | gone)),
-            joint_nis=float(nis), dof=int(dof))
+        return first_echo(ekf, measurements, hyp, self.n_sigma, self.stats)
 
 
 def _segments_cross(a: Array, b: Array, p: Array, q: Array) -> NDArray[np.bool_]:

@@ -49,7 +49,7 @@ from cmlkernel.ekf import motion_increment
 from cmlkernel.errors import CmlError, ConfigError, DataFormatError, NoEventsError
 from cmlkernel.metrics import align_rigid, ate_rmse, relative_pose_errors
 from cmlkernel.outputs import plot_map, staged_outputs, write_json, write_tum
-from cmlkernel.pipeline import Cml, FilterConfig, ImmediateInitializer
+from cmlkernel.pipeline import Cml, FilterConfig
 from cmlkernel.smoothing_command import add_options as add_smoothing_options
 from cmlkernel.smoothing_command import require_check
 from cmlkernel.state import EntityKind, State
@@ -65,6 +65,7 @@ from sensors.laser import Scan
 from sensors.logs.carmen import CarmenConfig, CarmenReader
 from sensors.logs.common import Event, PositionFix, resolve_data_dir
 from sensors.logs.health import ClockMonitor, LogHealth
+from sensors.logs.provisional import ProvisionalConfig, ProvisionalInitializer
 from sensors.logs.scan_odometry import ScanOdometryConfig, with_odometry
 from sensors.logs.urg import UrgConfig, UrgReader
 from sensors.logs.utias import UtiasConfig, UtiasReader
@@ -89,22 +90,6 @@ class Dataset(str, Enum):
 
 
 # ----------------------------------------------------------------------------- config
-
-
-@dataclass(frozen=True)
-class ProvisionalConfig:
-    """Pruning of features that are not seen again (spurious detections).
-
-    A new feature is provisional until it has been paired ``min_observations`` times;
-    one still provisional ``window`` seconds after its creation is removed from the state.
-
-    Attributes:
-        min_observations: pairings that confirm a feature (0 disables pruning).
-        window: seconds a provisional feature has to collect them.
-    """
-
-    min_observations: int = 0
-    window: float = 5.0
 
 
 @unique
@@ -343,60 +328,6 @@ class ParameterSpec:
     mean: Array
     cov: Array
     random_walk: Array
-
-
-class ProvisionalInitializer:
-    """Immediate initialization, with new features removed again when they are not
-    confirmed by ``min_observations`` pairings within ``window`` seconds.
-
-    Args:
-        config: the pruning rule.
-        base: the initializer that creates features (default immediate).
-    """
-
-    def __init__(self, config: ProvisionalConfig, base: Any = None):
-        self.config = config
-        self.base = base if base is not None else ImmediateInitializer()
-        self.pending: dict[int, float] = {}
-        self.removed = 0
-        #: labels of the removed features (to score pairings made before their removal)
-        self.removed_labels: dict[int, int | None] = {}
-
-    def __getattr__(self, name: str) -> Any:
-        # the base initializer's flags and reports (``buffers_ambiguous``, ``summary``)
-        if name == "base":
-            raise AttributeError(name)
-        return getattr(self.base, name)
-
-    def initialize(
-        self, cml: Cml, measurements: Sequence[Measurement], indices: Sequence[int]
-    ) -> list[int]:
-        new = list(self.base.initialize(cml, measurements, indices))
-        if self.config.min_observations > 0:
-            for fid in new:
-                self.pending[fid] = cml.time
-        return new
-
-    def prune(self, cml: Cml) -> None:
-        self.base.prune(cml)
-        if not self.pending:
-            return
-        s = cml.state
-        drop = []
-        for fid, born in list(self.pending.items()):
-            if fid not in s:
-                del self.pending[fid]
-                continue
-            if s.entity(fid).info.get("observations", 0) >= self.config.min_observations:
-                del self.pending[fid]
-            elif cml.time - born > self.config.window:
-                drop.append(fid)
-                del self.pending[fid]
-        if drop:
-            for fid in drop:
-                self.removed_labels[fid] = s.entity(fid).label
-            s.remove(*drop)
-            self.removed += len(drop)
 
 
 def scan_measurements(scan: Scan, cfg: ScanFrontEndConfig) -> list[Measurement]:

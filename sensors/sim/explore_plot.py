@@ -26,7 +26,6 @@ def plot_homing(path: str | Path, res: Any) -> Path:
     from matplotlib.patches import Circle
 
     from cmlkernel import geometry as geo
-    from cmlkernel.feature import get_feature_type
     from sensors.sim.explore import Phase
 
     align = geo.compose(res.truth[0], geo.inverse(res.markers[0]))
@@ -47,7 +46,7 @@ def plot_homing(path: str | Path, res: Any) -> Path:
         ax.add_patch(Circle((x, y), r, color="0.75", zorder=1))
     shown = False
     for f in res.features:
-        geom = get_feature_type(f.ftype).geometry(f.x, f.extent)
+        geom = f.feature_type().geometry(f.x, f.extent)
         label = None if shown else "mapped features (2 sigma)"
         if geom.geom_type == "Point":
             e = ellipse_points(pts(f.x[:2])[0], rot @ f.cov[:2, :2] @ rot.T)

@@ -25,6 +25,7 @@ from cmlkernel.pipeline import Cml, MappedFeature, StepReport, StepTruth
 from cmlkernel.state import Entity
 from cmlkernel.types import Measurement, Pairing
 from sensors.sim.scenario import Scenario
+from sensors.sim.sensors import front_ends_of
 from sensors.sim.trajectory import Trajectory, first_lap, generate
 from sensors.sim.world import World
 
@@ -265,11 +266,7 @@ def simulate(
     motion_rng = np.random.default_rng(motion_ss)
     r_scale2 = scenario.measurement_noise_scale**2
 
-    cml = Cml(scenario.filter, traj.poses[0], record=record)
-    for s in sensors:  # front ends that take part in the filter (sonar grouping)
-        attach = getattr(s, "attach", None)
-        if callable(attach):
-            attach(cml)
+    cml = Cml(scenario.filter, traj.poses[0], record=record, front_ends=front_ends_of(sensors))
 
     def true_feature(ent: Entity) -> Array | None:
         return true_feature_state(world, ent.ftype or "", ent.label)

@@ -7,8 +7,9 @@ uniform over the area of the field of view, with no label.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -17,6 +18,9 @@ from cmlkernel import geometry as geo
 from cmlkernel.config import Registry, require
 from cmlkernel.types import Measurement, MeasurementKind
 from sensors.sim.world import World
+
+if TYPE_CHECKING:
+    from cmlkernel.stages import FrontEnd
 
 Array = NDArray[np.float64]
 
@@ -42,6 +46,11 @@ class SimulatedSensor:
     """A sensor instance in a world: ``observe(pose, time, rng) -> measurements``."""
 
     config: SensorConfig
+
+    def stage(self) -> FrontEnd | None:
+        """The sensor's part in the pipeline's step, given to ``Cml`` at construction
+        (a sonar ring's grouping), or None."""
+        return None
 
     def observe(self, pose: Array, time: float, rng: np.random.Generator,
                 step: int = 0) -> list[Measurement]:  # pragma: no cover - abstract
@@ -185,3 +194,8 @@ class PointSensor(SimulatedSensor):
         if c.kind is MeasurementKind.RANGE:
             return np.array([self._sig[0], 0.0])
         return np.array([0.0, self._sig[0]])
+
+
+def front_ends_of(sensors: Sequence[SimulatedSensor]) -> list[FrontEnd]:
+    """The front ends of ``sensors`` that take part in the pipeline, in sensor order."""
+    return [fe for fe in (s.stage() for s in sensors) if fe is not None]

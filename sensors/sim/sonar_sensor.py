@@ -107,8 +107,8 @@ class SonarRingSensorConfig(SensorConfig):
 
 class SonarRingSensor(SimulatedSensor):
     """A sonar ring in a scenario world: ``observe`` fires the ring at the true pose
-    (after the world changes due by ``step``) and returns the range measurements;
-    :meth:`attach` installs its front end in the pipeline."""
+    (after the world changes due by ``step``) and returns the range measurements; its
+    :attr:`front_end` takes part in the pipeline (:meth:`stage`)."""
 
     def __init__(self, config: SonarRingSensorConfig, world: GeometryWorld,
                  schedule: ChangeSchedule):
@@ -131,9 +131,9 @@ class SonarRingSensor(SimulatedSensor):
                          self.sensor_id, ring.labels)
         return self.front_end.measurements(ring, step)
 
-    def attach(self, cml: Any) -> None:
-        """Install the front end as the delayed initializer's candidate source."""
-        self.front_end.attach(cml)
+    def stage(self) -> SonarFrontEnd:
+        """The sonar front end, a stage of the pipeline (``Cml(..., front_ends=...)``)."""
+        return self.front_end
 
 
 # ---- truth and scoring -------------------------------------------------------------------
@@ -172,14 +172,9 @@ def _point_truth(previous: Any) -> Any:
 
 
 def front_ends(result: Any) -> list[SonarFrontEnd]:
-    """The sonar front ends installed in a simulation result's pipeline."""
+    """The sonar front ends of a simulation result's pipeline, in the order they run."""
     cml = getattr(result, "cml", None)
-    src = getattr(getattr(cml, "initializer", None), "candidate_source", None)
-    out = []
-    while isinstance(src, SonarFrontEnd):
-        out.append(src)
-        src = src._chained
-    return out
+    return [fe for fe in getattr(cml, "front_ends", ()) if isinstance(fe, SonarFrontEnd)]
 
 
 def true_walls(world: object, min_length: float = 1.0) -> list[tuple[Array, Array, list[int]]]:
