@@ -390,6 +390,10 @@ def feature_type_for(kind: Hashable, initializable: bool = True) -> FeatureType:
     return get_feature_type(default_feature_type(kind))
 
 
+def _join(prefix: str, key: str) -> str:
+    return f"{prefix}.{key}" if prefix else key
+
+
 def _kind_key(kind: Hashable) -> str:
     return str(kind.value) if isinstance(kind, Enum) else str(kind)
 
@@ -412,7 +416,7 @@ class FeatureTypes:
     """
 
     def __init__(self, options: Mapping[str, Mapping[str, object] | None] | None = None,
-                 new_features: Mapping[str, str] | None = None, key: str = "filter"):
+                 new_features: Mapping[str, str] | None = None, key: str = ""):
         self._key = key
         self._options = {str(n): dict(o or {}) for n, o in (options or {}).items()}
         self._new = {str(k): str(v) for k, v in (new_features or {}).items()}
@@ -423,14 +427,14 @@ class FeatureTypes:
             try:
                 feature_class(name)
             except UnknownFeatureTypeError as e:
-                raise ConfigError(str(e), f"{key}.new_features.{kind}") from None
+                raise ConfigError(str(e), _join(key, f"new_features.{kind}")) from None
 
     def get(self, name: str) -> FeatureType:
         """This pipeline's instance of the feature type ``name``."""
         inst = self._instances.get(name)
         if inst is not None:
             return inst
-        path = f"{self._key}.feature_types.{name}"
+        path = _join(self._key, f"feature_types.{name}")
         try:
             cls = feature_class(name)
         except UnknownFeatureTypeError as e:

@@ -79,6 +79,7 @@ class StateReader(Protocol):
     def marginal(self, ids: Iterable[int]) -> tuple[Array, Array]: ...
 
 
+@runtime_checkable
 class FilterReader(Protocol):
     """What association reads of a filter: the state, where Jacobians are evaluated, and
     the innovation covariance of a linearization (:class:`~cmlkernel.ekf.Ekf` and
@@ -329,6 +330,7 @@ class Associator(Protocol):
         ...
 
 
+@runtime_checkable
 class Initializer(Protocol):
     """Turns measurements that paired with nothing into new features."""
 
@@ -352,6 +354,7 @@ class Initializer(Protocol):
         ...
 
 
+@runtime_checkable
 class FrontEnd(Protocol):
     """A sensor's part in the step, given to ``Cml`` at construction.
 

@@ -23,10 +23,12 @@ Validation errors name the key path (``regions.d_c: must be > 0, got -1.0``).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from enum import Enum, unique
 
 from cmlkernel.config import require
+from cmlkernel.pipeline import FilterConfig
 from cmlkernel.types import Measurement
 from features.region import RegionDrawConfig
 from sensors.extract.regions import RegionNoiseConfig
@@ -85,6 +87,15 @@ class RegionsConfig(RegionMapConfig):
     landmarks: LandmarkConfig = field(default_factory=LandmarkConfig)
     draw: RegionDrawConfig = field(default_factory=RegionDrawConfig)
     mode: RegionMode = RegionMode.MAP
+
+    def filter_config(self, base: FilterConfig) -> FilterConfig:
+        """``base`` with the region feature type gating, merging and drawing as this key
+        says (``gate``, ``weighting``, ``draw``): the EKF's region features of ``cml``
+        mode use the thresholds of the region map. Options the filter names itself
+        (``filter.feature_types.region``) take precedence."""
+        region = {"gate": self.gate, "weighting": self.weighting, "draw": self.draw,
+                  **(base.feature_types.get("region") or {})}
+        return dataclasses.replace(base, feature_types={**base.feature_types, "region": region})
 
 
 __all__ = ["LandmarkConfig", "RegionMode", "RegionsConfig"]

@@ -167,7 +167,8 @@ def run_regions(sc: Scenario, mode: RegionMode | None = None, *,
     rmap = RegionMap(cfg)
     rmap_range = min(cfg.d_c, sim.model.max_range)
     r_scale2 = sc.measurement_noise_scale**2
-    cml = Cml(sc.filter, traj.poses[0], record=False) if mode is RegionMode.CML else None
+    cml = (Cml(cfg.filter_config(sc.filter), traj.poses[0], record=False)
+           if mode is RegionMode.CML else None)
     K = traj.steps
     est = np.zeros((K + 1, 3))
     est[0] = traj.poses[0]
