@@ -15,6 +15,10 @@ The supported names of the kernel, importable from the package itself::
 - the feature-type contract: :class:`FeatureType`, :func:`register_feature`,
   :class:`Prediction`, :class:`Initialization`, :func:`feature_types`;
 - the state: :class:`State`, :class:`EntityKind`, :data:`ROBOT_ID`;
+- stages and their decisions (:mod:`cmlkernel.stages`): :class:`Associator`,
+  :class:`Initializer`, :class:`FrontEnd`, :class:`StepView`, :class:`NewFeature`,
+  :class:`NewTrajectoryState`, :class:`Removal`, :class:`BatchPairing`; the feature-type
+  instances of a pipeline: :class:`FeatureTypes`;
 - consistency statistics: :func:`nees`, :func:`nis`, :func:`pose_nees`,
   :func:`chi2_bound`, :func:`anees`, :func:`anees_bounds`;
 - the errors: :class:`CmlError` and its family.
@@ -71,6 +75,15 @@ _EXPORTS: dict[str, str] = {
     "UnknownEntityError": "cmlkernel.errors",
     "UnknownFeatureTypeError": "cmlkernel.errors",
     "AssociationError": "cmlkernel.errors",
+    "FeatureTypes": "cmlkernel.feature",
+    "Associator": "cmlkernel.stages",
+    "Initializer": "cmlkernel.stages",
+    "FrontEnd": "cmlkernel.stages",
+    "StepView": "cmlkernel.stages",
+    "NewFeature": "cmlkernel.stages",
+    "NewTrajectoryState": "cmlkernel.stages",
+    "Removal": "cmlkernel.stages",
+    "BatchPairing": "cmlkernel.stages",
 }
 
 __all__ = [
@@ -80,7 +93,8 @@ __all__ = [
     "EntityKind", "ROBOT_ID", "nees", "nis", "pose_nees", "chi2_bound", "anees",
     "anees_bounds", "CmlError", "ConfigError", "DataFormatError", "ShapeError",
     "NonFiniteError", "CovarianceError", "UnknownEntityError", "UnknownFeatureTypeError",
-    "AssociationError",
+    "AssociationError", "FeatureTypes", "Associator", "Initializer", "FrontEnd", "StepView",
+    "NewFeature", "NewTrajectoryState", "Removal", "BatchPairing",
 ]
 
 if TYPE_CHECKING:  # what a type checker sees; at run time the names load lazily
@@ -98,12 +112,23 @@ if TYPE_CHECKING:  # what a type checker sees; at run time the names load lazily
     )
     from cmlkernel.feature import (
         FeatureType,
+        FeatureTypes,
         Initialization,
         Prediction,
         feature_types,
         register_feature,
     )
     from cmlkernel.pipeline import Cml, FilterConfig, MappedFeature, StepReport, StepTruth
+    from cmlkernel.stages import (
+        Associator,
+        BatchPairing,
+        FrontEnd,
+        Initializer,
+        NewFeature,
+        NewTrajectoryState,
+        Removal,
+        StepView,
+    )
     from cmlkernel.state import ROBOT_ID, EntityKind, State
     from cmlkernel.types import Measurement, MeasurementKind, Odometry, Pairing, Velocity
 

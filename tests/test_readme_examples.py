@@ -47,7 +47,7 @@ def test_readme_block_runs(index: int) -> None:
 
 def test_readme_feature_type_jacobians_match_finite_differences() -> None:
     """The example's Jacobians are right (checked here, not trusted from the example)."""
-    code = _python_blocks()[1].split("rng = ")[0]
+    code = next(b for b in _python_blocks() if "class Beacon" in b).split("rng = ")[0]
     ns: dict[str, object] = {"__name__": "readme"}
     before = set(_REGISTRY)
     try:

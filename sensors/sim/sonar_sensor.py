@@ -15,8 +15,9 @@ ray-casting world, :func:`sensors.sim.laser_sensor.geometry_world`, with its cha
 the specular model of :mod:`sensors.sim.sonar`; its returns become range-only
 measurements labelled with what produced them (wall edges ``WALL_LABEL_BASE + j`` and the
 following edges, corners and edges ``VERTEX_LABEL_BASE + i``, None for multipath) through
-the sonar front end (:mod:`sensors.extract.sonar_frontend`), which the sensor installs in
-the pipeline as the delayed initializer's source of Hough candidates (:meth:`attach`).
+the sonar front end (:mod:`sensors.extract.sonar_frontend`), the sensor's stage of the
+pipeline (:meth:`SonarRingSensor.stage`, given to ``Cml`` at construction): it reviews
+the association, removes what the path rules out and groups returns into candidates.
 
 It also gives the truth of corner and edge points (:func:`true_vertex`, registered with
 the point truth for scoring and the ideal linearization) and the sonar figures of
