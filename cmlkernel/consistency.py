@@ -11,25 +11,22 @@ from typing import Any, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.linalg import cho_factor, cho_solve
 from scipy.stats import chi2
 
 from cmlkernel import geometry as geo
 from cmlkernel.errors import CovarianceError
-from cmlkernel.linalg import symmetrized
+from cmlkernel.linalg import mahalanobis_squared, symmetrized
 
 Array = NDArray[np.float64]
 
 
 def mahalanobis2(error: ArrayLike, cov: ArrayLike) -> float:
     """``e^T C^-1 e`` by a Cholesky solve; raises :class:`CovarianceError` if ``C`` is not PD."""
-    e = np.asarray(error, dtype=float)
-    C = np.asarray(cov, dtype=float)
-    try:
-        f = cho_factor(C, lower=True, check_finite=True)
-    except (np.linalg.LinAlgError, ValueError):
-        raise CovarianceError("covariance is not positive definite") from None
-    return float(e @ cho_solve(f, e))
+    d2 = mahalanobis_squared(np.asarray(cov, dtype=float), np.asarray(error, dtype=float),
+                             check_finite=True)
+    if d2 is None:
+        raise CovarianceError("covariance is not positive definite")
+    return d2
 
 
 def pose_nees(estimate: ArrayLike, cov: ArrayLike, truth: ArrayLike, rcond: float = 1e-9) -> float:

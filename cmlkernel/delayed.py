@@ -46,14 +46,17 @@ measurements and poses it was initialized (``n_measurements``, ``n_poses``,
 ``n_initializing``, ``n_batch``, ``pose_steps``, ``condition``, ``method``).
 
 Perceptual grouping front ends (sonar Hough voting, paper 001 section 3) feed the same
-machinery: either as a :data:`CandidateSource` given to the initializer (called every
-step with the ids of the measurements just buffered; ``grouping: external`` turns the
-built-in grouping off), or by calling
+machinery: either as a :data:`CandidateSource` given to the initializer (a front end's
+``candidates``, which the pipeline passes when the front end is given to it; called every
+step with a read-only :class:`BufferView` and the ids of the measurements just buffered;
+``grouping: external`` turns the built-in grouping off), or by calling
 :meth:`DelayedInitializer.initialize_from_candidates` with the buffered ids of the returns
 that voted for a hypothesis, the hypothesis as a starting state ``x0`` and, optionally,
 initializing subsets to try. The buffer (:attr:`DelayedInitializer.buffer`, ids ->
 :class:`BufferedMeasurement` with the trajectory state each return was taken from) and
-:attr:`DelayedInitializer.trajectory_states` are public for that.
+:attr:`DelayedInitializer.trajectory_states` are public for that. The initializer never
+writes the filter state: the trajectory states, evictions, new features and their batch
+updates are decisions (:mod:`cmlkernel.stages`) that the pipeline applies.
 """
 
 from __future__ import annotations
@@ -69,7 +72,6 @@ from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import cholesky, solve_triangular
 
 from cmlkernel import geometry as geo
 from cmlkernel.association.base import ChiSquareTable
@@ -77,7 +79,7 @@ from cmlkernel.config import require
 from cmlkernel.ekf import Ekf, Linearization, Linearized, UpdateResult, linearize_pairings
 from cmlkernel.errors import UnknownFeatureTypeError
 from cmlkernel.feature import FeatureType, Initialization
-from cmlkernel.linalg import symmetrized
+from cmlkernel.linalg import mahalanobis_squared, symmetrized
 from cmlkernel.multiview import (
     Refusal,
     Solutions,
@@ -1400,12 +1402,7 @@ class DelayedInitializer:
 
 def _nis(S: Array, nu: Array) -> float | None:
     """``nu^T S^-1 nu`` by Cholesky, or None when ``S`` is not positive definite."""
-    try:
-        L = cholesky(S, lower=True, check_finite=False)
-    except np.linalg.LinAlgError:
-        return None
-    v = solve_triangular(L, nu, lower=True, check_finite=False)
-    return float(v @ v)
+    return mahalanobis_squared(S, nu)
 
 
 def multi_view_solutions(

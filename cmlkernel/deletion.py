@@ -31,7 +31,7 @@ from cmlkernel.feature import FeatureType
 from cmlkernel.types import Measurement
 
 if TYPE_CHECKING:
-    from cmlkernel.state import State
+    from cmlkernel.stages import StateReader
 
 @dataclass
 class DeletionConfig:
@@ -73,7 +73,7 @@ class FeatureDeletion:
     def enabled(self) -> bool:
         return self.misses > 0
 
-    def decide(self, state: State, measurements: Sequence[Measurement],
+    def decide(self, state: StateReader, measurements: Sequence[Measurement],
                paired: Collection[int], new: Collection[int]) -> list[int]:
         """Ids of the features to delete after a step with ``measurements``, given the
         ids ``paired`` in it and the ids ``new`` created in it."""

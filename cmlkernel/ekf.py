@@ -27,12 +27,12 @@ from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import blas, cholesky, solve_triangular
+from scipy.linalg import blas, solve_triangular
 
 from cmlkernel import geometry as geo
 from cmlkernel.errors import CmlError, CovarianceError, ShapeError
 from cmlkernel.feature import FeatureType
-from cmlkernel.linalg import symmetrized
+from cmlkernel.linalg import symmetrized, whitened
 from cmlkernel.state import ROBOT_ID, Entity, EntityKind, State
 from cmlkernel.types import Motion, Odometry, Pairing, Velocity
 
@@ -244,18 +244,16 @@ class Ekf:
     def update_linearized(self, lin: Linearized, pairings: Sequence[Pairing] = ()) -> UpdateResult:
         s = self.state
         PHt, S = self.innovation_covariance(lin)
-        try:
-            L = cholesky(S, lower=True, check_finite=False)
-        except np.linalg.LinAlgError:
+        w = whitened(S, lin.nu)
+        if w is None:
             raise CovarianceError(
-                f"innovation covariance of {len(pairings)} pairing(s) is not positive definite"
-            ) from None
+                f"innovation covariance of {len(pairings)} pairing(s) is not positive definite")
+        L, v = w
         # W = P H^T L^-T  (n x M);  K = W L^-1;  dx = W L^-1 nu
         PHt_kept = PHt.copy() if self.joseph else PHt
         # L in Fortran order: dtrsm on a C-ordered factor is ~100x slower (OpenBLAS)
         W = blas.dtrsm(1.0, np.asfortranarray(L), PHt, side=1, lower=1, trans_a=1,
                        overwrite_b=not self.joseph)
-        v = solve_triangular(L, lin.nu, lower=True, check_finite=False)
         nis = float(v @ v)
         s.mean[:] += W @ v
         s.wrap_angles()

@@ -40,7 +40,7 @@ from cmlkernel import geometry as geo
 from cmlkernel.consistency import chi2_bound
 from cmlkernel.ekf import Ekf, Linearized
 from cmlkernel.errors import CmlError
-from cmlkernel.linalg import symmetrized
+from cmlkernel.linalg import symmetrized, whitened
 from cmlkernel.state import ROBOT_ID, Entity, EntityKind, State
 
 Array = NDArray[np.float64]
@@ -233,11 +233,10 @@ def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
             d = _difference(s, ea, eb)
             S = (P[ea.slice, ea.slice] + P[eb.slice, eb.slice] - P[ea.slice, eb.slice]
                  - P[eb.slice, ea.slice])
-            try:
-                L = cholesky(S, lower=True, check_finite=False)
-            except LinAlgError:
+            w = whitened(S, d)
+            if w is None:
                 continue
-            v = solve_triangular(L, d, lower=True, check_finite=False)
+            L, v = w
             d2 = float(v @ v)
             if d2 <= g:
                 pos_a = ft.position(s.x(ea.id), ea.extent)

@@ -1,9 +1,11 @@
 """The CML loop: ``Cml.step`` predicts, associates, updates, initializes and prunes.
 
-The pipeline owns the state, the EKF, the associator and the initializer, and records what
-it did (:mod:`cmlkernel.record`). It knows no concrete feature type or sensor: measurements
-arrive already extracted by a front end, and the feature type that explains a measurement
-kind comes from the registry.
+The pipeline owns the state, the EKF, the associator, the initializer and the front ends,
+and records what it did (:mod:`cmlkernel.record`). It is the only writer of the state: the
+stages read a :class:`~cmlkernel.stages.StepView` and return decisions, which it applies
+(:mod:`cmlkernel.stages`). It knows no concrete feature type or sensor: measurements
+arrive already extracted by a front end, and the feature types are the pipeline's own
+instances, built from ``filter.feature_types`` (:class:`~cmlkernel.feature.FeatureTypes`).
 """
 
 from __future__ import annotations
@@ -279,7 +281,7 @@ class Cml:
         self._remove(self.initializer.prune(view))
         # 6. delete: features predicted in view and missed too many times in a row
         paired = {p.feature_id for p in (*hyp.pairings, *batch)}
-        self.state.remove(*self.deletion.decide(self.state, measurements, paired, new))
+        self.state.remove(*self.deletion.decide(view.state, measurements, paired, new))
         t.lap("prune")
         if self.config.check_health:
             check_health(self.state, self.step_index)

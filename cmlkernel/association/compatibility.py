@@ -35,14 +35,14 @@ from typing import TYPE_CHECKING, cast
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import cholesky, solve_triangular
+from scipy.linalg import cholesky
 from scipy.special import chdtri
 
 from cmlkernel import geometry as geo
 from cmlkernel.association.base import AssociationConfig, ChiSquareTable, Hypothesis
 from cmlkernel.errors import AssociationError, CovarianceError
 from cmlkernel.feature import FeatureType
-from cmlkernel.linalg import symmetrized
+from cmlkernel.linalg import mahalanobis_squared, symmetrized
 from cmlkernel.state import ROBOT_ID, Entity, EntityKind
 from cmlkernel.types import Measurement, Pairing
 
@@ -648,14 +648,11 @@ def joint_nis(ekf: FilterReader, pairings: Sequence[Pairing]) -> tuple[float, in
         return 0.0, 0
     lin = _association_linearization(ekf, pairings)
     _, S = ekf.innovation_covariance(lin)
-    try:
-        L = cholesky(S, lower=True, check_finite=False)
-    except np.linalg.LinAlgError:
+    d2 = mahalanobis_squared(S, lin.nu)
+    if d2 is None:
         raise CovarianceError(
-            f"joint innovation covariance of {len(pairings)} pairing(s) is not positive definite"
-        ) from None
-    v = solve_triangular(L, lin.nu, lower=True, check_finite=False)
-    return float(v @ v), int(lin.nu.size)
+            f"joint innovation covariance of {len(pairings)} pairing(s) is not positive definite")
+    return d2, int(lin.nu.size)
 
 
 # ---------------------------------------------------------------------------------------
