@@ -18,10 +18,9 @@ from cmlkernel.types import Measurement, MeasurementKind, Odometry, Velocity
 from sensors.logs.command import (
     Dataset,
     MotionAccumulator,
-    ProvisionalConfig,
-    ProvisionalInitializer,
     load_run_config,
 )
+from sensors.logs.provisional import ProvisionalConfig, ProvisionalInitializer
 
 FIX = Path(__file__).parent / "fixtures" / "logs"
 
