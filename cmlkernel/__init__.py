@@ -15,6 +15,10 @@ The supported names of the kernel, importable from the package itself::
 - the feature-type contract: :class:`FeatureType`, :func:`register_feature`,
   :class:`Prediction`, :class:`Initialization`, :func:`feature_types`;
 - the state: :class:`State`, :class:`EntityKind`, :data:`ROBOT_ID`;
+- stages and their decisions (:mod:`cmlkernel.stages`): :class:`Associator`,
+  :class:`Initializer`, :class:`FrontEnd`, :class:`StepView`, :class:`NewFeature`,
+  :class:`NewTrajectoryState`, :class:`Removal`, :class:`BatchPairing`; the feature-type
+  instances of a pipeline: :class:`FeatureTypes`;
 - consistency statistics: :func:`nees`, :func:`nis`, :func:`pose_nees`,
   :func:`chi2_bound`, :func:`anees`, :func:`anees_bounds`;
 - the errors: :class:`CmlError` and its family;
@@ -81,6 +85,15 @@ _EXPORTS: dict[str, str] = {
     "RunnerOptions": "cmlkernel.runner",
     "RunTrace": "cmlkernel.runner",
     "Observation": "cmlkernel.runner",
+    "FeatureTypes": "cmlkernel.feature",
+    "Associator": "cmlkernel.stages",
+    "Initializer": "cmlkernel.stages",
+    "FrontEnd": "cmlkernel.stages",
+    "StepView": "cmlkernel.stages",
+    "NewFeature": "cmlkernel.stages",
+    "NewTrajectoryState": "cmlkernel.stages",
+    "Removal": "cmlkernel.stages",
+    "BatchPairing": "cmlkernel.stages",
 }
 
 __all__ = [
@@ -91,7 +104,8 @@ __all__ = [
     "anees_bounds", "CmlError", "ConfigError", "DataFormatError", "ShapeError",
     "NonFiniteError", "CovarianceError", "UnknownEntityError", "UnknownFeatureTypeError",
     "AssociationError", "GroundTruth", "Detections", "run", "Runner", "RunnerOptions",
-    "RunTrace", "Observation",
+    "RunTrace", "Observation", "FeatureTypes", "Associator", "Initializer", "FrontEnd",
+    "StepView", "NewFeature", "NewTrajectoryState", "Removal", "BatchPairing",
 ]
 
 if TYPE_CHECKING:  # what a type checker sees; at run time the names load lazily
@@ -109,6 +123,7 @@ if TYPE_CHECKING:  # what a type checker sees; at run time the names load lazily
     )
     from cmlkernel.feature import (
         FeatureType,
+        FeatureTypes,
         Initialization,
         Prediction,
         feature_types,
@@ -116,6 +131,16 @@ if TYPE_CHECKING:  # what a type checker sees; at run time the names load lazily
     )
     from cmlkernel.pipeline import Cml, FilterConfig, MappedFeature, StepReport, StepTruth
     from cmlkernel.runner import Observation, Runner, RunnerOptions, RunTrace, run
+    from cmlkernel.stages import (
+        Associator,
+        BatchPairing,
+        FrontEnd,
+        Initializer,
+        NewFeature,
+        NewTrajectoryState,
+        Removal,
+        StepView,
+    )
     from cmlkernel.state import ROBOT_ID, EntityKind, State
     from cmlkernel.types import (
         Detections,

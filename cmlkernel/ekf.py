@@ -24,18 +24,21 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from enum import Enum, unique
-from typing import Any, cast
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import blas, lapack, solve_triangular
+from scipy.linalg import blas, solve_triangular
 
 from cmlkernel import geometry as geo
 from cmlkernel.errors import CmlError, CovarianceError, ShapeError
-from cmlkernel.feature import FeatureType, get_feature_type
-from cmlkernel.linalg import symmetrized
+from cmlkernel.feature import FeatureType
+from cmlkernel.linalg import symmetrized, whitened
 from cmlkernel.state import ROBOT_ID, Entity, EntityKind, State
 from cmlkernel.types import Motion, Odometry, Pairing, Velocity
+
+if TYPE_CHECKING:
+    from cmlkernel.stages import StateReader
 
 Array = NDArray[np.float64]
 
@@ -195,7 +198,9 @@ class Ekf:
             raise CmlError(f"no true state for entity {ent.id} ({ent.kind.value})")
         return np.asarray(val, dtype=float)
 
-    def _lin_point(self, ent: Entity) -> Array:
+    def lin_point(self, ent: Entity) -> Array:
+        """Where Jacobians of ``ent`` are evaluated: the estimate (``standard``), the truth
+        (``ideal``) or the first estimate (``fej``; the robot's prior for the robot)."""
         lin = self.linearization
         if lin is Linearization.STANDARD:
             return self.state.x(ent.id)
@@ -208,14 +213,14 @@ class Ekf:
 
     def feature_type(self, ent: Entity) -> FeatureType:
         assert ent.ftype is not None, f"entity {ent.id} is not a feature"
-        return get_feature_type(ent.ftype)
+        return ent.feature_type()
 
     def linearize(self, pairings: Sequence[Pairing]) -> Linearized:
         """Innovations and the block-sparse Jacobian of ``pairings`` at the configured
         linearization point (innovations always at the current estimate); see
         :func:`linearize_pairings`."""
         standard = self.linearization is Linearization.STANDARD
-        return linearize_pairings(self.state, pairings, None if standard else self._lin_point)
+        return linearize_pairings(self.state, pairings, None if standard else self.lin_point)
 
     def innovation_covariance(self, lin: Linearized) -> tuple[Array, Array]:
         """``P H^T`` ``(n, M)`` and ``S = H P H^T + R`` ``(M, M)`` for a linearization."""
@@ -236,18 +241,15 @@ class Ekf:
     def update_linearized(self, lin: Linearized, pairings: Sequence[Pairing] = ()) -> UpdateResult:
         s = self.state
         PHt, S = self.innovation_covariance(lin)
-        # LAPACK and BLAS directly: scipy's cholesky / solve_triangular wrappers cost
-        # 20-30 us a call, a third of the fixed cost of an update
-        L, info = lapack.dpotrf(S, lower=1, clean=1)  # Fortran-ordered factor
-        if info != 0 or not np.all(np.isfinite(L)):
+        w = whitened(S, lin.nu)  # LAPACK dpotrf / BLAS dtrsv directly
+        if w is None:
             raise CovarianceError(
-                f"innovation covariance of {len(pairings)} pairing(s) is not positive definite"
-            )
+                f"innovation covariance of {len(pairings)} pairing(s) is not positive definite")
+        L, v = w
         # W = P H^T L^-T  (n x M);  K = W L^-1;  dx = W L^-1 nu
         PHt_kept = PHt.copy() if self.joseph else PHt
         # L in Fortran order: dtrsm on a C-ordered factor is ~100x slower (OpenBLAS)
         W = blas.dtrsm(1.0, L, PHt, side=1, lower=1, trans_a=1, overwrite_b=not self.joseph)
-        v = blas.dtrsv(L, lin.nu, lower=1)
         nis = float(v @ v)
         s.mean[:] += W @ v
         s.wrap_angles()
@@ -269,8 +271,9 @@ class Ekf:
 
 
 
-def linearize_pairings(state: State, pairings: Sequence[Pairing],
-                       lin_point: Callable[[Entity], Array] | None = None) -> Linearized:
+def linearize_pairings(state: StateReader, pairings: Sequence[Pairing],
+                       lin_point: Callable[[Entity], Array] | None = None,
+                       mean: Array | None = None) -> Linearized:
     """Innovations (at the current estimate) and the block-sparse Jacobian of ``pairings``.
 
     Columns: each pose and feature entity once, in order of first use. Pairings of one
@@ -283,9 +286,12 @@ def linearize_pairings(state: State, pairings: Sequence[Pairing],
         pairings: the pairings ``(measurement, feature_id, pose_id)``.
         lin_point: where to evaluate the Jacobians, per entity (FEJ, ideal); None: at the
             current estimate.
+        mean: the state mean ``(n,)`` to predict at instead of ``state.mean`` (an iterate
+            of the iterated EKF); the state is not written.
     """
     # one pass over the pairings: entities, their columns in order of first use, rows
-    ents = state._entities  # direct lookups: the per-update cost must not grow with M
+    ents = state.entity_map  # direct lookups: the per-update cost must not grow with M
+    x_all = state.mean if mean is None else mean
     order: dict[int, int] = {}
     col_off: list[int] = []
     col_dim: list[int] = []
@@ -318,18 +324,17 @@ def linearize_pairings(state: State, pairings: Sequence[Pairing],
     H = np.zeros((M, width))
     nu = np.zeros(M)
     R = np.zeros((M, M))
-    x = state.mean
-    for (ftype, kind, k, _), idx in groups.items():
-        ft = get_feature_type(ftype)
+    for (_, kind, k, _), idx in groups.items():
         fents = [feat_of[i] for i in idx]
+        ft = fents[0].feature_type()
         pents = [pose_of[i] for i in idx]
         meas = [pairings[i].measurement for i in idx]
         sensor = meas[0].sensor
         d = fents[0].dim
         foff = np.fromiter((e.offset for e in fents), dtype=np.intp, count=len(idx))
         poff = np.fromiter((e.offset for e in pents), dtype=np.intp, count=len(idx))
-        X = x[foff[:, None] + np.arange(d)]
-        poses = x[poff[:, None] + np.arange(3)]
+        X = x_all[foff[:, None] + np.arange(d)]
+        poses = x_all[poff[:, None] + np.arange(3)]
         est = ft.predict(poses, X, kind, sensor)
         jac = est if lin_point is None else ft.predict(
             np.stack([lin_point(e) for e in pents]), np.stack([lin_point(e) for e in fents]),

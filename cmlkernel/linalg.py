@@ -5,6 +5,10 @@
   solve has left rounding asymmetry in it.
 * :func:`syrk_upper_inplace` -- ``P += alpha W W^T`` on the upper triangle of the leading
   ``n x n`` block of larger row-major storage, in place: one BLAS ``dsyrk``.
+* :func:`whitened` and :func:`mahalanobis_squared` -- the Cholesky factor of an innovation
+  (or difference) covariance and the squared Mahalanobis distance ``nu^T S^-1 nu`` by one
+  triangular solve, the one way the EKF update, association and delayed mapping compute
+  a NIS.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg import blas, lapack, solve_triangular
 
 Array = NDArray[np.float64]
 
@@ -96,3 +101,31 @@ def syrk_upper_inplace(storage: Array, n: int, W: Array, alpha: float = -1.0) ->
            ctypes.byref(ctypes.c_double(alpha)), Wf.ctypes.data_as(_c_double_p),
            ctypes.byref(ci(n)), ctypes.byref(ctypes.c_double(1.0)),
            storage.ctypes.data_as(_c_double_p), ctypes.byref(ci(storage.shape[1])))
+def whitened(S: Array, nu: Array, check_finite: bool = False) -> tuple[Array, Array] | None:
+    """The lower Cholesky factor ``L`` of ``S`` ``(m, m)`` (Fortran-ordered, the layout
+    BLAS triangular solves want) and the whitened vector ``v = L^-1 nu`` (``(m,)``, or
+    ``(m, k)`` for several), so that ``v^T v = nu^T S^-1 nu``; None when ``S`` is not
+    positive definite (or, with ``check_finite``, not finite).
+
+    LAPACK ``dpotrf`` and BLAS ``dtrsv`` are called directly: scipy's ``cholesky`` /
+    ``solve_triangular`` wrappers cost 20-30 us a call, a third of the fixed cost of an
+    EKF update."""
+    if check_finite and not (np.all(np.isfinite(S)) and np.all(np.isfinite(nu))):
+        return None
+    if S.ndim != 2 or S.shape[0] != S.shape[1]:
+        return None
+    L, info = lapack.dpotrf(S, lower=1, clean=1)
+    if info != 0 or not np.all(np.isfinite(L)):
+        return None
+    if nu.ndim == 1:
+        v = blas.dtrsv(L, np.asarray(nu, dtype=np.float64), lower=1)
+    else:
+        v = solve_triangular(L, nu, lower=True, check_finite=False)
+    return cast(Array, L), cast(Array, v)
+
+
+def mahalanobis_squared(S: Array, nu: Array, check_finite: bool = False) -> float | None:
+    """``nu^T S^-1 nu`` by a Cholesky factor and one triangular solve (:func:`whitened`),
+    or None when ``S`` is not positive definite."""
+    w = whitened(S, nu, check_finite)
+    return None if w is None else float(w[1] @ w[1])

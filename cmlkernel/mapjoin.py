@@ -40,7 +40,6 @@ from cmlkernel import geometry as geo
 from cmlkernel.consistency import chi2_bound
 from cmlkernel.ekf import Ekf, Linearized
 from cmlkernel.errors import CmlError
-from cmlkernel.feature import get_feature_type
 from cmlkernel.linalg import symmetrized
 from cmlkernel.state import ROBOT_ID, Entity, EntityKind, State
 
@@ -125,9 +124,9 @@ def _stack(a: State, b: State, keep_base: bool = False,
     by_type: dict[str, list[int]] = {}
     for k, e in enumerate(feats_b):
         by_type.setdefault(e.ftype or "", []).append(k)
-    for ftype, ks in by_type.items():
-        ft = get_feature_type(ftype)
+    for ks in by_type.values():
         ents = [feats_b[k] for k in ks]
+        ft = ents[0].feature_type()
         X = np.stack([b.x(e.id) for e in ents])
         Xp, Jpose, Jx = ft.to_parent(ra, X)
         for k, e, xp, jp, jx in zip(ks, ents, Xp, Jpose, Jx, strict=True):
@@ -136,7 +135,7 @@ def _stack(a: State, b: State, keep_base: bool = False,
             Jp[o : o + e.dim] = jp
             blocks[k] = jx
     for e in feats_b:
-        extents.append(get_feature_type(e.ftype or "").extent_to_parent(ra, e.extent))
+        extents.append(e.feature_type().extent_to_parent(ra, e.extent))
     P = np.empty((n, n))
     PA, PB = a.cov, b.cov
     FA, FB = slice(3, nA), slice(nA, nF)
@@ -216,7 +215,8 @@ def marginal_map(s: State, ids: Sequence[int]) -> State:
 
 
 def _moved(e: Entity, eid: int, offset: int, extent: object) -> Entity:
-    return Entity(eid, e.kind, e.dim, offset, ftype=e.ftype, extent=extent, label=e.label,
+    return Entity(eid, e.kind, e.dim, offset, ftype=e.ftype, type_instance=e.type_instance,
+                  extent=extent, label=e.label,
                   created=e.created, first_estimate=e.first_estimate, info=dict(e.info))
 
 
@@ -273,7 +273,7 @@ def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
     trees = {}
     spacing = []
     for ftype, group in by_type.items():
-        ft = get_feature_type(ftype)
+        ft = group[0].feature_type()
         pos = np.stack([ft.position(s.x(e.id), e.extent) for e in group])
         tr = np.array([np.trace(P[e.slice, e.slice]) for e in group])
         tree = cKDTree(pos)
@@ -285,7 +285,7 @@ def shared_features(s: State, ids_a: Sequence[int], ids_b: Sequence[int],
         if eb.ftype not in trees:
             continue
         tree, group, sa, pos, offsets = trees[eb.ftype or ""]
-        ft = get_feature_type(eb.ftype or "")
+        ft = eb.feature_type()
         g = _gate(eb.dim, probability)
         radius = np.sqrt(g) * (sa + np.sqrt(np.trace(P[eb.slice, eb.slice])))
         pos_b = ft.position(s.x(eb.id), eb.extent)
@@ -659,9 +659,9 @@ def _relinearized(a: State, b: State, s: State, ids_b: list[int], base: int,
         by_type: dict[str, list[int]] = {}
         for k, e in enumerate(feats_b):
             by_type.setdefault(e.ftype or "", []).append(k)
-        for ftype, ks in by_type.items():
+        for ks in by_type.values():
             X = np.stack([s.x(ids_b[k]) for k in ks])
-            Xc, _, _ = get_feature_type(ftype).to_parent(inv, X)
+            Xc, _, _ = feats_b[ks[0]].feature_type().to_parent(inv, X)
             for k, xc in zip(ks, Xc, strict=True):
                 e = feats_b[k]
                 xb[e.slice] = xc

@@ -237,7 +237,7 @@ def run_regions(sc: Scenario, mode: RegionMode | None = None, *,
             if ev is not None and ev.data is not None:
                 map_scan(rep.step, ev.data, est[rep.step], c.state.cov[:3, :3])
 
-        runner = Runner(lambda _: Cml(sc.filter, traj.poses[0], record=False),
+        runner = Runner(lambda _: Cml(cfg.filter_config(sc.filter), traj.poses[0], record=False),
                         on_step=on_step, progress="steps" if progress else None,
                         progress_total=K, progress_label=sc.name or "regions")
         runner.run(counted(events))

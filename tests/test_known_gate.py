@@ -117,11 +117,11 @@ def _sparse_sightings(label_of: int | None) -> list:
 @pytest.mark.parametrize("association", ["known", "nn"])
 def test_known_association_is_not_pruned_as_provisional(association):
     from cmlkernel.pipeline import FilterConfig
-    from sensors.logs.command import ProvisionalConfig, RunOptions, _detections, run_events
+    from sensors.logs.command import ProvisionalConfig, RunOptions, detections, run_events
 
     options = RunOptions(provisional=ProvisionalConfig(min_observations=3, window=10.0))
     res = run_events(iter(_sparse_sightings(5)), FilterConfig(association=association),
-                     options, _detections)
+                     options, detections)
     if association == "known":  # one feature, paired again at 30 s
         assert res.removed_features == 0 and len(res.cml.state.features()) == 1
         assert res.pairings == [(5, 5)]

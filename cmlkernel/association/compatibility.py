@@ -35,20 +35,21 @@ from typing import TYPE_CHECKING, cast
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import cholesky, solve_triangular
+from scipy.linalg import cholesky
 from scipy.special import chdtri
 
 from cmlkernel import geometry as geo
 from cmlkernel.association.base import AssociationConfig, ChiSquareTable, Hypothesis
 from cmlkernel.association.spatial import positioned, view_index
 from cmlkernel.errors import AssociationError, CovarianceError
-from cmlkernel.feature import FeatureType, get_feature_type
-from cmlkernel.linalg import symmetrized
-from cmlkernel.state import ROBOT_ID, Entity, EntityKind, State
+from cmlkernel.feature import FeatureType
+from cmlkernel.linalg import mahalanobis_squared, symmetrized
+from cmlkernel.state import ROBOT_ID, Entity, EntityKind
 from cmlkernel.types import Measurement, Pairing
 
 if TYPE_CHECKING:
-    from cmlkernel.ekf import Ekf, Linearized
+    from cmlkernel.ekf import Linearized
+    from cmlkernel.stages import FilterReader, StateReader
 
 Array = NDArray[np.float64]
 
@@ -122,7 +123,7 @@ class Compatibility:
         return [int(c) for c in cols[np.argsort(self.d2[i, cols], kind="stable")]]
 
 
-def jacobian_points(ekf: Ekf, ents: Sequence[Entity]) -> tuple[Array, Array] | None:
+def jacobian_points(ekf: FilterReader, ents: Sequence[Entity]) -> tuple[Array, Array] | None:
     """Robot pose ``(3,)`` and feature states ``(f, d)`` where association evaluates the
     measurement Jacobians of its gates, or ``None`` for the current estimate.
 
@@ -139,8 +140,8 @@ def jacobian_points(ekf: Ekf, ents: Sequence[Entity]) -> tuple[Array, Array] | N
     if ekf.linearization is not Linearization.IDEAL:
         return None
     robot = ekf.state.entity(ROBOT_ID)
-    pose = np.asarray(ekf._lin_point(robot), dtype=float)  # same package: the EKF's rule
-    X = np.stack([np.asarray(ekf._lin_point(e), dtype=float) for e in ents])
+    pose = np.asarray(ekf.lin_point(robot), dtype=float)
+    X = np.stack([np.asarray(ekf.lin_point(e), dtype=float) for e in ents])
     return pose, X
 
 
@@ -155,7 +156,7 @@ def _overrides_pregate(ft: FeatureType) -> bool:
 
 
 def candidate_features(
-    ekf: Ekf,
+    ekf: FilterReader,
     measurements: Sequence[Measurement],
     candidates: Sequence[int] | None,
     config: AssociationConfig,
@@ -201,7 +202,7 @@ def candidate_features(
         by_type.setdefault(str(e.ftype), []).append(e)
     keep: set[int] = set()
     for name, group in by_type.items():
-        ft = get_feature_type(name)
+        ft = group[0].feature_type()
         idx = np.array([e.offset for e in group])[:, None] + np.arange(group[0].dim)
         X = state.mean[idx]
         margins = _range_margins(state, idx, ft.state_angles, robot_sigma, n_sigma)
@@ -234,7 +235,7 @@ def candidate_features(
 
 
 def _indexed_candidates(
-    state: State, views: Mapping[tuple[Hashable, bytes, float, float], Measurement],
+    state: StateReader, views: Mapping[tuple[Hashable, bytes, float, float], Measurement],
     robot: Array, robot_sigma: float, n_sigma: float, config: AssociationConfig,
 ) -> list[Entity]:
     """Every feature of ``state`` that the view test of :func:`candidate_features` may
@@ -259,7 +260,7 @@ VIEW_MARGIN_STEP = 0.05
 
 
 def _range_margins(
-    state: State, idx: NDArray[np.intp], angles: Sequence[int], robot_sigma: float,
+    state: StateReader, idx: NDArray[np.intp], angles: Sequence[int], robot_sigma: float,
     n_sigma: float,
 ) -> Array:
     """Per-feature extension (m) of the sensor range in the view pre-filter: ``n_sigma``
@@ -313,7 +314,7 @@ def _merge_mountings(
 
 
 def individual_compatibility(
-    ekf: Ekf,
+    ekf: FilterReader,
     measurements: Sequence[Measurement],
     features: Sequence[Entity],
     chi2: ChiSquareTable,
@@ -355,8 +356,8 @@ def individual_compatibility(
     fgroups: dict[str, list[int]] = {}
     for j, e in enumerate(features):
         fgroups.setdefault(str(e.ftype), []).append(j)
-    for name, cols_l in fgroups.items():
-        ft = get_feature_type(name)
+    for cols_l in fgroups.values():
+        ft = features[cols_l[0]].feature_type()
         cols = np.array(cols_l, dtype=np.intp)
         ents = [features[j] for j in cols_l]
         dim = ents[0].dim
@@ -477,7 +478,7 @@ class JointCompatibility:
 
     def __init__(
         self,
-        ekf: Ekf,
+        ekf: FilterReader,
         compat: Compatibility,
         pairs: Sequence[tuple[int, int]],
         chi2: ChiSquareTable,
@@ -660,7 +661,7 @@ def _forward(L: Array, r: Array) -> Array:
     return out
 
 
-def _association_linearization(ekf: Ekf, pairings: Sequence[Pairing]) -> Linearized:
+def _association_linearization(ekf: FilterReader, pairings: Sequence[Pairing]) -> Linearized:
     """:func:`~cmlkernel.ekf.linearize_pairings` at the points of
     :func:`jacobian_points` (the truth for ``ideal``, else the current estimate)."""
     from cmlkernel.ekf import Linearization, linearize_pairings
@@ -670,7 +671,7 @@ def _association_linearization(ekf: Ekf, pairings: Sequence[Pairing]) -> Lineari
     return linearize_pairings(ekf.state, pairings, None)
 
 
-def joint_nis(ekf: Ekf, pairings: Sequence[Pairing]) -> tuple[float, int]:
+def joint_nis(ekf: FilterReader, pairings: Sequence[Pairing]) -> tuple[float, int]:
     """Joint NIS ``nu^T S^-1 nu`` and its dof for ``pairings``, computed directly through
     the EKF's linearization (at the points of :func:`jacobian_points`) and
     :meth:`Ekf.innovation_covariance` (one Cholesky of the full stacked ``S``). The
@@ -679,14 +680,11 @@ def joint_nis(ekf: Ekf, pairings: Sequence[Pairing]) -> tuple[float, int]:
         return 0.0, 0
     lin = _association_linearization(ekf, pairings)
     _, S = ekf.innovation_covariance(lin)
-    try:
-        L = cholesky(S, lower=True, check_finite=False)
-    except np.linalg.LinAlgError:
+    d2 = mahalanobis_squared(S, lin.nu)
+    if d2 is None:
         raise CovarianceError(
-            f"joint innovation covariance of {len(pairings)} pairing(s) is not positive definite"
-        ) from None
-    v = solve_triangular(L, lin.nu, lower=True, check_finite=False)
-    return float(v @ v), int(lin.nu.size)
+            f"joint innovation covariance of {len(pairings)} pairing(s) is not positive definite")
+    return d2, int(lin.nu.size)
 
 
 # ---------------------------------------------------------------------------------------

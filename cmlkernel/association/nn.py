@@ -29,11 +29,11 @@ from cmlkernel.association.compatibility import (
     individual_compatibility,
     joint_nis,
 )
-from cmlkernel.state import EntityKind, State
+from cmlkernel.state import EntityKind
 from cmlkernel.types import Measurement, Pairing
 
 if TYPE_CHECKING:
-    from cmlkernel.ekf import Ekf
+    from cmlkernel.stages import FilterReader, StateReader
 
 
 class GatedAssociator:
@@ -50,20 +50,21 @@ class GatedAssociator:
         self.near_chi2 = ChiSquareTable(self.config.new_feature_probability)
 
     def compatibility(
-        self, ekf: Ekf, measurements: Sequence[Measurement], candidates: Sequence[int] | None
+        self, ekf: FilterReader, measurements: Sequence[Measurement],
+        candidates: Sequence[int] | None,
     ) -> Compatibility:
         """Validated individual compatibility of ``measurements`` with the candidates."""
         validate_measurements(measurements)
         feats = candidate_features(ekf, measurements, candidates, self.config)
         return individual_compatibility(ekf, measurements, feats, self.chi2, self.near_chi2)
 
-    def joint(self, ekf: Ekf, compat: Compatibility) -> JointCompatibility:
+    def joint(self, ekf: FilterReader, compat: Compatibility) -> JointCompatibility:
         """The incremental joint test over every pair inside the new-feature gate."""
         return JointCompatibility(ekf, compat, gated_pairs(compat), self.chi2)
 
     def associate(
         self,
-        ekf: Ekf,
+        ekf: FilterReader,
         measurements: Sequence[Measurement],
         candidates: Sequence[int] | None = None,
     ) -> Hypothesis:
@@ -150,7 +151,7 @@ class _LabelIndex:
         self.seen_next = 1
         self.layout = -1
 
-    def sync(self, state: State) -> dict[int, int]:
+    def sync(self, state: StateReader) -> dict[int, int]:
         if state.layout_version != self.layout:
             self.by_label = {e.label: e.id for e in state.features() if e.label is not None}
             self.layout = state.layout_version
@@ -164,16 +165,16 @@ class _LabelIndex:
         return self.by_label
 
 
-_LABELS: weakref.WeakKeyDictionary[State, _LabelIndex] = weakref.WeakKeyDictionary()
+_LABELS: weakref.WeakKeyDictionary[object, _LabelIndex] = weakref.WeakKeyDictionary()
 
 
-def label_index(state: State) -> dict[int, int]:
+def label_index(state: StateReader) -> dict[int, int]:
     """``label -> feature id`` over the features of ``state`` (the last in storage order
     for a label held twice), maintained incrementally across calls: O(new features) a
     step instead of a pass over the map."""
-    idx = _LABELS.get(state)
+    idx = _LABELS.get(state.token)  # the same index through every view of the state
     if idx is None:
-        idx = _LABELS[state] = _LabelIndex()
+        idx = _LABELS[state.token] = _LabelIndex()
     return idx.sync(state)
 
 
@@ -205,7 +206,7 @@ class KnownAssociation:
 
     def associate(
         self,
-        ekf: Ekf,
+        ekf: FilterReader,
         measurements: Sequence[Measurement],
         candidates: Sequence[int] | None = None,
     ) -> Hypothesis:

@@ -34,12 +34,16 @@ from __future__ import annotations
 import math
 import weakref
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from cmlkernel.feature import get_feature_type
-from cmlkernel.state import Entity, State
+from cmlkernel.state import Entity
+
+if TYPE_CHECKING:
+    from cmlkernel.stages import StateReader
 
 Array = NDArray[np.float64]
 
@@ -197,7 +201,7 @@ class ViewIndex:
         cell: grid cell side (m).
     """
 
-    def __init__(self, state: State, cell: float):
+    def __init__(self, state: StateReader, cell: float):
         self.grid = GridIndex(cell)
         self._offset: dict[int, int] = {}
         self._sigma: dict[int, float] = {}
@@ -219,7 +223,7 @@ class ViewIndex:
             self._positioned[ftype] = positioned(ftype)
         return self._positioned[ftype]
 
-    def _position_sigma(self, state: State, offsets: Sequence[int]) -> Array:
+    def _position_sigma(self, state: StateReader, offsets: Sequence[int]) -> Array:
         o = np.asarray(offsets, dtype=np.intp)
         a = state.cov_at(o, o)
         b = state.cov_at(o, o + 1)
@@ -227,7 +231,7 @@ class ViewIndex:
         lam = 0.5 * (a + c) + np.sqrt(np.maximum(0.25 * (a - c) ** 2 + b * b, 0.0))
         return np.sqrt(np.maximum(lam, 0.0))
 
-    def _place(self, state: State, ents: Sequence[Entity]) -> None:
+    def _place(self, state: StateReader, ents: Sequence[Entity]) -> None:
         pos = [e for e in ents if self._is_positioned(e.ftype)]
         for e in ents:
             if not self._is_positioned(e.ftype):
@@ -248,12 +252,12 @@ class ViewIndex:
                 self.grid.insert(e.id, p)
                 self._sigma_max = max(self._sigma_max, s)
 
-    def _add_from(self, state: State, first_id: int) -> None:
+    def _add_from(self, state: StateReader, first_id: int) -> None:
         new = [state.entity(i) for i in range(first_id, state.next_id) if i in state]
         self._place(state, [e for e in new if e.kind.value == "feature"])
         self._seen_next = state.next_id
 
-    def _rebuild(self, state: State) -> None:
+    def _rebuild(self, state: StateReader) -> None:
         self.grid = GridIndex(self.grid.cell)
         self._offset.clear()
         self._sigma.clear()
@@ -265,7 +269,7 @@ class ViewIndex:
         self._cov_writes = state.cov_writes
         self.rebuilds += 1
 
-    def sync(self, state: State) -> None:
+    def sync(self, state: StateReader) -> None:
         """Bring the index up to date with ``state``: new features inserted, moved ones
         re-binned, wide ones re-examined; rebuilt after a removal, a restart or a write
         of the covariance from outside the filter's update."""
@@ -282,7 +286,7 @@ class ViewIndex:
             self._place(state, [state.entity(i) for i in wide])
 
     # ---- queries -----------------------------------------------------------------------
-    def candidates(self, state: State, centres: Sequence[Array], radius: float,
+    def candidates(self, state: StateReader, centres: Sequence[Array], radius: float,
                    robot_sigma: float, n_sigma: float) -> set[int]:
         """Ids of features that may lie within ``radius`` (m) of one of the sensor
         positions ``centres`` ``(2,)`` once their range extension (``n_sigma`` times the
@@ -296,14 +300,14 @@ class ViewIndex:
         return out
 
 
-_INDEXES: weakref.WeakKeyDictionary[State, ViewIndex] = weakref.WeakKeyDictionary()
+_INDEXES: weakref.WeakKeyDictionary[object, ViewIndex] = weakref.WeakKeyDictionary()
 
 
-def view_index(state: State, cell: float) -> ViewIndex:
+def view_index(state: StateReader, cell: float) -> ViewIndex:
     """The :class:`ViewIndex` of ``state``, made on first use with cells of ``cell`` (m)
     (later calls keep the first cell size)."""
-    idx = _INDEXES.get(state)
+    idx = _INDEXES.get(state.token)  # one index through every view of the state
     if idx is None:
         idx = ViewIndex(state, cell)
-        _INDEXES[state] = idx
+        _INDEXES[state.token] = idx
     return idx

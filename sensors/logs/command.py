@@ -48,7 +48,7 @@ from cmlkernel.config import from_mapping, read_mapping, save_yaml
 from cmlkernel.errors import CmlError, ConfigError, DataFormatError, NoEventsError
 from cmlkernel.metrics import align_rigid, ate_rmse, relative_pose_errors
 from cmlkernel.outputs import plot_map, staged_outputs, write_json, write_tum
-from cmlkernel.pipeline import Cml, FilterConfig, ImmediateInitializer
+from cmlkernel.pipeline import Cml, FilterConfig
 from cmlkernel.runner import MotionAccumulator as MotionAccumulator  # re-exported
 from cmlkernel.runner import (
     ParameterSpec,
@@ -70,6 +70,7 @@ from cmlkernel.types import (
 from sensors.laser import Scan
 from sensors.logs.common import Event, PositionFix, resolve_data_dir
 from sensors.logs.health import LogHealth
+from sensors.logs.provisional import ProvisionalConfig, ProvisionalInitializer
 from sensors.logs.registry import (
     DatasetSpec,
     InputKind,
@@ -102,23 +103,6 @@ def dataset_spec(dataset: str | DatasetSpec) -> DatasetSpec:
 
 
 # ----------------------------------------------------------------------------- config
-
-
-@dataclass(frozen=True)
-class ProvisionalConfig:
-    """Pruning of features that are not seen again (spurious detections).
-
-    A new feature is provisional until it has been paired ``min_observations`` times;
-    one still provisional ``window`` seconds after its creation is removed from the state.
-
-    Attributes:
-        min_observations: pairings that confirm a feature (0 disables pruning; no pruning
-            with known association, where a feature is its label's landmark).
-        window: seconds a provisional feature has to collect them.
-    """
-
-    min_observations: int = 0
-    window: float = 5.0
 
 
 @unique
@@ -223,58 +207,6 @@ def load_run_config(dataset: str | DatasetSpec, path: Path | None = None) -> Any
 # ----------------------------------------------------------------------------- loop pieces
 
 
-class ProvisionalInitializer:
-    """Immediate initialization, with new features removed again when they are not
-    confirmed by ``min_observations`` pairings within ``window`` seconds.
-
-    Args:
-        config: the pruning rule.
-        base: the initializer that creates features (default immediate).
-    """
-
-    def __init__(self, config: ProvisionalConfig, base: Any = None):
-        self.config = config
-        self.base = base if base is not None else ImmediateInitializer()
-        self.pending: dict[int, float] = {}
-        self.removed = 0
-        #: labels of the removed features (to score pairings made before their removal)
-        self.removed_labels: dict[int, int | None] = {}
-
-    def __getattr__(self, name: str) -> Any:
-        # the base initializer's flags and reports (``buffers_ambiguous``, ``summary``)
-        if name == "base":
-            raise AttributeError(name)
-        return getattr(self.base, name)
-
-    def initialize(
-        self, cml: Cml, measurements: Sequence[Measurement], indices: Sequence[int]
-    ) -> list[int]:
-        new = list(self.base.initialize(cml, measurements, indices))
-        if self.config.min_observations > 0:
-            for fid in new:
-                self.pending[fid] = cml.time
-        return new
-
-    def prune(self, cml: Cml) -> None:
-        self.base.prune(cml)
-        if not self.pending:
-            return
-        s = cml.state
-        drop = []
-        for fid, born in list(self.pending.items()):
-            if fid not in s:
-                del self.pending[fid]
-                continue
-            if s.entity(fid).info.get("observations", 0) >= self.config.min_observations:
-                del self.pending[fid]
-            elif cml.time - born > self.config.window:
-                drop.append(fid)
-                del self.pending[fid]
-        if drop:
-            for fid in drop:
-                self.removed_labels[fid] = s.entity(fid).label
-            s.remove(*drop)
-            self.removed += len(drop)
 
 
 def scan_measurements(scan: Scan, cfg: ScanFrontEndConfig) -> list[Measurement]:
@@ -413,7 +345,7 @@ def run_events(
             and skips the events it had consumed (:mod:`cmlkernel.checkpoint`); the
             resumed run's results are identical to an uninterrupted run's.
         on_step: ``on_step(cml, report, event)`` after each filter step (a live view).
-        front_ends: front ends that take part in the filter (``attach(cml)``, a sonar
+        front_ends: front ends that take part in the filter (given to ``Cml``; a sonar
             front end's grouping), installed when the filter is made.
 
     Returns:
@@ -430,11 +362,8 @@ def run_events(
         init = ProvisionalInitializer(provisional, init)
 
     def make(pose: Array | None) -> Cml:
-        cml = Cml(filter_config, pose if pose is not None else initial_pose,
-                  initializer=init, record=options.record)
-        for fe in front_ends:
-            fe.attach(cml)
-        return cml
+        return Cml(filter_config, pose if pose is not None else initial_pose,
+                   initializer=init, record=options.record, front_ends=front_ends)
 
     runner = Runner(
         make, measurements_of,
@@ -490,8 +419,9 @@ def base_summary(dataset: str | DatasetSpec, res: RunResult) -> dict[str, Any]:
         "realtime_factor_cpu": res.duration / res.cpu if res.cpu > 0 else None,
         "reader": res.reader_stats,
         # known association: pairings by label and those its gate refused as outliers
-        **({"known_association": dict(cml.associator.counts)}
-           if isinstance(getattr(cml.associator, "counts", None), dict) else {}),
+        **({"known_association": dict(known_counts)}
+           if isinstance(known_counts := getattr(cml.associator, "counts", None), dict)
+           else {}),
     }
 
 

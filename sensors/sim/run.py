@@ -26,6 +26,7 @@ from cmlkernel.runner import Observation, Runner, RunnerOptions, RunTrace
 from cmlkernel.state import Entity
 from cmlkernel.types import Measurement, Motion, Pairing
 from sensors.sim.scenario import Scenario
+from sensors.sim.sensors import front_ends_of
 from sensors.sim.trajectory import Trajectory, first_lap, generate
 from sensors.sim.world import World
 
@@ -289,7 +290,7 @@ class AssociationCounts:
                     duplicate.add(f)
                 else:
                     kept.append(f)
-        counts = Counter()
+        counts: Counter[str] = Counter()
         for fid, mkey, batch in self._support:
             ok = mkey is not None and mkey == identity.get(fid) and fid not in duplicate
             counts[("batch_" if batch else "") + ("true" if ok else "false")] += 1
@@ -497,11 +498,8 @@ def simulate(
     start: list[tuple[Array, Array]] = []
 
     def make_cml(_: Array | None) -> Cml:
-        cml = Cml(scenario.filter, traj.poses[0], record=record)
-        for s in sensors:  # front ends that take part in the filter (sonar grouping)
-            attach = getattr(s, "attach", None)
-            if callable(attach):
-                attach(cml)
+        cml = Cml(scenario.filter, traj.poses[0], record=record,
+                  front_ends=front_ends_of(sensors))
         start.append(cml.robot_pose())
         return cml
 
