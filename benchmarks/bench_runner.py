@@ -11,7 +11,8 @@ process, split into
 - ``scoring``: the runner's CPU outside ``Cml.step`` on each step (association scoring
   against the simulation labels, pose NEES, the trace);
 - ``record_in_step``: what keeping the record adds inside ``Cml.step``, the filter CPU of
-  this run minus that of the same run without a record (same seed: the same steps);
+  this run minus that of the same run without a record (same seed: the same steps; runs
+  interleaved, the median of the pairwise differences);
 - ``outputs``: the summary, the trajectory files and saving ``record.jsonl``;
 - ``sensing``: everything else (simulated sensors, the event stream).
 
@@ -70,18 +71,20 @@ def main() -> None:
 
     import features  # noqa: F401  - registers the feature types
 
+    with_rec: list[dict[str, float]] = []
+    without: list[dict[str, float]] = []
     with threadpool_limits(1):
-        with_rec = [one(args.landmarks, args.steps, args.seed, True)
-                    for _ in range(args.repeats)]
-        without = [one(args.landmarks, args.steps, args.seed, False)
-                   for _ in range(args.repeats)]
+        for _ in range(args.repeats):  # interleaved, so that drift hits both alike
+            with_rec.append(one(args.landmarks, args.steps, args.seed, True))
+            without.append(one(args.landmarks, args.steps, args.seed, False))
 
     def med(rows: list[dict[str, float]], key: str) -> float:
         return float(np.median([r[key] for r in rows]))
 
     total = med(with_rec, "total")
     filt = med(with_rec, "filter")
-    rec_in_step = max(0.0, filt - med(without, "filter"))
+    rec_in_step = max(0.0, float(np.median([a["filter"] - b["filter"]
+                                            for a, b in zip(with_rec, without)])))
     scoring = med(with_rec, "scoring")
     outputs = med(with_rec, "outputs")
     sensing = total - filt - scoring - outputs
