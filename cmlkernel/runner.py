@@ -105,7 +105,9 @@ class MotionAccumulator:
 
     ``x (+) u1 (+) u2`` with ``cov = J1 cov J1^T + J2 Q2 J2^T``: one EKF prediction with
     the result equals the successive predictions (the robot block only depends on the
-    increments). A lone motion event is handed on as it came (nothing to compound).
+    increments). A lone motion event is handed on as it came (nothing to compound; speeds
+    as the :class:`~cmlkernel.types.Odometry` of their arc, the same increment and
+    covariance the filter would compute from them).
 
     Increments that carry ``extra_jacobians`` (dependence on parameters such as a
     steering bias) compound them too: ``dD/db = J1 dD_acc/db + J2 du/db``.
@@ -118,6 +120,7 @@ class MotionAccumulator:
         self.time: float | None = None
         self.count = 0
         self._single: Motion | None = None
+        self._single_uq: tuple[Array, Array] | None = None
 
     def add(self, motion: Motion) -> None:
         u, Q = motion_increment(motion)
@@ -136,6 +139,7 @@ class MotionAccumulator:
         self.time = motion.time
         self.count += 1
         self._single = motion if self.count == 1 else None
+        self._single_uq = (u, Q) if self.count == 1 else None
 
     def take(self, ids: Mapping[Any, int] | None = None) -> Motion | None:
         """The compounded increment (``None`` when nothing was added), and reset.
@@ -145,7 +149,13 @@ class MotionAccumulator:
         """
         if self.count == 0:
             return None
-        single = self._single
+        single, uq = self._single, self._single_uq
+        if isinstance(single, Velocity) and uq is not None:
+            # the increment and covariance already computed, once (a filter step and its
+            # record would each compute them again from the speeds)
+            out = Odometry(delta=uq[0], cov=uq[1], time=single.time)
+            self.__init__()  # type: ignore[misc]
+            return out
         if single is not None and not (isinstance(single, Odometry) and single.extra_jacobians):
             self.__init__()  # type: ignore[misc]
             return single
