@@ -246,3 +246,41 @@ def test_incremental_association_scoring_equals_a_full_recount(name, steps):
     assert again.association.as_dict() == res.association.as_dict()
     assert full.as_dict() == res.association.as_dict()
     assert res.association.true_pairings > 0
+
+
+def test_batched_pose_nees_equals_one_at_a_time():
+    from cmlkernel.consistency import pose_nees_many
+
+    rng = np.random.default_rng(8)
+    A = rng.normal(size=(300, 3, 3))
+    C = A @ A.transpose(0, 2, 1) * rng.uniform(1e-6, 1.0, (300, 1, 1))
+    C[::10, 2, :] = C[::10, :, 2] = 0.0  # singular: NaN
+    C[5] = -np.eye(3)  # not positive definite: NaN
+    est, tru = rng.normal(size=(300, 3)) * 3, rng.normal(size=(300, 3)) * 3
+    one = np.array([pose_nees(est[i], C[i], tru[i]) if i != 5 else np.nan
+                    for i in range(300)])
+    many = pose_nees_many(est, C, tru)
+    np.testing.assert_array_equal(np.isnan(many), np.isnan(one))
+    np.testing.assert_allclose(many, one, rtol=1e-12)
+    assert np.isnan(many[::10]).all() and np.isnan(many[5])
+
+
+def test_record_lines_hold_every_field_of_a_step(tmp_path):
+    """The record is written field by field: every field of the step dataclasses is
+    there, and the file loads back to the same steps."""
+    from cmlkernel.record import RunRecord, _step_to_json
+
+    cml, _ = run(_stream(9, steps=30), Cml(_config()))
+    rec = cml.record
+    assert rec is not None and any(s.pairings for s in rec.steps) and any(
+        s.inits for s in rec.steps)
+    for s in rec.steps:
+        d = dataclasses.asdict(s)
+        d["pose_steps"] = {str(k): v for k, v in s.pose_steps.items()}
+        assert _step_to_json(s) == d
+    rec.save(tmp_path / "r.jsonl")
+    back = RunRecord.load(tmp_path / "r.jsonl")
+    assert [dataclasses.asdict(s) for s in back.steps] == [dataclasses.asdict(s)
+                                                           for s in rec.steps]
+    assert [dataclasses.asdict(f) for f in back.final_map] == [
+        dataclasses.asdict(f) for f in rec.final_map]

@@ -1,5 +1,7 @@
-"""Run a scenario: simulate truth and sensors, filter with :class:`cmlkernel.pipeline.Cml`,
-and collect what the evaluation needs (trajectories, covariances, NEES, timing, map).
+"""Run a scenario: simulate truth and sensors as an event stream
+(:func:`simulation_events`), filter it through :class:`cmlkernel.runner.Runner`, and collect
+what the evaluation needs (trajectories, covariances, NEES, association counts, timing,
+map).
 
 Random draws come from independent streams spawned from the scenario seed (world,
 motion noise, one per sensor), so every filter variant run on the same seed sees exactly
