@@ -17,8 +17,8 @@ is asked for (:attr:`State.cov`); the filter and the association read the covari
 through accessors that read the upper triangle (:meth:`State.cov_at`,
 :meth:`State.cov_block`, :meth:`State.cov_rows`), so a step never pays that mirror.
 
-The storage is an anonymous memory map (advised for transparent huge pages: the rank
-update's access pattern over tens of megabytes is 15-20 % slower on 4 KB pages). When full
+The storage is a private anonymous memory map (advised for transparent huge pages: the
+rank update over tens of megabytes measured 13-16 % slower on 4 KB pages). When full
 it grows by a tenth (at least 16 states) in place: the map is resized (``mremap`` on Linux,
 which moves pages without copying them) and the rows moved to their new stride from the
 last one backwards. The peak memory of a run is then about ``8 (1.1)^2`` bytes per element
@@ -131,7 +131,7 @@ _COLLAPSE_BYTES = 8 << 20
 
 def _collapse_huge(mm: mmap.mmap) -> bool:
     """Fold the map's pages into huge pages (the pages kept by ``mremap`` stay small:
-    the rank update over them ran 15-25 % slower). False where the kernel cannot."""
+    the rank update over them measured 13-16 % slower). False where the kernel cannot."""
     try:
         mm.madvise(_MADV_COLLAPSE)
     except (OSError, ValueError):

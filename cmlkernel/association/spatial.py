@@ -39,7 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cmlkernel.feature import get_feature_type
-from cmlkernel.state import Entity, State
+from cmlkernel.state import Entity, EntityKind, State
 
 Array = NDArray[np.float64]
 
@@ -250,7 +250,7 @@ class ViewIndex:
 
     def _add_from(self, state: State, first_id: int) -> None:
         new = [state.entity(i) for i in range(first_id, state.next_id) if i in state]
-        self._place(state, [e for e in new if e.kind.value == "feature"])
+        self._place(state, [e for e in new if e.kind is EntityKind.FEATURE])
         self._seen_next = state.next_id
 
     def _rebuild(self, state: State) -> None:
