@@ -225,6 +225,12 @@ class Ekf:
         S = lin.H @ PHt[lin.cols] + lin.R
         return PHt, symmetrized(S)
 
+    def innovation_cov(self, lin: Linearized) -> Array:
+        """``S = H P_cc H^T + R`` ``(M, M)`` alone, from the block of the covariance over
+        the touched columns ``c`` (O(C^2), not O(n M)): for gates and joint NIS tests."""
+        S = lin.H @ self.state.cov_block(lin.cols) @ lin.H.T + lin.R
+        return symmetrized(S)
+
     # ---- update ----------------------------------------------------------------------
     def update(self, pairings: Sequence[Pairing]) -> UpdateResult:
         """One EKF update with every pairing (a joint update, not sequential)."""

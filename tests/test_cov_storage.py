@@ -160,3 +160,16 @@ def test_a_state_pickles_and_copies_with_its_covariance():
               ftype="point")  # grows from its compact storage
         Ekf(t).update(pairings_for(rng, t, 2))
         t.check()
+
+
+def test_innovation_cov_alone_equals_the_one_beside_the_gain():
+    rng = np.random.default_rng(4)
+    s = grown_state(rng, 60)
+    ekf = Ekf(s)
+    ekf.update(pairings_for(rng, s, 4))  # only the triangle current
+    lin = ekf.linearize(pairings_for(rng, s, 6))
+    _, S = ekf.innovation_covariance(lin)
+    H = np.zeros((lin.nu.size, s.n))
+    H[:, lin.cols] = lin.H
+    np.testing.assert_allclose(ekf.innovation_cov(lin), S, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(S, H @ s.cov @ H.T + lin.R, rtol=1e-12, atol=1e-15)

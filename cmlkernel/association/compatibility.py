@@ -673,12 +673,12 @@ def _association_linearization(ekf: Ekf, pairings: Sequence[Pairing]) -> Lineari
 def joint_nis(ekf: Ekf, pairings: Sequence[Pairing]) -> tuple[float, int]:
     """Joint NIS ``nu^T S^-1 nu`` and its dof for ``pairings``, computed directly through
     the EKF's linearization (at the points of :func:`jacobian_points`) and
-    :meth:`Ekf.innovation_covariance` (one Cholesky of the full stacked ``S``). The
+    :meth:`Ekf.innovation_cov` (one Cholesky of the full stacked ``S``). The
     reference for :class:`JointCompatibility`."""
     if not pairings:
         return 0.0, 0
     lin = _association_linearization(ekf, pairings)
-    _, S = ekf.innovation_covariance(lin)
+    S = ekf.innovation_cov(lin)
     try:
         L = cholesky(S, lower=True, check_finite=False)
     except np.linalg.LinAlgError:
