@@ -108,6 +108,7 @@ class FilterReader(Protocol):
     def lin_point(self, ent: Entity) -> Array: ...
     def linearize(self, pairings: Sequence[Pairing]) -> Linearized: ...
     def innovation_covariance(self, lin: Linearized) -> tuple[Array, Array]: ...
+    def innovation_cov(self, lin: Linearized) -> Array: ...
 
 
 class StateView:
@@ -275,6 +276,11 @@ class StepView:
     def innovation_covariance(self, lin: Linearized) -> tuple[Array, Array]:
         """``P H^T`` ``(n, M)`` and ``S`` ``(M, M)`` (fresh arrays)."""
         return self._ekf.innovation_covariance(lin)
+
+    def innovation_cov(self, lin: Linearized) -> Array:
+        """``S`` ``(M, M)`` alone, from the covariance block over the touched columns
+        (a fresh array)."""
+        return self._ekf.innovation_cov(lin)
 
     def feature_type(self, name: str) -> FeatureType:
         """The run's instance of the feature type ``name``."""

@@ -40,7 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cmlkernel.feature import get_feature_type
-from cmlkernel.state import Entity
+from cmlkernel.state import Entity, EntityKind
 
 if TYPE_CHECKING:
     from cmlkernel.stages import StateReader
@@ -254,7 +254,7 @@ class ViewIndex:
 
     def _add_from(self, state: StateReader, first_id: int) -> None:
         new = [state.entity(i) for i in range(first_id, state.next_id) if i in state]
-        self._place(state, [e for e in new if e.kind.value == "feature"])
+        self._place(state, [e for e in new if e.kind is EntityKind.FEATURE])
         self._seen_next = state.next_id
 
     def _rebuild(self, state: StateReader) -> None:
