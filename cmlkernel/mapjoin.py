@@ -14,7 +14,10 @@ by joint compatibility between the maps (a JCBB search whose "measurements" are 
 features, each paired with at most one of ``A``'s: the innovation is the state difference
 ``x_{A,i} - x_{B,j}``, angles wrapped), and each shared pair is fused by the exact
 constraint ``x_{A,i} = x_{B,j}`` -- one EKF update with zero noise -- after which ``B``'s
-copy equals ``A``'s and is marginalized out.
+copy equals ``A``'s and is marginalized out. A join that closes a loop (pairings of
+features whose relative uncertainty spans several feature spacings) moves ``x_{A,R}`` far
+from where ``J`` was evaluated; its fusion is then iterated over both maps' states (an
+iterated EKF, :func:`_relinearized`).
 
 Both maps hold only the robot and features (trajectory states and parameters do not cross
 a local-map boundary). Each map's entities keep their ids, so a joined map's feature ids
