@@ -217,7 +217,7 @@ class AssociationCounts:
                     duplicate.add(f)
                 else:
                     kept.append(f)
-        counts = Counter()
+        counts: Counter[str] = Counter()
         for fid, mkey, batch in self._support:
             ok = mkey is not None and mkey == identity.get(fid) and fid not in duplicate
             counts[("batch_" if batch else "") + ("true" if ok else "false")] += 1
