@@ -108,9 +108,10 @@ class AssociationCounts:
     world: World | None = field(default=None, repr=False, compare=False)
     _keys: dict[tuple[str, int], object] = field(default_factory=dict, repr=False,
                                                  compare=False)
-    #: (feature id, key of the measurement's true feature or None, from a batch)
-    _support: list[tuple[int, object, bool]] = field(default_factory=list, repr=False,
-                                                     compare=False)
+    #: (feature id, key of the measurement's true feature or None, from a batch) -> count
+    _support: Counter[tuple[int, object, bool]] = field(default_factory=Counter, repr=False,
+                                                        compare=False)
+    _n_support: int = field(default=0, repr=False, compare=False)
     #: feature id -> (key of the label it was created with or None, first step, last step)
     _life: dict[int, list[Any]] = field(default_factory=dict, repr=False, compare=False)
     _scored: tuple[int, dict[str, Any]] | None = field(default=None, repr=False,
@@ -160,7 +161,8 @@ class AssociationCounts:
             ft, lab = self._feature(cml, p, mapped_before)
             self._seen(p.feature_id, ft, lab, step)
             mkey = self._key(ft, p.measurement.label)
-            self._support.append((p.feature_id, mkey, False))
+            self._support[(p.feature_id, mkey, False)] += 1
+            self._n_support += 1
             ok = mkey is not None and mkey == self._key(ft, lab)
             self.label_true_pairings += ok
             self.label_false_pairings += not ok
@@ -169,7 +171,8 @@ class AssociationCounts:
             if p.feature_id not in cml.state:  # a new feature removed in the same step
                 continue
             ft, _ = self._feature(cml, p, mapped_before)
-            self._support.append((p.feature_id, self._key(ft, p.measurement.label), True))
+            self._support[(p.feature_id, self._key(ft, p.measurement.label), True)] += 1
+            self._n_support += 1
         keys = {(ft, self.feature_key(ft, lab)) for ft, lab in mapped_before.values()
                 if lab is not None}
         types = {ft for ft, _ in keys}
@@ -194,13 +197,13 @@ class AssociationCounts:
 
     # ---- scoring over the whole run ----------------------------------------------------
     def _score(self) -> dict[str, Any]:
-        if self._scored is not None and self._scored[0] == len(self._support):
+        if self._scored is not None and self._scored[0] == self._n_support:
             return self._scored[1]
         votes: dict[int, Counter[object]] = {}
         for fid, life in self._life.items():
             votes[fid] = Counter({life[0]: 1})  # first: wins ties
-        for fid, mkey, _ in self._support:
-            votes.setdefault(fid, Counter())[mkey] += 1
+        for (fid, mkey, _), n in self._support.items():
+            votes.setdefault(fid, Counter())[mkey] += n
         identity = {fid: c.most_common(1)[0][0] for fid, c in votes.items()}
         by_key: dict[object, list[int]] = {}
         for fid, key in identity.items():
@@ -218,13 +221,13 @@ class AssociationCounts:
                 else:
                     kept.append(f)
         counts: Counter[str] = Counter()
-        for fid, mkey, batch in self._support:
+        for (fid, mkey, batch), n in self._support.items():
             ok = mkey is not None and mkey == identity.get(fid) and fid not in duplicate
-            counts[("batch_" if batch else "") + ("true" if ok else "false")] += 1
+            counts[("batch_" if batch else "") + ("true" if ok else "false")] += n
             if not batch and mkey is not None and mkey == identity.get(fid) and not ok:
-                counts["duplicate"] += 1
+                counts["duplicate"] += n
         out = {"identity": identity, "duplicate": duplicate, "counts": counts}
-        self._scored = (len(self._support), out)
+        self._scored = (self._n_support, out)
         return out
 
     def _overlap(self, a: int, b: int) -> bool:
