@@ -19,8 +19,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cmlkernel.consistency import chi2_bound, mahalanobis2, pose_nees
-from cmlkernel.errors import ConfigError, CovarianceError
-from cmlkernel.feature import get_feature_type
+from cmlkernel.errors import ConfigError, CovarianceError, UnknownFeatureTypeError
+from cmlkernel.feature import FeatureType, get_feature_type
 from cmlkernel.metrics import ate_rmse, heading_rmse
 from cmlkernel.pipeline import Cml, MappedFeature, StepReport, StepTruth
 from cmlkernel.state import Entity
@@ -80,9 +80,10 @@ class AssociationCounts:
     support for no true feature. Ties go to the label it was created with. A feature
     created from one landmark's return that every later scan pairs with its cluster mate
     represents the mate: the pairings that moved it there are the false ones, not the
-    many that keep it there. When several features that existed at the same time
-    represent one true feature, the one with most support for it is the true feature's,
-    the others are *duplicates* (a doubled map).
+    many that keep it there. When several features of a type without extent that existed
+    at the same time represent one true feature, the one with most support for it is the
+    true feature's, the others are *duplicates* (a doubled map); features with an extent
+    (segments of one true line) are not duplicates of each other.
 
     A pairing is true when its measurement's label names the true feature its feature
     represents and that feature is not a duplicate; pairings with a duplicate are false
@@ -144,7 +145,7 @@ class AssociationCounts:
     def _seen(self, fid: int, ftype: str, label: int | None, step: int) -> None:
         life = self._life.get(fid)
         if life is None:
-            self._life[fid] = [self._key(ftype, label), step, step]
+            self._life[fid] = [self._key(ftype, label), step, step, ftype]
         else:
             life[2] = max(life[2], step)
 
@@ -207,7 +208,7 @@ class AssociationCounts:
         identity = {fid: c.most_common(1)[0][0] for fid, c in votes.items()}
         by_key: dict[object, list[int]] = {}
         for fid, key in identity.items():
-            if key is not None:
+            if key is not None and not _has_extent(self._life.get(fid, [None] * 4)[3]):
                 by_key.setdefault(key, []).append(fid)
         duplicate: set[int] = set()
         for key, fids in by_key.items():
@@ -289,6 +290,18 @@ class AssociationCounts:
                 "batch_false_pairings": self.batch_false_pairings,
                 "ambiguous_refused": self.ambiguous_refused,
                 "relocation_refused": self.relocation_refused}
+
+
+def _has_extent(ftype: str | None) -> bool:
+    """Whether features of type ``ftype`` carry an extent (segments of one true line are
+    separate features, not duplicates)."""
+    if not ftype:
+        return False
+    try:
+        ft = get_feature_type(ftype)
+    except UnknownFeatureTypeError:  # a type the run never registered: none
+        return False
+    return type(ft).new_extent is not FeatureType.new_extent
 
 
 @dataclass
