@@ -20,8 +20,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cmlkernel.consistency import chi2_bound, mahalanobis2
-from cmlkernel.errors import ConfigError, CovarianceError
-from cmlkernel.feature import get_feature_type
+from cmlkernel.errors import ConfigError, CovarianceError, UnknownFeatureTypeError
+from cmlkernel.feature import FeatureType, get_feature_type
 from cmlkernel.metrics import ate_rmse, heading_rmse
 from cmlkernel.pipeline import Cml, MappedFeature, StepReport, StepTruth
 from cmlkernel.runner import Observation, Runner, RunnerOptions, RunTrace
@@ -83,9 +83,10 @@ class AssociationCounts:
     support for no true feature. Ties go to the label it was created with. A feature
     created from one landmark's return that every later scan pairs with its cluster mate
     represents the mate: the pairings that moved it there are the false ones, not the
-    many that keep it there. When several features that existed at the same time
-    represent one true feature, the one with most support for it is the true feature's,
-    the others are *duplicates* (a doubled map).
+    many that keep it there. When several features of a type without extent that existed
+    at the same time represent one true feature, the one with most support for it is the
+    true feature's, the others are *duplicates* (a doubled map); features with an extent
+    (segments of one true line) are not duplicates of each other.
 
     A pairing is true when its measurement's label names the true feature its feature
     represents and that feature is not a duplicate; pairings with a duplicate are false
@@ -111,11 +112,12 @@ class AssociationCounts:
     world: World | None = field(default=None, repr=False, compare=False)
     _keys: dict[tuple[str, int], object] = field(default_factory=dict, repr=False,
                                                  compare=False)
-    #: (feature id, key of the measurement's true feature or None, from a batch)
-    _support: list[tuple[int, object, bool]] = field(default_factory=list, repr=False,
-                                                     compare=False)
+    #: (feature id, key of the measurement's true feature or None, from a batch) -> count
+    _support: Counter[tuple[int, object, bool]] = field(default_factory=Counter, repr=False,
+                                                        compare=False)
+    _n_support: int = field(default=0, repr=False, compare=False)
     #: feature id -> [key of the label it was created with or None, first step, last step
-    #: (None while it is in the map of a run scored step by step)]
+    #: (None while it is in the map of a run scored step by step), feature type]
     _life: dict[int, list[Any]] = field(default_factory=dict, repr=False, compare=False)
     _scored: tuple[int, int, dict[str, Any]] | None = field(default=None, repr=False,
                                                              compare=False)
@@ -161,7 +163,7 @@ class AssociationCounts:
         until a resync finds it gone (its last step is then set)."""
         life = self._life.get(fid)
         if life is None:
-            self._life[fid] = [self._key(ftype, label), step, None if alive else step]
+            self._life[fid] = [self._key(ftype, label), step, None if alive else step, ftype]
         elif alive:
             life[2] = None
         elif life[2] is not None:
@@ -237,7 +239,8 @@ class AssociationCounts:
             ft, lab = self._feature(cml, p, mapped_before)
             self._seen(p.feature_id, ft, lab, step)
             mkey = self._key(ft, p.measurement.label)
-            self._support.append((p.feature_id, mkey, False))
+            self._support[(p.feature_id, mkey, False)] += 1
+            self._n_support += 1
             ok = mkey is not None and mkey == self._key(ft, lab)
             self.label_true_pairings += ok
             self.label_false_pairings += not ok
@@ -246,7 +249,8 @@ class AssociationCounts:
             if p.feature_id not in cml.state:  # a new feature removed in the same step
                 continue
             ft, _ = self._feature(cml, p, mapped_before)
-            self._support.append((p.feature_id, self._key(ft, p.measurement.label), True))
+            self._support[(p.feature_id, self._key(ft, p.measurement.label), True)] += 1
+            self._n_support += 1
         present = [ft for ft, n in types.items() if n > 0]
         for m in measurements:
             if m.label is None or id(m) in paired:
@@ -269,17 +273,17 @@ class AssociationCounts:
 
     # ---- scoring over the whole run ----------------------------------------------------
     def _score(self) -> dict[str, Any]:
-        if self._scored is not None and self._scored[:2] == (len(self._support), self._step):
+        if self._scored is not None and self._scored[:2] == (self._n_support, self._step):
             return self._scored[2]
         votes: dict[int, Counter[object]] = {}
         for fid, life in self._life.items():
             votes[fid] = Counter({life[0]: 1})  # first: wins ties
-        for fid, mkey, _ in self._support:
-            votes.setdefault(fid, Counter())[mkey] += 1
+        for (fid, mkey, _), n in self._support.items():
+            votes.setdefault(fid, Counter())[mkey] += n
         identity = {fid: c.most_common(1)[0][0] for fid, c in votes.items()}
         by_key: dict[object, list[int]] = {}
         for fid, key in identity.items():
-            if key is not None:
+            if key is not None and not _has_extent(self._life.get(fid, [None] * 4)[3]):
                 by_key.setdefault(key, []).append(fid)
         duplicate: set[int] = set()
         for key, fids in by_key.items():
@@ -293,13 +297,13 @@ class AssociationCounts:
                 else:
                     kept.append(f)
         counts: Counter[str] = Counter()
-        for fid, mkey, batch in self._support:
+        for (fid, mkey, batch), n in self._support.items():
             ok = mkey is not None and mkey == identity.get(fid) and fid not in duplicate
-            counts[("batch_" if batch else "") + ("true" if ok else "false")] += 1
+            counts[("batch_" if batch else "") + ("true" if ok else "false")] += n
             if not batch and mkey is not None and mkey == identity.get(fid) and not ok:
-                counts["duplicate"] += 1
+                counts["duplicate"] += n
         out = {"identity": identity, "duplicate": duplicate, "counts": counts}
-        self._scored = (len(self._support), self._step, out)
+        self._scored = (self._n_support, self._step, out)
         return out
 
     def _overlap(self, a: int, b: int) -> bool:
@@ -363,6 +367,18 @@ class AssociationCounts:
                 "batch_false_pairings": self.batch_false_pairings,
                 "ambiguous_refused": self.ambiguous_refused,
                 "relocation_refused": self.relocation_refused}
+
+
+def _has_extent(ftype: str | None) -> bool:
+    """Whether features of type ``ftype`` carry an extent (segments of one true line are
+    separate features, not duplicates)."""
+    if not ftype:
+        return False
+    try:
+        ft = get_feature_type(ftype)
+    except UnknownFeatureTypeError:  # a type the run never registered: none
+        return False
+    return type(ft).new_extent is not FeatureType.new_extent
 
 
 @dataclass
