@@ -26,11 +26,11 @@ returns the per-run arrays described in :data:`RUN_ARRAYS`.
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 import math
 import multiprocessing
-import os
 import re
 import signal
 import time
@@ -205,15 +205,12 @@ class ResultStore:
         meta = {"variant": t.variant, "index": t.index, "seed": t.seed,
                 "elapsed_s": outcome.elapsed_s}
         if outcome.ok:
-            p = self.path(t)
-            p.parent.mkdir(parents=True, exist_ok=True)
-            tmp = p.with_name(f".{p.name}.part")
-            with open(tmp, "wb") as f:
-                # no pickles, as load() reads them (allow_pickle given by name, so a run's
-                # arrays cannot supply it)
-                np.savez(f, allow_pickle=False, __meta__=np.array(json.dumps(meta)),
-                         **(outcome.values or {}))
-            os.replace(tmp, p)
+            buf = io.BytesIO()
+            # no pickles, as load() reads them (allow_pickle given by name, so a run's
+            # arrays cannot supply it)
+            np.savez(buf, allow_pickle=False, __meta__=np.array(json.dumps(meta)),
+                     **(outcome.values or {}))
+            atomic_write(self.path(t), buf.getvalue())
             self.error_path(t).unlink(missing_ok=True)
         else:
             meta.update(error=outcome.error, traceback=outcome.traceback)

@@ -453,7 +453,7 @@ class ScanOdometry:
                 mean[2] = float(geo.wrap_angle(mean[2]))
         self.counts[f"source:{source}"] += 1
         self.last_quality = q
-        return Odometry(delta=mean, cov=0.5 * (cov + cov.T), time=float(scan.time))
+        return Odometry(delta=mean, cov=symmetrized(cov), time=float(scan.time))
 
     def covariance(self, ref: IcpReference, pts: Array, pose: Array) -> tuple[Array, bool] | None:
         """Covariance ``(3, 3)`` of a matched increment ``pose`` (see the module text) and
@@ -492,7 +492,7 @@ class ScanOdometry:
             nonlocal delta, cov, count
             if count == 0:
                 return None
-            out = Odometry(delta=delta, cov=0.5 * (cov + cov.T), time=time)
+            out = Odometry(delta=delta, cov=symmetrized(cov), time=time)
             delta, cov, count = np.zeros(3), np.zeros((3, 3)), 0
             return out
 

@@ -29,6 +29,7 @@ import numpy as np
 
 from cmlkernel import geometry as geo
 from cmlkernel.errors import CmlError, ConfigError
+from cmlkernel.linalg import symmetrized
 from cmlkernel.types import Odometry
 from sensors.laser import RangeNoise, Scan
 from sensors.logs.common import (
@@ -116,7 +117,7 @@ def wheel_increment(d_left: float, d_right: float, cfg: UrgConfig) -> tuple[Arra
     Jw = J @ A
     var = cfg.wheel_noise**2 * np.abs([d_left, d_right]) + cfg.wheel_floor**2
     cov = Jw @ np.diag(var) @ Jw.T
-    return u, 0.5 * (cov + cov.T)
+    return u, symmetrized(cov)
 
 
 class UrgReader:
