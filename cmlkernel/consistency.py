@@ -15,7 +15,7 @@ from scipy.stats import chi2
 
 from cmlkernel import geometry as geo
 from cmlkernel.errors import CovarianceError
-from cmlkernel.linalg import mahalanobis_squared, symmetrized
+from cmlkernel.linalg import mahalanobis_squared, mahalanobis_squared_many, symmetrized
 
 Array = NDArray[np.float64]
 
@@ -57,17 +57,8 @@ def pose_nees_many(estimates: ArrayLike, covs: ArrayLike, truths: ArrayLike,
         return out
     w = np.linalg.eigvalsh(0.5 * (C + np.swapaxes(C, -1, -2)))
     ok = np.flatnonzero((w[:, -1] > 0) & (w[:, 0] > rcond * w[:, -1]))
-    try:
-        L = np.linalg.cholesky(C[ok])
-    except np.linalg.LinAlgError:  # one of them not positive definite: one by one
-        for i in ok:
-            try:
-                out[i] = mahalanobis2(E[i], C[i])
-            except CovarianceError:
-                pass
-        return out
-    y = np.linalg.solve(L, E[ok][..., None])[..., 0]
-    out[ok] = np.einsum("ki,ki->k", y, y)
+    d2, _ = mahalanobis_squared_many(C[ok], E[ok])  # inf where not positive definite
+    out[ok] = np.where(np.isfinite(d2), d2, np.nan)
     return out
 
 

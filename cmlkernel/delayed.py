@@ -95,7 +95,7 @@ from cmlkernel.stages import (
     StateReader,
     StepView,
 )
-from cmlkernel.types import Measurement, Pairing
+from cmlkernel.types import Measurement, Pairing, prediction_group
 
 if TYPE_CHECKING:
     from cmlkernel.pipeline import FilterConfig
@@ -409,9 +409,9 @@ class _Hypothesis:
 def _groups(bs: Sequence[BufferedMeasurement]) -> list[list[int]]:
     """Indices of ``bs`` grouped by measurement kind and sensor mounting (one batched
     ``predict`` per group)."""
-    groups: dict[tuple[Hashable, bytes], list[int]] = {}
+    groups: dict[tuple[Hashable, int, bytes], list[int]] = {}
     for k, b in enumerate(bs):
-        groups.setdefault((b.measurement.kind, b.measurement.sensor.tobytes()), []).append(k)
+        groups.setdefault(prediction_group(b.measurement), []).append(k)
     return list(groups.values())
 
 

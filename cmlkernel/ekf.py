@@ -35,7 +35,7 @@ from cmlkernel.errors import CmlError, CovarianceError, ShapeError
 from cmlkernel.feature import FeatureType
 from cmlkernel.linalg import symmetrized, whitened
 from cmlkernel.state import ROBOT_ID, Entity, EntityKind, State
-from cmlkernel.types import Motion, Odometry, Pairing, Velocity
+from cmlkernel.types import Motion, Odometry, Pairing, Velocity, prediction_group
 
 if TYPE_CHECKING:
     from cmlkernel.stages import StateReader
@@ -326,7 +326,7 @@ def linearize_pairings(state: StateReader, pairings: Sequence[Pairing],
         m = p.measurement
         starts.append(M)
         M += m.dim
-        groups.setdefault((fe.ftype, m.kind, m.dim, m.sensor.tobytes()), []).append(i)
+        groups.setdefault((fe.ftype, *prediction_group(m)), []).append(i)
     H = np.zeros((M, width))
     nu = np.zeros(M)
     R = np.zeros((M, M))

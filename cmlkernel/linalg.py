@@ -5,6 +5,8 @@
   solve has left rounding asymmetry in it.
 * :func:`syrk_upper_inplace` -- ``P += alpha W W^T`` on the upper triangle of the leading
   ``n x n`` block of larger row-major storage, in place: one BLAS ``dsyrk``.
+* :func:`mahalanobis_squared_many` -- the same for a stack of small covariances (one
+  batched Cholesky), with their log-determinants.
 * :func:`whitened` and :func:`mahalanobis_squared` -- the Cholesky factor of an innovation
   (or difference) covariance and the squared Mahalanobis distance ``nu^T S^-1 nu`` by one
   triangular solve, the one way the EKF update, association and delayed mapping compute
@@ -129,3 +131,38 @@ def mahalanobis_squared(S: Array, nu: Array, check_finite: bool = False) -> floa
     or None when ``S`` is not positive definite."""
     w = whitened(S, nu, check_finite)
     return None if w is None else float(w[1] @ w[1])
+
+
+def mahalanobis_squared_many(S: Array, nu: Array) -> tuple[Array, Array]:
+    """``nu_i^T S_i^-1 nu_i`` and ``ln det S_i`` for a stack: ``S`` ``(..., m, m)``,
+    ``nu`` ``(..., m)``, both results of the leading shape ``(...)``.
+
+    One batched Cholesky factorization; when it fails, the factors are taken one by one
+    and an ``S_i`` that is not positive definite gives ``inf`` (distance) and ``nan``
+    (log-determinant)."""
+    S = np.asarray(S, dtype=np.float64)
+    nu = np.asarray(nu, dtype=np.float64)
+    shape = S.shape[:-2]
+    m = S.shape[-1]
+    Sf = S.reshape(-1, m, m)
+    nf = nu.reshape(-1, m)
+    d2 = np.full(Sf.shape[0], np.inf)
+    logdet = np.full(Sf.shape[0], np.nan)
+    good: NDArray[np.intp] = np.arange(Sf.shape[0])
+    try:
+        L = np.linalg.cholesky(Sf)
+    except np.linalg.LinAlgError:
+        keep = []
+        for i in range(Sf.shape[0]):
+            try:
+                np.linalg.cholesky(Sf[i])
+            except np.linalg.LinAlgError:
+                continue
+            keep.append(i)
+        good = np.asarray(keep, dtype=np.intp)
+        L = np.linalg.cholesky(Sf[good]) if good.size else np.zeros((0, m, m))
+    if good.size:
+        v = np.linalg.solve(L, nf[good][..., None])[..., 0]  # L v = nu, L lower triangular
+        d2[good] = np.einsum("ki,ki->k", v, v)
+        logdet[good] = 2.0 * np.sum(np.log(np.diagonal(L, axis1=1, axis2=2)), axis=1)
+    return d2.reshape(shape), logdet.reshape(shape)

@@ -43,7 +43,7 @@ from cmlkernel import geometry as geo
 from cmlkernel.consistency import chi2_bound
 from cmlkernel.ekf import Ekf, Linearized
 from cmlkernel.errors import CmlError
-from cmlkernel.linalg import symmetrized
+from cmlkernel.linalg import mahalanobis_squared_many, symmetrized
 from cmlkernel.state import ROBOT_ID, Entity, EntityKind, State
 
 Array = NDArray[np.float64]
@@ -351,23 +351,9 @@ def _individual(s: State, offsets: NDArray[np.intp],
         d[:, ang] = geo.wrap_angle(d[:, ang])
     Sab = P[ia[:, :, None], ib[None, None, :]]
     S = P[ia[:, :, None], ia[:, None, :]] + P[np.ix_(ib, ib)] - Sab - Sab.transpose(0, 2, 1)
-    k = offsets.size
-    d2 = np.full(k, np.inf)
-    logdet = np.zeros(k)
     trace = np.trace(S, axis1=1, axis2=2)
-    try:
-        good = np.arange(k)
-        L = np.linalg.cholesky(S)
-    except np.linalg.LinAlgError:  # some not positive definite: those left out
-        good = np.array([i for i in range(k) if np.all(np.linalg.eigvalsh(S[i]) > 0)],
-                        dtype=np.intp)
-        if good.size == 0:
-            return d2, trace, logdet
-        L = np.linalg.cholesky(S[good])
-    v = np.linalg.solve(L, d[good][..., None])[..., 0]  # L v = d, L lower triangular
-    d2[good] = np.einsum("ki,ki->k", v, v)
-    logdet[good] = 2.0 * np.sum(np.log(np.diagonal(L, axis1=1, axis2=2)), axis=1)
-    return d2, trace, logdet
+    d2, logdet = mahalanobis_squared_many(S, d)  # inf where not positive definite
+    return d2, trace, np.nan_to_num(logdet, nan=0.0)
 
 
 def _order_levels(levels: list[tuple[Entity, list[Any], Array]], radius: float,

@@ -42,7 +42,7 @@ from scipy.optimize import least_squares
 from scipy.special import chdtri
 
 from cmlkernel.feature import Initialization
-from cmlkernel.types import Measurement
+from cmlkernel.types import Measurement, prediction_group
 
 if TYPE_CHECKING:
     from cmlkernel.feature import FeatureType
@@ -203,9 +203,9 @@ class _Stacked:
         self.ft = ft
         self.poses = poses
         self.ms = list(measurements)
-        groups: dict[tuple[Hashable, bytes], list[int]] = {}
+        groups: dict[tuple[Hashable, int, bytes], list[int]] = {}
         for i, m in enumerate(self.ms):
-            groups.setdefault((m.kind, m.sensor.tobytes()), []).append(i)
+            groups.setdefault(prediction_group(m), []).append(i)
         self.groups = [(self.ms[idx[0]].kind, self.ms[idx[0]].sensor, np.array(idx))
                        for idx in groups.values()]
         sizes = np.array([m.dim for m in self.ms])

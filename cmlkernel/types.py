@@ -109,6 +109,13 @@ class Measurement:
         return int(self.z.size)
 
 
+def prediction_group(m: Measurement) -> tuple[Hashable, int, bytes]:
+    """The key measurements are batched by for one ``FeatureType.predict`` call (the EKF
+    linearization, association, multi-view fits and delayed support): the kind, the size
+    and the sensor mounting."""
+    return (m.kind, m.dim, m.sensor.tobytes())
+
+
 @dataclass(frozen=True, eq=False)
 class Odometry:
     """A pose increment in the robot frame over one step, with its covariance.

@@ -63,3 +63,27 @@ def test_the_ekf_update_nis_is_the_mahalanobis_of_its_innovation():
     _, S = ekf.innovation_covariance(lin)
     want = float(lin.nu @ np.linalg.solve(S, lin.nu))
     assert ekf.update(pairings).nis == pytest.approx(want, rel=1e-9)
+
+
+def test_mahalanobis_squared_many_against_one_by_one_solves():
+    """The batched distances and log-determinants equal dense solves item by item; an
+    item that is not positive definite gives inf / nan without spoiling the others."""
+    import numpy as np
+
+    from cmlkernel.linalg import mahalanobis_squared_many
+
+    rng = np.random.default_rng(7)
+    for m in (1, 2, 3, 5):
+        A = rng.normal(size=(6, m, m))
+        S = A @ np.swapaxes(A, 1, 2) + 0.1 * np.eye(m)
+        nu = rng.normal(size=(6, m))
+        S[3] = -np.eye(m)  # not positive definite
+        d2, logdet = mahalanobis_squared_many(S, nu)
+        for i in range(6):
+            if i == 3:
+                assert d2[i] == np.inf and np.isnan(logdet[i])
+                continue
+            assert abs(d2[i] - nu[i] @ np.linalg.solve(S[i], nu[i])) < 1e-9 * max(1.0, d2[i])
+            assert abs(logdet[i] - np.linalg.slogdet(S[i])[1]) < 1e-9
+        d2b, _ = mahalanobis_squared_many(S.reshape(2, 3, m, m), nu.reshape(2, 3, m))
+        assert d2b.shape == (2, 3) and np.array_equal(d2b.ravel(), d2)

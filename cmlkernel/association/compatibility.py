@@ -43,9 +43,9 @@ from cmlkernel.association.base import AssociationConfig, ChiSquareTable, Hypoth
 from cmlkernel.association.spatial import positioned, view_index
 from cmlkernel.errors import AssociationError, CovarianceError
 from cmlkernel.feature import FeatureType
-from cmlkernel.linalg import mahalanobis_squared, symmetrized
+from cmlkernel.linalg import mahalanobis_squared, mahalanobis_squared_many, symmetrized
 from cmlkernel.state import ROBOT_ID, Entity, EntityKind
-from cmlkernel.types import Measurement, Pairing
+from cmlkernel.types import Measurement, Pairing, prediction_group
 
 if TYPE_CHECKING:
     from cmlkernel.ekf import Linearized
@@ -350,7 +350,7 @@ def individual_compatibility(
     # mountings (a sonar ring) makes one group with per-row sensor poses
     mgroups: dict[tuple[Hashable, int, bytes], list[int]] = {}
     for i, mm in enumerate(measurements):
-        mgroups.setdefault((mm.kind, mm.dim, mm.sensor.tobytes()), []).append(i)
+        mgroups.setdefault(prediction_group(mm), []).append(i)
     mgroups = _merge_mountings(mgroups)
     # features grouped by type
     fgroups: dict[str, list[int]] = {}
@@ -438,9 +438,7 @@ def _mahalanobis2(S: Array, nu: Array) -> Array:
             y0 = nu[..., 0] / l00
             y1 = (nu[..., 1] - l10 * y0) / np.sqrt(e)
             return np.where((a > 0) & (e > 0), y0 * y0 + y1 * y1, np.inf)
-    L = np.linalg.cholesky(S)
-    y = np.linalg.solve(L, nu[..., None])[..., 0]  # triangular L: forward substitution
-    return cast(Array, np.einsum("...k,...k->...", y, y))
+    return mahalanobis_squared_many(S, nu)[0]
 
 
 # ---------------------------------------------------------------------------------------
