@@ -569,7 +569,8 @@ class _Support:
             pred = ft.predict(state.mean[pose_sl], x, m.kind, m.sensor)
             nu = ft.innovation(m.z, pred.z, m.kind)
             S = (m.R + pred.H_feature @ Pf @ pred.H_feature.T
-                 + pred.H_pose @ state.cov[pose_sl, pose_sl] @ pred.H_pose.T)
+                 + pred.H_pose @ state.cov_block(np.arange(pose_sl.start, pose_sl.stop))
+                 @ pred.H_pose.T)
             try:
                 d2 = float(nu @ np.linalg.solve(S, nu))
             except np.linalg.LinAlgError:
@@ -653,7 +654,7 @@ def pose_marginal_cost(state: StateReader, ft: FeatureType, bs: Sequence[Buffere
         row += k
     idx = np.concatenate([np.arange(state.entity(pid).offset, state.entity(pid).offset + 3)
                           for pid in cols])
-    C = H @ state.cov[np.ix_(idx, idx)] @ H.T + R
+    C = H @ state.cov_block(idx) @ H.T + R
     return _nis(symmetrized(C), r)
 
 

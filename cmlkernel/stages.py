@@ -137,7 +137,7 @@ class StateView:
 
     @property
     def cov(self) -> Array:
-        return _read_only(self._s.cov)
+        return self._s.cov_read()
 
     @property
     def robot(self) -> Array:

@@ -248,6 +248,16 @@ class State:
         self.cov_writes += 1
         return self._P[: self._n, : self._n]
 
+    def cov_read(self) -> Array:
+        """Read-only view ``(n, n)`` of the whole covariance, both triangles current (a
+        mirror first when an update left the lower one stale): a read, so it does not
+        count in ``cov_writes``."""
+        if not self._sym:
+            self._mirror()
+        out = self._P[: self._n, : self._n]
+        out.flags.writeable = False
+        return out
+
     def _mirror(self) -> None:
         n, P, b = self._n, self._P, _MIRROR_BLOCK
         for r in range(0, n, b):
